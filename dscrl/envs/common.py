@@ -1,0 +1,255 @@
+"""Goal-conditioned pieces shared by the TurtleBot3 and Doggo environments.
+
+What both robots have in common lives here, once:
+
+* the torchrl spec entries of the goal, the map and the episode flags (the key table of
+  ``docs/architecture.md``, section ``dscrl.envs``): :func:`goal_conditioned_observation_spec`,
+  :func:`goal_state_spec`;
+* the control reward, the paper's eq. (10): :func:`control_reward`;
+* the goal relative to the robot, in the robot frame (``"goal_obs"``): :func:`goal_in_robot_frame`;
+* the episode flags (``goal_reached``, ``collision``, ``terminated``, ``truncated``, ``done``):
+  :func:`episode_flags`;
+* the per-robot map bookkeeping (which map of a ``MapPool`` each robot is on, and the
+  ``("map", ...)`` entries written into the tensordict): :class:`RobotMaps`;
+* start and goal sampling in free space of a ``MapPool``: :func:`sample_start_and_goal`.
+
+A ``MapPool`` here is anything with ``mask [M, H, W]``, ``sdf [M, H, W]`` (metres, negative inside
+obstacles), ``extent [M, 4]`` and ``sample_free_points(indices, clearance, generator) -> [n, 2]``, as
+``dscrl.maps.MapPool`` provides.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torchrl.data import Bounded, Composite, Unbounded
+
+__all__ = [
+    "control_reward",
+    "goal_in_robot_frame",
+    "episode_flags",
+    "goal_conditioned_observation_spec",
+    "goal_state_spec",
+    "RobotMaps",
+    "sample_start_and_goal",
+    "check_positive",
+]
+
+
+def check_positive(name: str, value, allow_zero: bool = False) -> float:
+    """Return ``float(value)`` or raise ``ValueError`` naming ``name`` when it is not (strictly) positive."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(number) or number < 0 or (number == 0 and not allow_zero):
+        expected = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be finite and {expected}, got {value!r}")
+    return number
+
+
+def control_reward(goal: torch.Tensor, position_before: torch.Tensor, position_after: torch.Tensor) -> torch.Tensor:
+    """Eq. (10), the control reward: ``r = ||g - pos(o_t)|| - ||g - pos(o_{t+1})||``.
+
+    Positive if and only if the step brought the robot closer to the goal.
+
+    Args:
+        goal: ``[N, 2]`` world-frame goal ``g``.
+        position_before: ``[N, 2]`` robot position before the step.
+        position_after: ``[N, 2]`` robot position after the step.
+
+    Returns:
+        ``[N, 1]`` reward.
+
+    Example:
+        >>> g = torch.tensor([[1.0, 0.0]])
+        >>> control_reward(g, torch.zeros(1, 2), torch.tensor([[0.25, 0.0]]))
+        tensor([[0.2500]])
+    """
+    before = torch.linalg.vector_norm(goal - position_before, dim=-1, keepdim=True)
+    after = torch.linalg.vector_norm(goal - position_after, dim=-1, keepdim=True)
+    return before - after
+
+
+def goal_in_robot_frame(goal: torch.Tensor, position: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """The world-frame ``goal [N, 2]`` seen from a robot at ``position [N, 2]`` with ``heading [N]`` (rad).
+
+    Returns ``[N, 2]`` metres in the robot frame: first entry ahead of the robot, second to its left.
+
+    Example:
+        >>> goal_in_robot_frame(torch.tensor([[0.0, 1.0]]), torch.zeros(1, 2), torch.tensor([math.pi / 2]))
+        tensor([[1.0000e+00, 4.3711e-08]])
+    """
+    delta = goal - position
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    ahead = cos * delta[..., 0] + sin * delta[..., 1]
+    left = -sin * delta[..., 0] + cos * delta[..., 1]
+    return torch.stack((ahead, left), dim=-1)
+
+
+def episode_flags(
+    goal_distance: torch.Tensor,
+    goal_radius: float,
+    collision: torch.Tensor,
+    step_count: torch.Tensor,
+    max_episode_steps: int | None,
+    terminate_on_goal: bool,
+) -> dict[str, torch.Tensor]:
+    """The flags written under ``"next"`` after a step, each ``[N, 1]`` bool.
+
+    ``goal_reached`` = goal within ``goal_radius``; a collision always terminates, so does
+    ``goal_reached`` when ``terminate_on_goal``; ``truncated`` = ``step_count >= max_episode_steps``
+    on a robot that did not terminate; ``done = terminated | truncated``.
+    """
+    goal_reached = (goal_distance <= goal_radius).reshape(-1, 1)
+    collision = collision.reshape(-1, 1)
+    terminated = collision | goal_reached if terminate_on_goal else collision.clone()
+    if max_episode_steps is None:
+        truncated = torch.zeros_like(terminated)
+    else:
+        truncated = (step_count.reshape(-1, 1) >= max_episode_steps) & ~terminated
+    return {
+        "goal_reached": goal_reached,
+        "collision": collision,
+        "terminated": terminated,
+        "truncated": truncated,
+        "done": terminated | truncated,
+    }
+
+
+def goal_conditioned_observation_spec(
+    num_envs: int,
+    map_shape: tuple[int, int],
+    num_maps: int,
+    device: torch.device | str | None = None,
+    include_map: bool = True,
+) -> Composite:
+    """Spec entries every goal-conditioned dscrl env outputs besides its ``"observation"``.
+
+    ``"goal"`` (world frame; also a state entry, see :func:`goal_state_spec`), ``"goal_obs"`` (robot
+    frame), ``"position"``, ``"map_index"``, the ``goal_reached`` / ``collision`` flags and, when
+    ``include_map``, ``("map", "mask" | "sdf" | "extent")``. Merge it into the env's observation spec.
+    """
+    n = int(num_envs)
+    height, width = map_shape
+    entries = {
+        "goal": Unbounded(shape=(n, 2), dtype=torch.float32, device=device),
+        "goal_obs": Unbounded(shape=(n, 2), dtype=torch.float32, device=device),
+        "position": Unbounded(shape=(n, 2), dtype=torch.float32, device=device),
+        "map_index": Bounded(low=0, high=max(num_maps - 1, 0), shape=(n,), dtype=torch.int64, device=device),
+        "goal_reached": Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
+        "collision": Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
+    }
+    spec = Composite(entries, shape=(n,), device=device)
+    if include_map:
+        spec["map"] = Composite(
+            mask=Unbounded(shape=(n, height, width), dtype=torch.bool, device=device),
+            sdf=Unbounded(shape=(n, height, width), dtype=torch.float32, device=device),
+            extent=Unbounded(shape=(n, 4), dtype=torch.float32, device=device),
+            shape=(n,),
+            device=device,
+        )
+    return spec
+
+
+def goal_state_spec(num_envs: int, device: torch.device | str | None = None) -> Composite:
+    """The state (input) entry ``"goal" [N, 2]``: a goal set in the reset or step input is used."""
+    n = int(num_envs)
+    return Composite(goal=Unbounded(shape=(n, 2), dtype=torch.float32, device=device), shape=(n,), device=device)
+
+
+def _pool_tensor(pool, name: str, device, dtype=None) -> torch.Tensor:
+    if not hasattr(pool, name):
+        raise ValueError(
+            f"map_pool {type(pool).__name__} has no attribute {name!r}: expected a dscrl.maps.MapPool "
+            "(mask [M, H, W], sdf [M, H, W], extent [M, 4], sample_free_points)"
+        )
+    value = getattr(pool, name)
+    return torch.as_tensor(value, device=device, dtype=dtype)
+
+
+class RobotMaps:
+    """Which map of a ``MapPool`` each of ``num_envs`` robots is on, and the ``("map", ...)`` entries.
+
+    The pool's ``mask``, ``sdf`` and ``extent`` are moved to ``device`` once. When ``include_map`` the
+    per-robot ``[N, H, W]`` copies are kept and replaced out of place on :meth:`assign`, so a
+    tensordict returned earlier never changes under the user's feet.
+    """
+
+    def __init__(self, pool, num_envs: int, device, include_map: bool = True):
+        self.pool = pool
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.mask = _pool_tensor(pool, "mask", self.device, torch.bool)
+        self.sdf = _pool_tensor(pool, "sdf", self.device, torch.float32)
+        self.extent = _pool_tensor(pool, "extent", self.device, torch.float32)
+        if self.mask.ndim != 3 or self.sdf.shape != self.mask.shape or self.extent.shape != (self.mask.shape[0], 4):
+            raise ValueError(
+                f"map_pool shapes do not agree: mask {tuple(self.mask.shape)}, sdf {tuple(self.sdf.shape)}, "
+                f"extent {tuple(self.extent.shape)}; expected [M, H, W], [M, H, W], [M, 4]"
+            )
+        if self.mask.shape[0] == 0:
+            raise ValueError("map_pool holds no map: expected at least one")
+        self.num_envs = int(num_envs)
+        self.include_map = include_map
+        self.map_index = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
+        self.robot_extent = self.extent[self.map_index]
+        self.robot_mask = self.mask[self.map_index] if include_map else None
+        self.robot_sdf = self.sdf[self.map_index] if include_map else None
+
+    @property
+    def num_maps(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def map_shape(self) -> tuple[int, int]:
+        return int(self.mask.shape[1]), int(self.mask.shape[2])
+
+    def draw(self, count: int, generator: torch.Generator | None) -> torch.Tensor:
+        """``count`` map indices drawn uniformly from the pool."""
+        return torch.randint(self.num_maps, (count,), generator=generator).to(self.device)
+
+    def assign(self, env_ids: torch.Tensor, map_index: torch.Tensor) -> None:
+        """Put the robots ``env_ids`` on the maps ``map_index`` (both ``[n]`` int64)."""
+        self.map_index = self.map_index.index_copy(0, env_ids, map_index)
+        self.robot_extent = self.robot_extent.index_copy(0, env_ids, self.extent[map_index])
+        if self.include_map:
+            self.robot_mask = self.robot_mask.index_copy(0, env_ids, self.mask[map_index])
+            self.robot_sdf = self.robot_sdf.index_copy(0, env_ids, self.sdf[map_index])
+
+    def write(self, tensordict) -> None:
+        """Write ``"map_index"`` and, when ``include_map``, the ``("map", ...)`` entries into ``tensordict``."""
+        tensordict.set("map_index", self.map_index)
+        if self.include_map:
+            tensordict.set(("map", "mask"), self.robot_mask)
+            tensordict.set(("map", "sdf"), self.robot_sdf)
+            tensordict.set(("map", "extent"), self.robot_extent)
+
+
+def sample_start_and_goal(
+    pool,
+    map_index: torch.Tensor,
+    clearance: float,
+    generator: torch.Generator | None,
+    min_goal_distance: float = 0.0,
+    max_tries: int = 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A start and a goal in free space (``clearance`` metres from any obstacle) on each map of ``map_index``.
+
+    Goals closer than ``min_goal_distance`` to their start are redrawn, up to ``max_tries`` times (then
+    the last draw is kept, so a cramped map cannot hang a reset).
+
+    Returns:
+        ``(start [n, 2], goal [n, 2])`` float32 world coordinates.
+    """
+    start = torch.as_tensor(pool.sample_free_points(map_index, clearance, generator), dtype=torch.float32)
+    goal = torch.as_tensor(pool.sample_free_points(map_index, clearance, generator), dtype=torch.float32)
+    if min_goal_distance > 0:
+        for _ in range(max_tries):
+            too_close = torch.linalg.vector_norm(goal - start, dim=-1) < min_goal_distance
+            if not bool(too_close.any()):
+                break
+            redraw = too_close.nonzero(as_tuple=True)[0]
+            fresh = torch.as_tensor(pool.sample_free_points(map_index[redraw.to(map_index.device)], clearance, generator), dtype=torch.float32)
+            goal = goal.index_copy(0, redraw, fresh.to(goal.device))
+    return start, goal
