@@ -1,0 +1,79 @@
+"""Modules of the goal-conditioned control policy pi^l(o_t | g) (paper section 4-B).
+
+Owns :func:`make_control_modules`: the actor (torchrl ``ProbabilisticActor`` with a ``TanhNormal``
+bounded by the env's action spec) and the critic (``ValueOperator``), both reading the robot
+observation and the goal relative to the robot (``"observation"``, ``"goal_obs"``), ready for
+torchrl's ``ClipPPOLoss`` trained on the control reward (eq. 10) towards the objective (eq. 11-12).
+The reward and the training loop are not here.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+__all__ = ["make_control_modules", "GoalConditionedMLP"]
+
+
+class GoalConditionedMLP(nn.Module):
+    """``MLP(concat(observation, goal))``: a goal-conditioned network (universal value function)."""
+
+    def __init__(self, in_features: int, out_features: int, num_cells=(256, 256), activation=nn.Tanh,
+                 output_module: nn.Module | None = None):
+        super().__init__()
+        self.mlp = MLP(in_features=in_features, out_features=out_features, num_cells=list(num_cells),
+                       activation_class=activation)
+        self.output_module = output_module if output_module is not None else nn.Identity()
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor):
+        return self.output_module(self.mlp(torch.cat([observation, goal], dim=-1)))
+
+
+def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs", observation_key="observation",
+                         goal_dim: int = 2, num_cells=(256, 256), activation=nn.Tanh,
+                         scale_lb: float = 1e-4):
+    """Build the goal-conditioned actor and critic of the control policy (section 4-B).
+
+    Args:
+        observation_dim: size of the robot observation (e.g. 40 for TurtleBot, 74 for Doggo).
+        action_spec: the env's bounded action spec (``env.action_spec``); its low/high bound the
+            ``TanhNormal``.
+        goal_key, observation_key: the tensordict keys read by both modules.
+        goal_dim: size of the goal entry (2: relative (x, y) in the robot frame).
+        num_cells, activation: hidden layers of both MLPs.
+
+    Returns:
+        ``(actor, critic)``: a ``ProbabilisticActor`` writing ``"action"`` and ``"action_log_prob"``
+        (plus ``"loc"``, ``"scale"``), and a ``ValueOperator`` writing ``"state_value"``.
+
+    Example:
+        >>> from torchrl.data import Bounded
+        >>> from tensordict import TensorDict
+        >>> actor, critic = make_control_modules(40, Bounded(-1.0, 1.0, shape=(2,)))
+        >>> td = TensorDict({"observation": torch.zeros(3, 40), "goal_obs": torch.zeros(3, 2)}, [3])
+        >>> actor(td)["action"].shape, critic(td)["state_value"].shape
+        (torch.Size([3, 2]), torch.Size([3, 1]))
+    """
+    if int(observation_dim) != observation_dim or observation_dim < 1:
+        raise ValueError(f"observation_dim must be a positive integer, got {observation_dim!r}")
+    shape = getattr(action_spec, "shape", None)
+    if shape is None or len(shape) < 1 or not hasattr(action_spec, "space") or not hasattr(action_spec.space, "low"):
+        raise ValueError(f"action_spec must be a bounded torchrl spec (e.g. Bounded), got {action_spec!r}")
+    action_dim = int(shape[-1])
+    in_keys = [observation_key, goal_key]
+    in_features = int(observation_dim) + int(goal_dim)
+
+    policy_net = GoalConditionedMLP(in_features, 2 * action_dim, num_cells, activation,
+                                    output_module=NormalParamExtractor(scale_lb=scale_lb))
+    actor = ProbabilisticActor(
+        module=TensorDictModule(policy_net, in_keys=in_keys, out_keys=["loc", "scale"]),
+        spec=action_spec,
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=True,
+    )
+    critic = ValueOperator(GoalConditionedMLP(in_features, 1, num_cells, activation), in_keys=in_keys)
+    return actor, critic

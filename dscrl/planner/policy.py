@@ -1,0 +1,322 @@
+"""The planning policy pi^h (paper section 4-A-2, figure 2, eq. 6).
+
+Owns :class:`PlanningPolicy`: obstacle mask + start ``x0`` -> plan ``tau = (g_0, ..., g_T)``.
+
+Pipeline (figure 2): mask ``M`` (``dscrl.maps.extract_obstacle_mask`` turns a map image into one,
+see :func:`masks_from_images`) -> frozen :class:`~dscrl.planner.encoder.MapEncoder` -> map tokens
+``E`` -> a transformer decoder whose learned per-step queries (one per step up to 16 steps, one
+per run of ``ceil(T / 16)`` steps beyond, so the cost is flat in T), conditioned on ``x0``
+(normalised by the map's extent), self-attend and cross-attend to ``E`` -> a Normal over the
+pre-tanh deviations ``u_t`` -> eq. 6 ``dtau/dt = tanh(u_t) * Delta_g`` -> ``g_t = x0 + sum_{s<=t}``.
+
+Step bound: as eq. 6 is written, tanh acts per coordinate, so ``|g_{t+1} - g_t|`` is at most
+``delta_g`` in x and in y, and at most ``sqrt(2) * delta_g`` in Euclidean norm.
+
+Distribution (eq. 4's ``P(tau, pi^h)``): ``u_t ~ Normal(loc_t, scale_t)`` independently per step
+and coordinate; ``u = loc + scale * noise`` (reparameterised, so phi(tau) can be backpropagated);
+``log P(tau) = sum_{t, dim} [log N(u | loc, scale) - log(delta_g (1 - tanh(u)^2))]`` - the density
+of the deviations, the change of variables being the tanh squashing and the ``delta_g`` scale.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, interaction_type
+from torch import nn
+
+from dscrl.planner.encoder import MapEncoder
+
+__all__ = ["PlanningPolicy", "masks_from_images", "tanh_deviation_log_prob"]
+
+_DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEDIAN,
+                  InteractionType.MEAN)
+
+
+def tanh_deviation_log_prob(pre_tanh: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor,
+                            delta_g: float) -> torch.Tensor:
+    """``log P(tau)`` of eq. 6's deviations ``delta_g * tanh(u)``, ``u ~ N(loc, scale)``: ``[B, T, 2] -> [B]``.
+
+    ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` is the overflow-free form, exact where
+    ``tanh(u)`` rounds to 1 in float32.
+    """
+    normal = -0.5 * ((pre_tanh - loc) / scale) ** 2 - scale.log() - 0.5 * math.log(2 * math.pi)
+    log_jacobian = math.log(delta_g) + 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return (normal - log_jacobian).sum(dim=(-2, -1))
+
+
+def masks_from_images(images, **kwargs) -> torch.Tensor:
+    """Map images ``[B, H, W, 3]`` (or a list of them) -> obstacle masks ``[B, H, W]`` bool, via
+    ``dscrl.maps.extract_obstacle_mask`` (figure 2's mask extraction); kwargs go to it."""
+    from dscrl.maps import extract_obstacle_mask
+
+    masks = [torch.as_tensor(extract_obstacle_mask(img, **kwargs), dtype=torch.bool) for img in images]
+    return torch.stack(masks)
+
+
+class _FourierFeatures(nn.Module):
+    """Sin/cos features of a normalised position in [-1, 1]^2, so an MLP can resolve fine offsets."""
+
+    def __init__(self, num_frequencies: int = 6):
+        super().__init__()
+        self.register_buffer("freq", (2.0 ** torch.arange(num_frequencies)) * math.pi, persistent=False)
+        self.out_dim = 2 + 4 * num_frequencies
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        a = p.unsqueeze(-1) * self.freq
+        return torch.cat([p, a.sin().flatten(-2), a.cos().flatten(-2)], dim=-1)
+
+
+class _DecoderLayer(nn.Module):
+    """Pre-norm transformer decoder layer (self-attention over steps, cross-attention to the map).
+
+    Written out (rather than ``nn.TransformerDecoderLayer``) so the map's keys and values are
+    projected once per *map* and broadcast to every start on it: 1024 starts on one map cost one
+    projection, not 1024.
+    """
+
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int):
+        super().__init__()
+        if d_model % nhead:
+            raise ValueError(f"d_model={d_model} must be divisible by nhead={nhead}")
+        self.nhead = nhead
+        self.norm_self, self.norm_cross, self.norm_ff = (nn.LayerNorm(d_model) for _ in range(3))
+        self.qkv_self = nn.Linear(d_model, 3 * d_model)
+        self.out_self = nn.Linear(d_model, d_model)
+        self.q_cross = nn.Linear(d_model, d_model)
+        self.kv_cross = nn.Linear(d_model, 2 * d_model)
+        self.out_cross = nn.Linear(d_model, d_model)
+        self.ff = nn.Sequential(nn.Linear(d_model, dim_feedforward), nn.GELU(),
+                                nn.Linear(dim_feedforward, d_model))
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        return x.view(b, n, self.nhead, d // self.nhead).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        b, t, d = x.shape
+        q, k, v = self.qkv_self(self.norm_self(x)).chunk(3, dim=-1)
+        a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
+        x = x + self.out_self(a.transpose(1, 2).reshape(b, t, d))
+        k, v = self.kv_cross(memory).chunk(2, dim=-1)        # [1 or B, N, d]
+        k, v = self._heads(k), self._heads(v)
+        if k.shape[0] != b:
+            k, v = k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1)
+        a = F.scaled_dot_product_attention(self._heads(self.q_cross(self.norm_cross(x))), k, v)
+        x = x + self.out_cross(a.transpose(1, 2).reshape(b, t, d))
+        return x + self.ff(self.norm_ff(x))
+
+
+class PlanningPolicy(TensorDictModuleBase):
+    """The planning policy pi^h: ``(("map", "mask"), ("map", "extent"), "x0") -> plan`` (eq. 6).
+
+    Args:
+        horizon: T, the number of deviations; the plan has ``T + 1`` subgoals.
+        delta_g: the maximum deviation between consecutive subgoals, per coordinate (eq. 6).
+        encoder: the map encoder; default ``MapEncoder.pretrained(on_missing="random")`` (the cached
+            pre-trained weights, else a random frozen encoder with a warning).
+        d_model, nhead, num_layers, dim_feedforward: decoder sizes.
+        steps_per_query: consecutive steps decoded from one learned query (its head emits their
+            ``loc``/``scale``); default ``ceil(T / max_queries)``, so a query per step up to
+            ``T = max_queries`` and a fixed number of queries beyond - the cost stays flat in T.
+        min_scale, init_scale: lower bound and initial value of the Normal's scale.
+        freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
+        same_map: ``None`` detects when all rows share one map (then the map is encoded once and
+            its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
+
+    Out keys: ``"plan"`` ``[B, T+1, 2]`` (``plan[:, 0] == x0``), ``"plan_loc"``, ``"plan_scale"``,
+    ``"plan_noise"``, ``"plan_pretanh"`` (``u = loc + scale * noise``) ``[B, T, 2]`` and
+    ``"plan_log_prob"`` ``[B]``. The plan is a reparameterised sample, or, under
+    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` (also MODE / MEAN / MEDIAN), the
+    deterministic plan ``u = loc`` (noise zero).
+
+    Example:
+        >>> import warnings; warnings.simplefilter("ignore")
+        >>> planner = PlanningPolicy(horizon=10, delta_g=0.2)
+        >>> td = TensorDict({("map", "mask"): torch.zeros(4, 224, 224, dtype=torch.bool),
+        ...                  ("map", "extent"): torch.tensor([[-1.21, -1.21, 1.21, 1.21]]).expand(4, 4),
+        ...                  "x0": torch.zeros(4, 2)}, [4])
+        >>> planner(td)["plan"].shape
+        torch.Size([4, 11, 2])
+        >>> out = planner.evaluate(td)     # same noise, current weights, with grad
+        >>> out["plan_log_prob"].shape
+        torch.Size([4])
+    """
+
+    def __init__(self, horizon: int, delta_g: float = 0.2, encoder: MapEncoder | None = None,
+                 d_model: int = 64, nhead: int = 4, num_layers: int = 2, dim_feedforward: int = 128,
+                 min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
+                 same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 16):
+        super().__init__()
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        if not delta_g > 0:
+            raise ValueError(f"delta_g must be > 0 (the maximum deviation between subgoals), got {delta_g!r}")
+        if not 0 < min_scale < init_scale:
+            raise ValueError(f"need 0 < min_scale < init_scale, got min_scale={min_scale}, init_scale={init_scale}")
+        if steps_per_query is None:
+            steps_per_query = -(-int(horizon) // int(max_queries))
+        if int(steps_per_query) < 1:
+            raise ValueError(f"steps_per_query must be >= 1, got {steps_per_query!r}")
+        if num_layers < 1:
+            raise ValueError(f"num_layers must be >= 1, got {num_layers}")
+        self.in_keys = [("map", "mask"), ("map", "extent"), "x0"]
+        self.out_keys = ["plan", "plan_loc", "plan_scale", "plan_noise", "plan_log_prob", "plan_pretanh"]
+        self.horizon = int(horizon)
+        self.delta_g = float(delta_g)
+        self.min_scale = float(min_scale)
+        self.same_map = same_map
+        self.hparams = {"horizon": self.horizon, "delta_g": self.delta_g, "d_model": d_model, "nhead": nhead,
+                        "num_layers": num_layers, "dim_feedforward": dim_feedforward,
+                        "min_scale": min_scale, "init_scale": init_scale,
+                        "steps_per_query": int(steps_per_query)}
+        self.steps_per_query = int(steps_per_query)
+        self.num_queries = -(-self.horizon // self.steps_per_query)
+        if encoder is None:
+            encoder = MapEncoder.pretrained(on_missing="random")
+        self.encoder = encoder
+        self.encoder.freeze() if freeze_encoder else self.encoder.unfreeze()
+
+        n_tokens = encoder.token_grid ** 2
+        self.token_proj = nn.Linear(encoder.feature_dim, d_model)
+        self.token_pos = nn.Parameter(torch.randn(1, n_tokens, d_model) * 0.02)
+        self.fourier = _FourierFeatures()
+        self.start_embed = nn.Sequential(nn.Linear(self.fourier.out_dim, d_model), nn.GELU(),
+                                         nn.Linear(d_model, d_model))
+        self.step_queries = nn.Parameter(torch.randn(1, self.num_queries, d_model) * 0.02)
+        self.layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward) for _ in range(num_layers))
+        self.norm_out = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, 4 * self.steps_per_query)
+        # Start near "stay put, explore a lot": loc ~ 0, scale ~ init_scale.
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        with torch.no_grad():
+            self.head.bias.view(self.steps_per_query, 4)[:, 2:] = math.log(math.expm1(init_scale - min_scale))
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _is_one_map(mask: torch.Tensor, extent: torch.Tensor) -> bool:
+        if mask.shape[0] == 1 or mask.stride(0) == 0:
+            return extent.shape[0] == 1 or bool((extent == extent[:1]).all())
+        if not bool((extent == extent[:1]).all()):
+            return False
+        # A strided sample rejects different maps cheaply; only a pass is confirmed in full.
+        sub = mask[:, ::7, ::7]
+        if not bool((sub == sub[:1]).all()):
+            return False
+        return bool((mask == mask[:1]).all())
+
+    def map_tokens(self, mask: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+        """Projected map tokens ``[1 or B, N, d_model]``; one encoding when all rows share a map."""
+        one = self.same_map if self.same_map is not None else self._is_one_map(mask, extent)
+        m = mask[:1] if one else mask
+        if self.encoder.frozen:
+            with torch.no_grad():
+                tokens = self.encoder(m)
+        else:
+            tokens = self.encoder(m)
+        return self.token_proj(tokens) + self.token_pos
+
+    def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor):
+        """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``."""
+        self._check_inputs(mask, extent, x0)
+        memory = self.map_tokens(mask, extent)
+        lo, hi = extent[:, :2], extent[:, 2:]
+        x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
+        x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
+        for layer in self.layers:
+            x = layer(x, memory)
+        b = x.shape[0]
+        out = self.head(self.norm_out(x)).view(b, self.num_queries * self.steps_per_query, 4)[:, : self.horizon]
+        loc, raw_scale = out.split(2, dim=-1)
+        return loc, F.softplus(raw_scale) + self.min_scale
+
+    def _check_inputs(self, mask, extent, x0):
+        b = x0.shape[0]
+        if x0.dim() != 2 or x0.shape[-1] != 2:
+            raise ValueError(f'"x0" must be [B, 2], got shape {tuple(x0.shape)}')
+        if mask.dim() != 3 or mask.shape[0] != b:
+            raise ValueError(f'("map", "mask") must be [B={b}, H, W], got shape {tuple(mask.shape)}')
+        if extent.shape != (b, 4):
+            raise ValueError(f'("map", "extent") must be [B={b}, 4], got shape {tuple(extent.shape)}')
+        if not bool(((extent[:, 2:] - extent[:, :2]) > 0).all()):
+            raise ValueError(f'("map", "extent") must be (xmin, ymin, xmax, ymax) with max > min, got {extent[:4].tolist()}')
+
+    def plan_from_pretanh(self, x0: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """Eq. 6 and the integration: ``g_t = x0 + sum_{s<t} tanh(u_s) delta_g``, ``[B, T+1, 2]``."""
+        deviations = torch.tanh(pre_tanh) * self.delta_g
+        return torch.cat([x0.unsqueeze(1), x0.unsqueeze(1) + deviations.cumsum(dim=1)], dim=1)
+
+    def _read(self, td: TensorDictBase):
+        mask = td.get(self.in_keys[0])
+        extent = td.get(self.in_keys[1]).to(torch.float32)
+        x0 = td.get(self.in_keys[2]).to(torch.float32)
+        return mask, extent, x0
+
+    # ------------------------------------------------------------------ TensorDict API
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mask, extent, x0 = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0)
+        if interaction_type() in _DETERMINISTIC:
+            noise = torch.zeros_like(loc)
+        else:
+            noise = torch.randn_like(loc)
+        pre_tanh = loc + scale * noise
+        tensordict.set("plan", self.plan_from_pretanh(x0, pre_tanh))
+        tensordict.set("plan_loc", loc)
+        tensordict.set("plan_scale", scale)
+        tensordict.set("plan_noise", noise)
+        tensordict.set("plan_pretanh", pre_tanh)
+        tensordict.set("plan_log_prob", tanh_deviation_log_prob(pre_tanh, loc, scale, self.delta_g))
+        return tensordict
+
+    def evaluate(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Recompute under the current weights, with grad, for a loss.
+
+        Returns a new TensorDict (batch of ``tensordict``) with ``"plan"`` (the reparameterised
+        plan from the stored ``"plan_noise"``), ``"plan_loc"``, ``"plan_scale"`` and
+        ``"plan_log_prob"`` - the log-probability of the *stored* plan, read from
+        ``"plan_pretanh"`` (or, if absent, recovered from ``"plan"`` by atanh, clamped).
+        """
+        mask, extent, x0 = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0)
+        noise = tensordict.get("plan_noise")
+        stored = tensordict.get("plan_pretanh", None)
+        if stored is None:
+            stored_plan = tensordict.get("plan")
+            ratio = (stored_plan[:, 1:] - stored_plan[:, :-1]) / self.delta_g
+            stored = torch.atanh(ratio.clamp(-1 + 1e-6, 1 - 1e-6))
+        return TensorDict({
+            "plan": self.plan_from_pretanh(x0, loc + scale * noise),
+            "plan_loc": loc, "plan_scale": scale,
+            "plan_log_prob": tanh_deviation_log_prob(stored.detach(), loc, scale, self.delta_g),
+        }, batch_size=tensordict.batch_size)
+
+    # ------------------------------------------------------------------ convenience
+    @torch.no_grad()
+    def plan(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
+             deterministic: bool = True) -> torch.Tensor:
+        """Plans ``[B, T+1, 2]`` from tensors (no TensorDict), deterministic by default."""
+        x0 = torch.as_tensor(x0, dtype=torch.float32)
+        extent = torch.as_tensor(extent, dtype=torch.float32)
+        mask = torch.as_tensor(mask, dtype=torch.bool)
+        b = x0.shape[0]
+        if mask.dim() == 2:
+            mask = mask.unsqueeze(0)
+        if mask.shape[0] == 1 and b > 1:
+            mask = mask.expand(b, -1, -1)
+        if extent.dim() == 1:
+            extent = extent.unsqueeze(0)
+        if extent.shape[0] == 1 and b > 1:
+            extent = extent.expand(b, 4)
+        loc, scale = self.distribution_params(mask, extent, x0)
+        pre_tanh = loc if deterministic else loc + scale * torch.randn_like(loc)
+        return self.plan_from_pretanh(x0, pre_tanh)
+
+    def decoder_parameters(self):
+        """The trainable parameters (everything but a frozen encoder) - what an optimiser gets."""
+        return [p for p in self.parameters() if p.requires_grad]
