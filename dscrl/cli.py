@@ -1,0 +1,114 @@
+"""The ``dscrl`` command: ``dscrl train``, ``dscrl eval``, ``dscrl plot``, ``dscrl quickstart``.
+
+``dscrl <command> --help`` explains every option. ``train`` runs the co-learning recipe
+(``dscrl/recipes/colearn.py``); ``eval`` re-evaluates a run's checkpoint on held-out maps;
+``plot`` redraws a run's training curves; ``quickstart`` is a small TurtleBot3 run, train and
+evaluate end to end on 2 CPU cores, that prints the SR/TtR table and writes plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+QUICKSTART_ARGS = [
+    "--task", "sequence", "--robot", "turtlebot3", "--mode", "two-stage", "--loss", "stl",
+    "--num-maps", "64", "--eval-maps", "200", "--eval-episodes", "200", "--num-envs", "256",
+    "--planner-pretrain-steps", "300", "--control-pretrain-frames", "1000000",
+    "--iterations", "4", "--control-batches", "2", "--planner-updates", "1",
+    "--out-dir", "outputs/quickstart",
+]
+
+
+def _train(argv):
+    from dscrl.recipes.colearn import main, parse_config
+
+    return main(parse_config(argv))
+
+
+def _quickstart(argv):
+    from dscrl.recipes.colearn import main, parse_config
+
+    return main(parse_config(QUICKSTART_ARGS + list(argv)))
+
+
+def _eval(argv):
+    parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
+                                     "mean robustness over one episode per held-out map (paper section 5-B).")
+    parser.add_argument("run", help="the run folder (its checkpoint.pt is loaded)")
+    parser.add_argument("--episodes", type=int, default=1000, help="number of episodes (default: 1000)")
+    parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000)")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    from dscrl.eval import EvalResult, format_table, run_episodes, summarize
+    from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
+    from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
+    from dscrl.recipes.colearn import Config, make_env
+    from dscrl.tasks import make_task
+
+    state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
+    cfg = Config(**state["config"])
+    task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
+    pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
+                            num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
+    env = make_env(cfg, pool, args.episodes, plan_following=True, seed=args.seed)
+    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained())
+    actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
+    with torch.no_grad():
+        actor(env.reset())
+    planner.load_state_dict(state["planner"])
+    actor.load_state_dict(state["actor"])
+
+    def robustness_fn(plan, field, extent):
+        return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
+
+    records, _ = run_episodes(env, planner, actor, cfg.subgoal_budget, robustness_fn, progress=True)
+    result = summarize(records, float(getattr(env, "dt", 0.1)))
+    print(json.dumps(result.as_dict(), indent=2))
+    print(format_table({cfg.task: {"aligned": EvalResult(**result.as_dict())}}))
+    return result
+
+
+def _plot(argv):
+    parser = argparse.ArgumentParser(prog="dscrl plot", description="Plot training curves (score against "
+                                     "samples) of one or more runs from their CSV logs.")
+    parser.add_argument("runs", nargs="+", help="run folders (each with a logs/ folder)")
+    parser.add_argument("--scalar", default="train/success_rate", help="logged scalar (default: train/success_rate)")
+    parser.add_argument("--out", default="training_curves.png", help="output image (default: training_curves.png)")
+    args = parser.parse_args(argv)
+
+    from dscrl.plots import plot_training_curves
+
+    path = plot_training_curves({Path(r).name: Path(r) / "logs" for r in args.runs}, args.scalar, args.out)
+    print(f"wrote {path}")
+    return path
+
+
+COMMANDS = {
+    "train": (_train, "train a planner and a controller together and evaluate them"),
+    "eval": (_eval, "evaluate a trained run on held-out maps (SR, TtR)"),
+    "plot": (_plot, "plot training curves from runs' logs"),
+    "quickstart": (_quickstart, "small TurtleBot3 train + evaluate run (about 15 minutes on 2 CPU cores)"),
+}
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        lines = ["usage: dscrl <command> [options]   (dscrl <command> --help for its options)", "", "commands:"]
+        lines += [f"  {name:<11} {text}" for name, (_, text) in COMMANDS.items()]
+        print("\n".join(lines))
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"\ndscrl: unknown command {argv[0]!r}", file=sys.stderr)
+            raise SystemExit(2)
+        return None
+    command, _ = COMMANDS[argv[0]]
+    return command(argv[1:])
+
+
+if __name__ == "__main__":
+    main()

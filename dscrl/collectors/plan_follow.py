@@ -1,0 +1,272 @@
+"""Plan-then-follow data collection (paper section 4-C).
+
+The planning policy turns each new (map, start) into a path of subgoals; the goal-conditioned
+control policy follows it in a batched env. This module owns that loop and nothing else:
+
+* :class:`PlanFollowTransform` is a torchrl :class:`~torchrl.envs.Transform`. At every (partial)
+  reset it asks the planner for a plan on the robots' new maps and starts, feeds the current
+  subgoal to the env as its ``"goal"``, advances to the next subgoal on ``"goal_reached"``, ends an
+  episode when the last subgoal is reached (terminated), when a subgoal's step budget runs out
+  (truncated) or on a collision, and writes one plan-level record per finished episode.
+* :class:`PlanFollowCollector` runs that transformed env under torchrl's
+  :class:`~torchrl.collectors.Collector` and yields, per batch, the control transitions (what PPO
+  trains on) and the plan-level records of the episodes that ended in the batch (what the planner
+  losses train on).
+
+Samples are counted as env transitions, the paper's unit.
+
+The plan-level reward is r_h = -(control steps to reach g_T) (eq. 4). An episode that fails
+(collision or a stuck subgoal) gets ``-(steps + budget * subgoals_left)``: the steps it would have
+needed had every remaining subgoal used its whole budget, so failure always scores below any
+success and an earlier failure scores lower than a later one.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, EnvBase, ExcludeTransform, Transform, TransformedEnv
+
+MAP_KEYS = (("map", "mask"), ("map", "sdf"), ("map", "extent"))
+
+
+def _reset_rows(tensordict: TensorDictBase | None, batch_size: int, device) -> torch.Tensor:
+    """Indices of the robots a (partial) reset touches."""
+    reset = None if tensordict is None else tensordict.get("_reset", None)
+    if reset is None:
+        return torch.arange(batch_size, device=device)
+    return reset.reshape(batch_size, -1).any(-1).nonzero().squeeze(-1)
+
+
+class PlanFollowTransform(Transform):
+    """Feeds a planner's subgoals to a goal-conditioned env and records each plan's outcome.
+
+    Args:
+        planner: a :class:`~dscrl.planner.PlanningPolicy` (or any TensorDict module reading
+            ``("map", "mask")``, ``("map", "extent")`` and ``"x0"`` and writing ``"plan"``,
+            ``"plan_noise"`` and ``"plan_log_prob"``). Its weights are read, never changed.
+        subgoal_budget: control steps allowed per subgoal before the episode counts as stuck.
+        robustness_fn: optional ``(plan [R, T+1, 2], sdf_field [R, H, W], extent [R, 4]) -> [R]``,
+            the exact robustness phi(tau) written to each record (``dscrl.tasks.Task`` gives one).
+        record: keep plan-level records (turn off when only control transitions are wanted).
+
+    The base env must expose ``relative_goal(goal)`` and the keys of ``docs/architecture.md``,
+    and should be built with ``terminate_on_goal=False``: reaching a subgoal is not the end of a
+    plan.
+    """
+
+    def __init__(
+        self,
+        planner: Callable[[TensorDictBase], TensorDictBase],
+        subgoal_budget: int = 40,
+        robustness_fn: Callable | None = None,
+        record: bool = True,
+    ):
+        super().__init__(in_keys=[], out_keys=["subgoal_index"])
+        if subgoal_budget < 1:
+            raise ValueError(f"subgoal_budget must be a positive number of steps, got {subgoal_budget}")
+        self.planner = planner
+        self.subgoal_budget = int(subgoal_budget)
+        self.robustness_fn = robustness_fn
+        self.record = record
+        self._records: list[TensorDict] = []
+        self._state: TensorDict | None = None
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec):
+        observation_spec["subgoal_index"] = Unbounded(
+            shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+    # ------------------------------------------------------------ env hooks
+    def _plan(self, tensordict_reset: TensorDictBase, rows: torch.Tensor) -> TensorDictBase:
+        planner_input = TensorDict(
+            {
+                ("map", "mask"): tensordict_reset.get(("map", "mask"))[rows],
+                ("map", "extent"): tensordict_reset.get(("map", "extent"))[rows],
+                "x0": tensordict_reset.get("position")[rows],
+            },
+            batch_size=[rows.numel()],
+        )
+        with torch.no_grad():
+            return self.planner(planner_input)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        num_envs = tensordict_reset.batch_size[0]
+        device = tensordict_reset.device
+        rows = _reset_rows(tensordict, num_envs, device)
+        planned = self._plan(tensordict_reset, rows)
+        plan = planned.get("plan")
+        if self._state is None or self._state.batch_size[0] != num_envs:
+            horizon = plan.shape[1] - 1
+            self._state = TensorDict(
+                {
+                    "plan": torch.zeros(num_envs, horizon + 1, 2, device=device),
+                    "plan_noise": torch.zeros(num_envs, horizon, 2, device=device),
+                    "plan_log_prob": torch.zeros(num_envs, device=device),
+                    "robustness": torch.zeros(num_envs, device=device),
+                    "x0": torch.zeros(num_envs, 2, device=device),
+                    "map_index": torch.zeros(num_envs, dtype=torch.int64, device=device),
+                    "subgoal_index": torch.ones(num_envs, dtype=torch.int64, device=device),
+                    "subgoal_steps": torch.zeros(num_envs, dtype=torch.int64, device=device),
+                    "steps": torch.zeros(num_envs, dtype=torch.int64, device=device),
+                },
+                batch_size=[num_envs],
+            )
+        state = self._state
+        state["plan"][rows] = plan.to(device)
+        state["plan_noise"][rows] = planned.get("plan_noise").to(device)
+        state["plan_log_prob"][rows] = planned.get("plan_log_prob").to(device)
+        state["x0"][rows] = plan[:, 0].to(device)
+        if "map_index" in tensordict_reset.keys():
+            state["map_index"][rows] = tensordict_reset.get("map_index")[rows]
+        if self.robustness_fn is not None:
+            with torch.no_grad():
+                state["robustness"][rows] = self.robustness_fn(
+                    plan,
+                    tensordict_reset.get(("map", "sdf"))[rows],
+                    tensordict_reset.get(("map", "extent"))[rows],
+                ).to(device)
+        state["subgoal_index"][rows] = 1
+        state["subgoal_steps"][rows] = 0
+        state["steps"][rows] = 0
+        self._feed_subgoal(tensordict_reset)
+        return tensordict_reset
+
+    def _current_subgoal(self) -> torch.Tensor:
+        state = self._state
+        horizon = state["plan"].shape[1] - 1
+        index = state["subgoal_index"].clamp(max=horizon)
+        return state["plan"].gather(1, index.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
+
+    def _feed_subgoal(self, tensordict: TensorDictBase) -> None:
+        goal = self._current_subgoal()
+        tensordict.set("goal", goal)
+        tensordict.set("goal_obs", self.parent.base_env.relative_goal(goal).to(tensordict.device))
+        tensordict.set("subgoal_index", self._state["subgoal_index"].clone())
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # The env always steps toward the transform's current subgoal, whatever the input carried.
+        if self._state is not None:
+            tensordict.set("goal", self._current_subgoal())
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        state = self._state
+        horizon = state["plan"].shape[1] - 1
+        state["steps"] += 1
+        state["subgoal_steps"] += 1
+        reached = next_tensordict.get("goal_reached").reshape(-1)
+        state["subgoal_index"] += reached.long()
+        state["subgoal_steps"][reached] = 0
+
+        finished = state["subgoal_index"] > horizon
+        stuck = (state["subgoal_steps"] >= self.subgoal_budget) & ~finished
+        collision = next_tensordict.get("collision").reshape(-1)
+        env_truncated = next_tensordict.get("truncated").reshape(-1)
+        ended = finished | stuck | collision | env_truncated
+
+        shape = next_tensordict.get("done").shape
+        terminated = next_tensordict.get("terminated").reshape(-1) | finished
+        truncated = (env_truncated | stuck) & ~terminated
+        next_tensordict.set("terminated", terminated.view(shape))
+        next_tensordict.set("truncated", truncated.view(shape))
+        next_tensordict.set("done", (terminated | truncated).view(shape))
+
+        if self.record and ended.any():
+            self._write_records(next_tensordict, ended, finished & ~collision, collision)
+        self._feed_subgoal(next_tensordict)
+        return next_tensordict
+
+    def _write_records(self, next_tensordict, ended, success, collision) -> None:
+        state = self._state
+        rows = ended.nonzero().squeeze(-1)
+        horizon = state["plan"].shape[1] - 1
+        steps = state["steps"][rows]
+        subgoals_left = (horizon + 1 - state["subgoal_index"][rows]).clamp(min=0)
+        reward_h = -(steps + self.subgoal_budget * subgoals_left).to(torch.float32)
+        record = TensorDict(
+            {
+                "x0": state["x0"][rows],
+                "plan": state["plan"][rows],
+                "plan_noise": state["plan_noise"][rows],
+                "plan_log_prob": state["plan_log_prob"][rows],
+                "robustness": state["robustness"][rows],
+                "map_index": state["map_index"][rows],
+                "env_index": rows,
+                "reward_h": reward_h,
+                "success": success[rows],
+                "collision": collision[rows],
+                "steps": steps,
+                "subgoals_reached": (state["subgoal_index"][rows] - 1).clamp(max=horizon),
+                **{key: next_tensordict.get(key)[rows] for key in MAP_KEYS},
+            },
+            batch_size=[rows.numel()],
+        )
+        self._records.append(record)
+
+    def pop_records(self) -> TensorDict | None:
+        """The plan-level records of the episodes that ended since the last call (or None)."""
+        if not self._records:
+            return None
+        records = torch.cat(self._records, 0)
+        self._records = []
+        return records
+
+
+class PlanFollowCollector:
+    """Yields ``(control_transitions, plan_records)`` per batch (paper section 4-C).
+
+    Built on torchrl's :class:`~torchrl.collectors.Collector`: the env is the user's batched
+    robot env wrapped in a :class:`PlanFollowTransform`; the policy is the control actor.
+    ``control_transitions`` is the collector's ``[num_envs, steps]`` batch (goal in the
+    observation, eq. 10 reward toward the current subgoal); ``plan_records`` holds one row per
+    episode that ended in the batch, with the keys of ``docs/architecture.md`` (or is ``None``
+    when no episode ended).
+
+    Example:
+        >>> from dscrl.envs import TurtleBotEnv
+        >>> from dscrl.planner import PlanningPolicy, make_control_modules
+        >>> env = TurtleBotEnv(num_envs=8, terminate_on_goal=False)
+        >>> planner = PlanningPolicy(horizon=10)
+        >>> actor, _ = make_control_modules(env)
+        >>> collector = PlanFollowCollector(env, planner, actor, frames_per_batch=8 * 50, total_frames=800)
+        >>> for control, plans in collector:
+        ...     print(control.batch_size, None if plans is None else plans.batch_size)
+        >>> collector.shutdown()
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        planner,
+        policy,
+        frames_per_batch: int,
+        total_frames: int = -1,
+        subgoal_budget: int = 40,
+        robustness_fn: Callable | None = None,
+        exploration_type=None,
+        **collector_kwargs,
+    ):
+        self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn)
+        # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
+        # the plan-level records carry each episode's map.
+        self.env = TransformedEnv(env, Compose(self.transform, ExcludeTransform(*MAP_KEYS)))
+        kwargs = dict(frames_per_batch=frames_per_batch, total_frames=total_frames)
+        if exploration_type is not None:
+            kwargs["exploration_type"] = exploration_type
+        self.collector = Collector(self.env, policy, **kwargs, **collector_kwargs)
+        self.frames = 0
+
+    def __iter__(self):
+        for control in self.collector:
+            self.frames += control.numel()
+            yield control, self.transform.pop_records()
+
+    def shutdown(self) -> None:
+        self.collector.shutdown()

@@ -1,0 +1,162 @@
+"""Evaluation of a planning + control pair: success rate and time to reach (paper section 5-B-1).
+
+A plan **succeeds** when its exact robustness phi(tau) > 0 *and* the control policy follows it to
+the last subgoal g_T without a collision, inside the per-subgoal step budget. **Time to reach**
+(TtR) is the robot time, in seconds, from the start to g_T, over successful episodes only. Both
+are measured over ``num_episodes`` episodes (default 1,000, as in the paper), one per robot of a
+batched env whose maps come from a held-out :class:`~dscrl.maps.MapPool`.
+
+:func:`format_table` writes the paper's Table I layout (task rows; SR and TtR without and with
+alignment) as Markdown.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from tqdm.auto import tqdm
+
+from dscrl.collectors.plan_follow import PlanFollowTransform
+
+
+@dataclass
+class EvalResult:
+    """Metrics of one evaluation (fractions in [0, 1], times in seconds)."""
+
+    episodes: int
+    success_rate: float
+    time_to_reach: float
+    mean_robustness: float
+    plan_satisfaction: float
+    follow_rate: float
+    collision_rate: float
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarize(records: TensorDict, control_period: float) -> EvalResult:
+    """Success rate, TtR and friends from plan-level records (one row per episode).
+
+    ``records`` needs ``"robustness"`` (exact phi(tau)), ``"success"`` (reached g_T without
+    collision), ``"collision"`` and ``"steps"``.
+    """
+    if records.numel() == 0:
+        raise ValueError("no episodes to summarize: records is empty")
+    satisfied = records["robustness"] > 0
+    followed = records["success"].bool()
+    success = satisfied & followed
+    steps = records["steps"].to(torch.float64)
+    ttr = (steps[success] * control_period).mean().item() if success.any() else math.nan
+    return EvalResult(
+        episodes=records.numel(),
+        success_rate=success.double().mean().item(),
+        time_to_reach=ttr,
+        mean_robustness=records["robustness"].double().mean().item(),
+        plan_satisfaction=satisfied.double().mean().item(),
+        follow_rate=followed.double().mean().item(),
+        collision_rate=records["collision"].double().mean().item(),
+    )
+
+
+@torch.no_grad()
+def run_episodes(
+    env,
+    planner,
+    actor,
+    subgoal_budget: int = 40,
+    robustness_fn=None,
+    max_steps: int | None = None,
+    trajectories: int = 0,
+    progress: bool = False,
+) -> tuple[TensorDict, torch.Tensor | None]:
+    """Runs exactly one plan-following episode per robot of ``env`` with deterministic policies.
+
+    Returns the plan-level records (one row per robot, in robot order) and, when
+    ``trajectories > 0``, the executed positions of the first ``trajectories`` robots as a
+    ``[steps + 1, trajectories, 2]`` tensor (rows after an episode's end repeat its last position).
+    """
+    transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn)
+    tenv = TransformedEnv(env, transform)
+    num_envs = env.batch_size[0]
+    done = torch.zeros(num_envs, dtype=torch.bool)
+    first: list[TensorDict] = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = tenv.reset()
+        horizon = transform._state["plan"].shape[1] - 1
+        limit = max_steps or (horizon + 1) * subgoal_budget + 1
+        path = [td["position"][:trajectories].clone()] if trajectories else None
+        for _ in tqdm(range(limit), disable=not progress, desc="evaluating", leave=False):
+            td = tenv.step(actor(td))
+            if path is not None:
+                position = td["next", "position"][:trajectories].clone()
+                still = done[:trajectories]
+                position[still] = path[-1][still]
+                path.append(position)
+            records = transform.pop_records()
+            if records is not None:
+                fresh = ~done[records["env_index"]]
+                if fresh.any():
+                    first.append(records[fresh])
+                    done[records["env_index"][fresh]] = True
+            if done.all():
+                break
+            td = step_mdp(td)
+    if not done.all():
+        raise RuntimeError(
+            f"{int((~done).sum())} episodes did not end within {limit} steps: the env must "
+            "truncate, or the subgoal budget must end stuck episodes"
+        )
+    records = torch.cat(first, 0)
+    records = records[records["env_index"].argsort()]
+    return records, (torch.stack(path) if path is not None else None)
+
+
+def evaluate(
+    env,
+    planner,
+    actor,
+    subgoal_budget: int = 40,
+    robustness_fn=None,
+    control_period: float | None = None,
+    progress: bool = False,
+) -> EvalResult:
+    """SR, TtR and mean robustness over one episode per robot of ``env`` (see module doc).
+
+    For the paper's 1,000 episodes, build ``env`` with ``num_envs=1000`` on a held-out map pool.
+    """
+    records, _ = run_episodes(env, planner, actor, subgoal_budget, robustness_fn, progress=progress)
+    period = control_period if control_period is not None else float(getattr(env, "dt", 0.1))
+    return summarize(records, period)
+
+
+def format_table(results: dict[str, dict[str, EvalResult]], robot: str = "TurtleBot3") -> str:
+    """The paper's Table I layout as Markdown.
+
+    ``results[task]["unaligned"]`` and ``results[task]["aligned"]`` are :class:`EvalResult`s
+    (either may be missing and prints as a dash).
+    """
+
+    def sr(result):
+        return "-" if result is None else f"{100 * result.success_rate:.1f}%"
+
+    def ttr(result):
+        return "-" if result is None or math.isnan(result.time_to_reach) else f"{result.time_to_reach:.1f}"
+
+    lines = [
+        f"| {robot} | SR w.o. | SR w. | TtR w.o. (s) | TtR w. (s) | episodes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task, pair in results.items():
+        unaligned, aligned = pair.get("unaligned"), pair.get("aligned")
+        episodes = max((r.episodes for r in (unaligned, aligned) if r is not None), default=0)
+        lines.append(
+            f"| {task} | {sr(unaligned)} | {sr(aligned)} | {ttr(unaligned)} | {ttr(aligned)} | {episodes} |"
+        )
+    return "\n".join(lines)

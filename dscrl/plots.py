@@ -1,0 +1,129 @@
+"""Figures people look at: an episode on its map, and training curves from the logs.
+
+* :func:`plot_episode`: the obstacle mask, the task regions, the planned subgoals and the
+  executed trajectory (the paper's figure 3 style).
+* :func:`plot_training_curves`: normalised score against samples (the paper's figure 4 style)
+  from torchrl ``CSVLogger`` folders.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _as_numpy(x):
+    if x is None:
+        return None
+    if hasattr(x, "detach"):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def plot_episode(ax, mask, extent, regions=(), plan=None, trajectory=None, title: str | None = None):
+    """Draws one episode on ``ax``.
+
+    Args:
+        mask: ``[H, W]`` obstacle mask (True = obstacle), row 0 at the top of the map.
+        extent: ``(xmin, ymin, xmax, ymax)`` in metres.
+        regions: iterable of objects with ``name``, ``center`` and ``radius`` (``dscrl.tasks.Region``).
+        plan: ``[T+1, 2]`` planned subgoals.
+        trajectory: ``[S, 2]`` executed positions.
+    """
+    mask = _as_numpy(mask).astype(bool)
+    xmin, ymin, xmax, ymax = [float(v) for v in _as_numpy(extent)]
+    ax.imshow(~mask, cmap="gray", vmin=0, vmax=1, extent=(xmin, xmax, ymin, ymax), origin="upper")
+    for region in regions:
+        center = _as_numpy(region.center)
+        ax.add_patch(plt.Circle(center, float(region.radius), color="tab:blue", alpha=0.35))
+        ax.annotate(region.name, center, ha="center", va="center", fontsize=8)
+    if plan is not None:
+        plan = _as_numpy(plan)
+        ax.plot(plan[:, 0], plan[:, 1], "o-", color="tab:orange", ms=2.5, lw=1, label="plan")
+        ax.plot(plan[0, 0], plan[0, 1], "g^", ms=7, label="start")
+    if trajectory is not None:
+        trajectory = _as_numpy(trajectory)
+        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:red", lw=1.2, label="robot")
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax
+
+
+def save_episodes(path, episodes, columns: int = 4, suptitle: str | None = None) -> Path:
+    """Writes a grid of :func:`plot_episode` panels; ``episodes`` is a list of kwargs dicts."""
+    rows = max(1, int(np.ceil(len(episodes) / columns)))
+    fig, axes = plt.subplots(rows, columns, figsize=(3 * columns, 3 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, episode in zip(axes.flat, episodes):
+        ax.axis("on")
+        plot_episode(ax, **episode)
+    axes.flat[0].legend(loc="lower left", fontsize=6)
+    if suptitle:
+        fig.suptitle(suptitle)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def read_scalar(log_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one scalar written by torchrl's ``CSVLogger`` under ``log_dir``."""
+    file = Path(log_dir) / "scalars" / f"{name}.csv"
+    if not file.exists():
+        raise FileNotFoundError(f"no scalar {name!r} in {log_dir} (looked for {file})")
+    steps, values = [], []
+    with open(file) as handle:
+        for row in csv.reader(handle):
+            if len(row) == 2:
+                steps.append(float(row[0]))
+                values.append(float(row[1]))
+    return np.asarray(steps), np.asarray(values)
+
+
+def normalised_score(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    """(value - low) / (high - low): 0 at the unaligned score, 1 at the aligned one (figure 4)."""
+    if high == low:
+        raise ValueError(f"normalised score needs distinct bounds, got low = high = {low}")
+    return (values - low) / (high - low)
+
+
+def plot_training_curves(runs: dict[str, str | Path], scalar: str, path, low=None, high=None, xlabel="samples"):
+    """Plots ``scalar`` against samples for several runs (``{label: log_dir}``) into ``path``.
+
+    With ``low`` and ``high``, the score is normalised as in the paper's figure 4 and the two
+    bounds are drawn as dashed lines.
+    """
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for label, log_dir in runs.items():
+        steps, values = read_scalar(log_dir, scalar)
+        if low is not None and high is not None:
+            values = normalised_score(values, low, high)
+        ax.plot(steps, values, label=label)
+    if low is not None and high is not None:
+        ax.axhline(1.0, ls="--", color="k", lw=0.8)
+        ax.axhline(0.0, ls="--", color="k", lw=0.8)
+        ax.set_ylabel(f"normalised {scalar}")
+    else:
+        ax.set_ylabel(scalar)
+    ax.set_xlabel(xlabel)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,356 @@
+"""Co-learning of the planning and control policies (paper section 4-C), one file, top to bottom.
+
+Read it as the paper's pipeline:
+
+1. build the task phi (``dscrl.tasks``), a pool of training maps and a held-out pool,
+   the batched robot env, the planning policy and the goal-conditioned control policy;
+2. ``--mode two-stage``: pre-train the planner on phi alone and the controller on random goals
+   (this pair is the paper's *unaligned* baseline, evaluated before alignment);
+   ``--mode colearn``: start both from scratch; ``--mode unaligned``: stop after the pre-training;
+3. align, alternating: the control policy with PPO (torchrl ``ClipPPOLoss`` + ``GAE``) on goals
+   drawn from the frozen planner, then the planner with the chosen planner loss
+   (``--loss stl|rs|rm``: eq. 4, eq. 5 or the reward machine) against the frozen controller;
+4. evaluate success rate and time to reach on held-out maps, write the table and the plots.
+
+Every iteration logs through a torchrl logger (CSV by default) and writes a checkpoint with both
+policies, the loss (PID state included), the optimisers and the counters; ``--resume`` continues
+from it. Run ``python -m dscrl.recipes.colearn --help`` (or ``dscrl train --help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs import ExcludeTransform, TransformedEnv
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from torchrl.record.loggers import get_logger
+from tqdm.auto import tqdm
+
+from dscrl.collectors import PlanFollowCollector
+from dscrl.eval import format_table, run_episodes, summarize
+from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
+from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
+from dscrl.plots import plot_training_curves, save_episodes
+from dscrl.tasks import TASK_NAMES, make_task
+
+PLANNER_LOSSES = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
+MAP_KEYS = [("map", "mask"), ("map", "sdf"), ("map", "extent")]
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass
+class Config:
+    task: str = "sequence"  # one of dscrl.tasks.TASK_NAMES
+    robot: str = "turtlebot3"  # turtlebot3 | doggo
+    mode: str = "two-stage"  # two-stage | colearn | unaligned
+    loss: str = "stl"  # stl | rs | rm: the planner loss, and nothing else changes
+    seed: int = 0
+    out_dir: str = "outputs/dscrl"
+    resume: bool = False
+    logger: str = "csv"  # csv | tensorboard
+    device: str = "cpu"
+    # maps and task
+    num_maps: int = 256
+    eval_maps: int = 1000
+    resolution: int = 224
+    horizon: int = 0  # 0: the task's default
+    delta_g: float = 0.2
+    # envs
+    num_envs: int = 256
+    subgoal_budget: int = 40
+    # pre-training (two-stage / unaligned)
+    planner_pretrain_steps: int = 600
+    planner_pretrain_batch: int = 256
+    control_pretrain_frames: int = 1_500_000
+    control_checkpoint: str = ""  # reuse a random-goal controller (it does not depend on the task)
+    # alignment
+    iterations: int = 10
+    control_batches: int = 4  # PPO batches per control phase
+    planner_updates: int = 2  # planner updates per planner phase
+    planner_batch: int = 256  # plans per planner update
+    frames_per_batch: int = 256 * 64
+    # PPO
+    ppo_epochs: int = 4
+    minibatch_size: int = 4096
+    lr_control: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 1e-3
+    # planner
+    lr_planner: float = 1e-3
+    semantics: str = "sound"
+    temperature: float = 20.0
+    pid_kp: float = 1.0
+    pid_ki: float = 0.1
+    pid_kd: float = 0.0
+    lambda_init: float = 1.0
+    # evaluation
+    eval_episodes: int = 1000
+    plot_episodes: int = 8
+
+
+def parse_config(argv=None) -> Config:
+    parser = argparse.ArgumentParser(
+        prog="dscrl train",
+        description="Train a planning policy and a goal-conditioned control policy together "
+        "(section 4-C of the paper), then evaluate SR and TtR on held-out maps.",
+    )
+    for field in dataclasses.fields(Config):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type == "bool":
+            parser.add_argument(flag, action="store_true", help=f"(default: {field.default})")
+        else:
+            caster = {"int": int, "float": float, "str": str}[field.type]
+            choices = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"),
+                       "mode": ("two-stage", "colearn", "unaligned"), "loss": tuple(PLANNER_LOSSES),
+                       "logger": ("csv", "tensorboard"), "semantics": ("sound", "logsumexp", "exact")}.get(field.name)
+            parser.add_argument(flag, type=caster, default=field.default, choices=choices,
+                                help=f"(default: {field.default})")
+    return Config(**vars(parser.parse_args(argv)))
+
+
+# ----------------------------------------------------------------------------- the parts
+def make_env(cfg: Config, pool: MapPool, num_envs: int, plan_following: bool, seed: int):
+    if cfg.robot == "turtlebot3":
+        from dscrl.envs.turtlebot import TurtleBotEnv as Env
+    else:
+        from dscrl.envs.doggo import DoggoEnv as Env
+    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=not plan_following, seed=seed, device=cfg.device)
+
+
+def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
+    """One PPO phase on a control batch: GAE, then epochs of clipped-surrogate minibatch steps."""
+    with torch.no_grad():
+        gae(batch)
+    flat = batch.reshape(-1)
+    stats = []
+    for _ in range(cfg.ppo_epochs):
+        for index in torch.randperm(flat.numel()).split(cfg.minibatch_size):
+            out = ppo(flat[index])
+            loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(ppo.parameters(), 1.0)
+            optimizer.step()
+            stats.append(out.select("loss_objective", "loss_critic", "loss_entropy").detach())
+    stats = torch.stack(stats).mean()
+    return {key: value.item() for key, value in stats.items()}
+
+
+def planner_update(records: TensorDict, loss_module, optimizer) -> dict:
+    """One planner step on plan-level records, then the PID update of lambda (once per step)."""
+    out = loss_module(records)
+    loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
+    optimizer.step()
+    loss_module.lagrangian.update(out["violation"].detach())
+    return {key: float(value.detach().mean()) for key, value in out.items()}
+
+
+def sample_plan_inputs(pool: MapPool, count: int, generator, clearance: float) -> TensorDict:
+    """A batch of (map, start) pairs from ``pool`` for planner-only steps."""
+    index = torch.randint(len(pool), (count,), generator=generator)
+    x0 = torch.as_tensor(pool.sample_free_points(index, clearance, generator), dtype=torch.float32)
+    return TensorDict(
+        {("map", "mask"): pool.mask[index], ("map", "sdf"): pool.sdf[index],
+         ("map", "extent"): pool.extent[index].float(), "x0": x0, "map_index": index},
+        batch_size=[count],
+    )
+
+
+# ----------------------------------------------------------------------------- the recipe
+def main(cfg: Config) -> dict:
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    start_time = time.time()
+
+    task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
+    layouts = LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free)
+    train_pool = MapPool.generate(layouts, num_maps=cfg.num_maps, resolution=cfg.resolution, seed=cfg.seed)
+    eval_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution, seed=10_000 + cfg.seed)
+    clearance = task.robot_radius if hasattr(task, "robot_radius") else 0.105
+
+    def robustness_fn(plan, sdf_field, extent):
+        from dscrl.maps import SignedDistanceField
+
+        return task.robustness(plan, SignedDistanceField.from_field(sdf_field, extent), semantics="exact")
+
+    env = make_env(cfg, train_pool, cfg.num_envs, plan_following=True, seed=cfg.seed)
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained())
+    actor, critic = make_control_modules(observation_dim, env.action_spec)
+    with torch.no_grad():  # materialise lazy shapes
+        probe = env.reset()
+        actor(probe)
+        critic(probe)
+
+    ppo = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+                      normalize_advantage=True)
+    gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+    control_optim = torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control)
+    lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, lambda_init=cfg.lambda_init)
+    planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
+                                            temperature=cfg.temperature)
+    planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
+    phi_only = STLConstrainedPGLoss(planner, task, lagrangian=1.0, semantics=cfg.semantics,
+                                    temperature=cfg.temperature, baseline="none")
+
+    logger = get_logger(cfg.logger, logger_name=str(out_dir), experiment_name="logs")
+    log_dir = out_dir / "logs"
+    checkpoint_path = out_dir / "checkpoint.pt"
+    counters = {"iteration": 0, "frames": 0, "stage": "pretrain"}
+    results: dict = {}
+
+    def save_checkpoint():
+        torch.save({
+            "config": dataclasses.asdict(cfg), "counters": counters, "results": results,
+            "planner": planner.state_dict(), "actor": actor.state_dict(), "critic": critic.state_dict(),
+            "planner_loss": planner_loss.state_dict(), "planner_optim": planner_optim.state_dict(),
+            "control_optim": control_optim.state_dict(), "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }, checkpoint_path)
+
+    if cfg.resume and checkpoint_path.exists():
+        state = torch.load(checkpoint_path, weights_only=False)
+        planner.load_state_dict(state["planner"])
+        actor.load_state_dict(state["actor"])
+        critic.load_state_dict(state["critic"])
+        planner_loss.load_state_dict(state["planner_loss"])
+        planner_optim.load_state_dict(state["planner_optim"])
+        control_optim.load_state_dict(state["control_optim"])
+        generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        counters.update(state["counters"])
+        results.update(state["results"])
+        print(f"resumed from {checkpoint_path} at iteration {counters['iteration']} ({counters['stage']})")
+
+    def evaluate_pair(label: str) -> dict:
+        eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, plan_following=True, seed=10_000 + cfg.seed)
+        records, paths = run_episodes(eval_env, planner, actor, cfg.subgoal_budget, robustness_fn,
+                                      trajectories=cfg.plot_episodes, progress=True)
+        summary = summarize(records, float(getattr(eval_env, "dt", 0.1)))
+        episodes = []
+        for i in range(cfg.plot_episodes):
+            ok = bool(records["success"][i]) and float(records["robustness"][i]) > 0
+            episodes.append(dict(mask=records["map", "mask"][i], extent=records["map", "extent"][i],
+                                 regions=task.regions, plan=records["plan"][i],
+                                 trajectory=paths[: int(records["steps"][i]) + 1, i],
+                                 title=f"{'success' if ok else 'failure'}, phi={float(records['robustness'][i]):.3f}"))
+        save_episodes(out_dir / f"episodes_{label}.png", episodes, suptitle=f"{cfg.task} ({label})")
+        return summary.as_dict()
+
+    # ---- stage 1: pre-training (the unaligned pair) --------------------------------------
+    if cfg.mode in ("two-stage", "unaligned") and counters["stage"] == "pretrain":
+        for step in tqdm(range(cfg.planner_pretrain_steps), desc="planner on phi"):
+            batch = sample_plan_inputs(train_pool, cfg.planner_pretrain_batch, generator, clearance)
+            with torch.no_grad():
+                planner(batch)
+            batch["reward_h"] = torch.zeros(batch.batch_size)
+            out = phi_only(batch)
+            planner_optim.zero_grad()
+            out["loss_stl"].backward()
+            planner_optim.step()
+            if step % 50 == 0:
+                logger.log_scalar("pretrain/planner_satisfaction", float(out["satisfaction"]), step=step)
+        if cfg.control_checkpoint:
+            state = torch.load(cfg.control_checkpoint, weights_only=False)
+            actor.load_state_dict(state["actor"])
+            critic.load_state_dict(state["critic"])
+        else:
+            goal_env = TransformedEnv(make_env(cfg, train_pool, cfg.num_envs, plan_following=False, seed=cfg.seed + 1),
+                                      ExcludeTransform(*MAP_KEYS))
+            collector = Collector(goal_env, actor, frames_per_batch=cfg.frames_per_batch,
+                                  total_frames=cfg.control_pretrain_frames)
+            for batch in tqdm(collector, desc="control on random goals",
+                              total=cfg.control_pretrain_frames // cfg.frames_per_batch):
+                stats = ppo_update(batch, ppo, gae, control_optim, cfg)
+                counters["frames"] += batch.numel()
+                reached = batch["next", "goal_reached"][batch["next", "done"]].float().mean().item()
+                logger.log_scalar("pretrain/control_goal_rate", reached, step=counters["frames"])
+                logger.log_scalar("pretrain/control_loss_objective", stats["loss_objective"], step=counters["frames"])
+            collector.shutdown()
+            torch.save({"actor": actor.state_dict(), "critic": critic.state_dict()}, out_dir / "control_random_goals.pt")
+        results["unaligned"] = evaluate_pair("unaligned")
+        counters["stage"] = "align"
+        save_checkpoint()
+    elif counters["stage"] == "pretrain":
+        counters["stage"] = "align"
+
+    # ---- stage 2: alignment -------------------------------------------------------------
+    if cfg.mode != "unaligned" and counters["stage"] == "align":
+        collector = PlanFollowCollector(env, planner, actor, frames_per_batch=cfg.frames_per_batch,
+                                        subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn)
+        batches = iter(collector)
+        progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
+        for iteration in progress:
+            # control phase: the planner is frozen, PPO on goals drawn from its plans
+            planner.eval()
+            plan_stats = []
+            for _ in range(cfg.control_batches):
+                control, records = next(batches)
+                counters["frames"] += control.numel()
+                control_stats = ppo_update(control, ppo, gae, control_optim, cfg)
+                if records is not None:
+                    plan_stats.append(records.select("success", "robustness", "reward_h"))
+            # planner phase: the controller is frozen, the planner loss on the plans it follows
+            planner.train()
+            for _ in range(cfg.planner_updates):
+                pending = []
+                while sum(r.numel() for r in pending) < cfg.planner_batch:
+                    control, records = next(batches)
+                    counters["frames"] += control.numel()
+                    if records is not None:
+                        pending.append(records)
+                records = torch.cat(pending, 0)
+                plan_stats.append(records.select("success", "robustness", "reward_h"))
+                loss_stats = planner_update(records, planner_loss, planner_optim)
+            seen = torch.cat(plan_stats, 0)
+            success = (seen["success"] & (seen["robustness"] > 0)).float().mean().item()
+            frames = counters["frames"]
+            logger.log_scalar("train/success_rate", success, step=frames)
+            logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
+            for key in ("lambda", "robustness", "satisfaction", "violation"):
+                logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
+            logger.log_scalar("train/ppo_loss_objective", control_stats["loss_objective"], step=frames)
+            progress.set_postfix(sr=f"{success:.3f}", lam=f"{loss_stats['lambda']:.2f}", frames=frames)
+            counters["iteration"] = iteration + 1
+            save_checkpoint()
+        collector.shutdown()
+        results["aligned"] = evaluate_pair("aligned")
+        counters["stage"] = "done"
+        save_checkpoint()
+
+    # ---- report -------------------------------------------------------------------------
+    from dscrl.eval import EvalResult
+
+    table = format_table({cfg.task: {k: EvalResult(**v) for k, v in results.items() if k in ("unaligned", "aligned")}})
+    report = {"config": dataclasses.asdict(cfg), "results": results, "frames": counters["frames"],
+              "wall_clock_s": time.time() - start_time}
+    (out_dir / "results.json").write_text(json.dumps(report, indent=2, default=float))
+    (out_dir / "table.md").write_text(table + "\n")
+    if (log_dir / "scalars" / "train" / "success_rate.csv").exists():
+        plot_training_curves({cfg.loss: log_dir}, "train/success_rate", out_dir / "training_curve.png")
+    print(table)
+    print(f"frames: {counters['frames']:,}  wall clock: {report['wall_clock_s']:.0f} s  outputs: {out_dir}")
+    return report
+
+
+if __name__ == "__main__":
+    main(parse_config())
