@@ -1,0 +1,309 @@
+"""What the three planner losses share: keys, the planner call, phi, the baseline, lambda, logging.
+
+Owns :class:`PlannerLoss`, the torchrl ``LossModule`` base of
+:class:`~dscrl.losses.STLConstrainedPGLoss` (eq. 4), :class:`~dscrl.losses.RewardShapingLoss`
+(eq. 5) and :class:`~dscrl.losses.RewardMachineLoss`, and :class:`LearnedBaseline`, the optional
+learned baseline b(map, x0) of section 4-A-1 ("r^h will subtract a baseline to reduce the policy
+gradient variance"). The base class owns the score-function (policy-gradient, section 3-A)
+estimator ``loss_pg = -mean(log P(tau) * (r - b))`` once; each subclass says only what its reward
+``r`` is and which extra loss terms it adds. Satisfaction statistics are always computed here,
+with exact semantics, so the three losses log the same figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from dscrl.losses.lagrangian import PIDLagrangian
+
+__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS"]
+
+SEMANTICS = ("exact", "logsumexp", "sound")
+BASELINES = ("mean", "learned", "none")
+
+
+class LearnedBaseline(nn.Module):
+    """b(map, x0): a small value network of the obstacle mask and the start, in world units.
+
+    The mask is average-pooled to ``grid x grid`` occupancy fractions and the start is expressed
+    in the map's extent as [-1, 1] coordinates, so one network serves maps of any resolution and
+    size. Trained by regression on the (detached) plan reward; see ``loss_baseline``.
+    """
+
+    def __init__(self, grid: int = 16, hidden: int = 64) -> None:
+        super().__init__()
+        if grid < 1 or hidden < 1:
+            raise ValueError(f"grid and hidden must be >= 1, got grid={grid}, hidden={hidden}")
+        self.grid = grid
+        self.net = nn.Sequential(
+            nn.Linear(grid * grid + 2, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, 1),
+        )
+        self.register_buffer("reward_scale", torch.tensor(1.0))
+
+    def forward(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        occupancy = F.adaptive_avg_pool2d(mask.float().unsqueeze(1), self.grid).flatten(1)
+        low, high = extent[:, :2], extent[:, 2:]
+        start = 2.0 * (x0[:, :2] - low) / (high - low) - 1.0
+        return self.net(torch.cat([occupancy, start.to(occupancy)], dim=-1)).squeeze(-1)
+
+
+@dataclass
+class PlanBatch:
+    """The plan-level entries one loss call works on, read through the loss's ``tensor_keys``."""
+
+    plan: torch.Tensor  # [B, T+1, d] the sampled tau, as stored
+    plan_reparam: torch.Tensor  # [B, T+1, d] tau rebuilt from the stored noise, with grad
+    log_prob: torch.Tensor  # [B] log P(tau) under the current weights, with grad
+    reward_h: torch.Tensor  # [B] control feedback r^h
+    x0: torch.Tensor  # [B, 2]
+    mask: torch.Tensor  # [B, H, W]
+    extent: torch.Tensor  # [B, 4]
+    sdf: object  # dscrl.maps.SignedDistanceField over the batch's maps
+    robustness_exact: torch.Tensor  # [B] phi(tau) with exact semantics, no grad
+
+
+def _as_lagrangian(lagrangian) -> PIDLagrangian:
+    if isinstance(lagrangian, PIDLagrangian):
+        return lagrangian
+    if isinstance(lagrangian, (int, float)) and not isinstance(lagrangian, bool):
+        return PIDLagrangian.constant(float(lagrangian))
+    raise TypeError(
+        f"lagrangian must be a PIDLagrangian or a number (a fixed lambda), got {lagrangian!r}"
+    )
+
+
+class PlannerLoss(LossModule):
+    """Base of the planner objectives: a policy gradient on a plan reward, plus subclass terms.
+
+    Not used directly. Subclasses implement :meth:`plan_reward` (the reward the policy gradient
+    weighs, detached) and optionally :meth:`constraint_losses` (further ``loss_*`` terms). All
+    three share this constructor, these keys and these outputs, so a recipe swaps one for another
+    by changing the class name.
+
+    Args:
+        planner: a :class:`dscrl.planner.PlanningPolicy` (anything with ``evaluate(td)`` that,
+            from ``"plan"``, ``"plan_noise"`` and the map keys, returns ``"plan"`` (rebuilt with
+            grad from the stored noise) and ``"plan_log_prob"`` (of the stored plan)).
+        task: a :class:`dscrl.tasks` task: ``task.robustness(plan, sdf, semantics=, temperature=)``.
+        lagrangian: a :class:`PIDLagrangian`, or a number for a fixed lambda. Default
+            ``PIDLagrangian()``. Call ``loss.lagrangian.update(out["violation"])`` once per
+            planner update.
+        semantics: STL semantics of the phi used in training ("sound" default, "logsumexp",
+            "exact"). Satisfaction and violation always use "exact".
+        temperature: temperature of the smooth semantics.
+        baseline: "mean" (batch mean of the reward, default), "learned" (a
+            :class:`LearnedBaseline` of (map, x0), trained through ``loss_baseline``) or "none".
+        violation_margin: eps in the constraint cost ``violation = mean(relu(eps - phi_exact))``.
+        reduction: "mean" (default) or "sum" over the batch.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the planner losses read; rename with ``loss.set_keys(name=key)``.
+
+        Attributes:
+            plan: the sampled plan tau, ``[B, T+1, d]``. Defaults to ``"plan"``.
+            plan_noise: the standard-normal noise that made it, ``[B, T, 2]``. Defaults to
+                ``"plan_noise"``.
+            plan_log_prob: log P(tau) at sampling time, ``[B]`` (not used for the gradient: the
+                planner recomputes it). Defaults to ``"plan_log_prob"``.
+            reward_h: control feedback r^h, ``[B]``. Defaults to ``"reward_h"``.
+            x0: start position, ``[B, 2]``. Defaults to ``"x0"``.
+            map_mask, map_sdf, map_extent: the map of each plan. Default to ``("map", "mask")``,
+                ``("map", "sdf")``, ``("map", "extent")``.
+            plan_pretanh: optional, the planner's pre-tanh deviations of the stored plan; passed
+                on to ``planner.evaluate`` when present. Defaults to ``"plan_pretanh"``.
+        """
+
+        plan: NestedKey = "plan"
+        plan_noise: NestedKey = "plan_noise"
+        plan_log_prob: NestedKey = "plan_log_prob"
+        reward_h: NestedKey = "reward_h"
+        x0: NestedKey = "x0"
+        map_mask: NestedKey = ("map", "mask")
+        map_sdf: NestedKey = ("map", "sdf")
+        map_extent: NestedKey = ("map", "extent")
+        plan_pretanh: NestedKey = "plan_pretanh"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    out_keys = ["loss_pg", "lambda", "robustness", "satisfaction", "violation"]
+
+    # The planner's own key names (docs/architecture.md): the loss hands it entries under these.
+    _planner_keys = {
+        "plan": "plan",
+        "plan_noise": "plan_noise",
+        "plan_log_prob": "plan_log_prob",
+        "x0": "x0",
+        "map_mask": ("map", "mask"),
+        "map_sdf": ("map", "sdf"),
+        "map_extent": ("map", "extent"),
+    }
+
+    def __init__(
+        self,
+        planner: nn.Module,
+        task,
+        *,
+        lagrangian: PIDLagrangian | float | None = None,
+        semantics: str = "sound",
+        temperature: float = 10.0,
+        baseline: str = "mean",
+        violation_margin: float = 0.0,
+        reduction: str = "mean",
+    ) -> None:
+        super().__init__()
+        if not callable(getattr(planner, "evaluate", None)):
+            raise TypeError(
+                f"planner must have an evaluate(td) method (a dscrl.planner.PlanningPolicy), "
+                f"got {type(planner).__name__}"
+            )
+        if not callable(getattr(task, "robustness", None)):
+            raise TypeError(
+                f"task must have robustness(plan, sdf, ...) (a dscrl.tasks task), "
+                f"got {type(task).__name__}"
+            )
+        if semantics not in SEMANTICS:
+            raise ValueError(f"semantics must be one of {SEMANTICS}, got {semantics!r}")
+        temperature = float(temperature)
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        if baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
+        if reduction not in ("mean", "sum"):
+            raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+        self.planner = planner
+        self.task = task
+        self.lagrangian = _as_lagrangian(PIDLagrangian() if lagrangian is None else lagrangian)
+        self.semantics = semantics
+        self.temperature = temperature
+        self.baseline = baseline
+        self.baseline_network = LearnedBaseline() if baseline == "learned" else None
+        self.violation_margin = float(violation_margin)
+        self.reduction = reduction
+
+    @property
+    def functional(self) -> bool:
+        # The planner is called through its own evaluate(), not through functional params.
+        return False
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator: the keys are read directly
+
+    # ----------------------------------------------------------------------------------------
+    # hooks for the subclasses
+
+    def robustness(self, plan: torch.Tensor, batch: PlanBatch) -> torch.Tensor:
+        """phi(tau) with the training semantics, ``[B]``; differentiable in ``plan``."""
+        return self.task.robustness(
+            plan, batch.sdf, semantics=self.semantics, temperature=self.temperature
+        )
+
+    def plan_reward(self, batch: PlanBatch, lam: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """The reward the policy gradient weighs, ``[B]`` (detached), and extra log entries."""
+        raise NotImplementedError
+
+    def constraint_losses(self, batch: PlanBatch, lam: torch.Tensor) -> dict:
+        """Further differentiable ``loss_*`` terms (only eq. 4 has one)."""
+        return {}
+
+    # ----------------------------------------------------------------------------------------
+
+    def _reduce(self, x: torch.Tensor) -> torch.Tensor:
+        return x.mean() if self.reduction == "mean" else x.sum()
+
+    def _get(self, td: TensorDictBase, name: str) -> torch.Tensor:
+        key = getattr(self.tensor_keys, name)
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{type(self).__name__} reads {key!r} (tensor_keys.{name}) but the tensordict has "
+                f"no such entry; rename with loss.set_keys({name}=...). Keys present: "
+                f"{sorted(map(str, td.keys(include_nested=True, leaves_only=True)))}"
+            )
+        return value
+
+    def _read(self, td: TensorDictBase) -> PlanBatch:
+        from dscrl.maps import SignedDistanceField
+
+        if td.batch_dims != 1:
+            raise ValueError(
+                f"expected a plan-level tensordict with batch size [B], got {list(td.batch_size)}"
+            )
+        n = td.batch_size[0]
+        entries = {name: self._get(td, name) for name in self._planner_keys}
+        plan = entries["plan"]
+        if plan.ndim != 3 or plan.shape[0] != n or plan.shape[-1] < 2:
+            raise ValueError(f"plan must be [B, T+1, d>=2] with B={n}, got {list(plan.shape)}")
+        reward_h = self._get(td, "reward_h")
+        if reward_h.numel() != n:
+            raise ValueError(f"reward_h must have one value per plan ([{n}]), got {list(reward_h.shape)}")
+        reward_h = reward_h.reshape(n).to(plan.dtype).detach()
+        planner_input = TensorDict(
+            {self._planner_keys[name]: value for name, value in entries.items()}, batch_size=[n]
+        )
+        pre_tanh = td.get(self.tensor_keys.plan_pretanh, None)
+        if pre_tanh is not None:  # lets the planner score the stored plan without an atanh
+            planner_input.set("plan_pretanh", pre_tanh)
+        evaluated = self.planner.evaluate(planner_input)
+        plan_reparam = evaluated.get("plan")
+        log_prob = evaluated.get("plan_log_prob").reshape(n)
+        sdf = SignedDistanceField.from_field(entries["map_sdf"], entries["map_extent"])
+        with torch.no_grad():
+            robustness_exact = self.task.robustness(plan.detach(), sdf, semantics="exact")
+        return PlanBatch(
+            plan=plan.detach(),
+            plan_reparam=plan_reparam,
+            log_prob=log_prob,
+            reward_h=reward_h,
+            x0=entries["x0"],
+            mask=entries["map_mask"],
+            extent=entries["map_extent"],
+            sdf=sdf,
+            robustness_exact=robustness_exact.reshape(n),
+        )
+
+    def _baseline(self, reward: torch.Tensor, batch: PlanBatch) -> tuple[torch.Tensor, dict]:
+        if self.baseline == "mean":
+            return reward.mean().expand_as(reward), {}
+        if self.baseline == "none":
+            return torch.zeros_like(reward), {}
+        predicted = self.baseline_network(batch.mask, batch.extent, batch.x0)
+        loss_baseline = self._reduce((predicted - reward) ** 2)
+        return predicted.detach(), {"loss_baseline": loss_baseline}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        batch = self._read(tensordict)
+        lam = self.lagrangian().to(batch.plan.dtype)
+        reward, logs = self.plan_reward(batch, lam)
+        reward = reward.detach()
+        baseline, baseline_losses = self._baseline(reward, batch)
+        advantage = reward - baseline
+        # Score-function estimator (section 3-A): grad = E[grad log P(tau) * (r - b)].
+        out = {"loss_pg": -self._reduce(batch.log_prob * advantage)}
+        out.update(self.constraint_losses(batch, lam))
+        out.update(baseline_losses)
+        rho = batch.robustness_exact
+        out.update(
+            {
+                "lambda": lam.detach(),
+                "robustness": rho.mean(),
+                "satisfaction": (rho > 0).to(rho.dtype).mean(),
+                "violation": F.relu(self.violation_margin - rho).mean(),
+                "reward_h": batch.reward_h.mean(),
+                "advantage_std": advantage.std() if advantage.numel() > 1 else advantage.abs().mean(),
+            }
+        )
+        out.update({k: v.detach() for k, v in logs.items()})
+        return TensorDict(out, batch_size=[])

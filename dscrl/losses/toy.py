@@ -1,0 +1,82 @@
+"""A control-free toy for the planner losses: the planner alone on one fixed map.
+
+Owns :func:`toy_setup` and :func:`sample_plan_batch`, used by the losses' docstring examples, by
+their tests and by ``benchmarks/bench_losses.py``. There is no control policy: the control
+feedback r^h is replaced by ``-(path length)`` of the plan (shorter plans are "easier to follow"),
+so the planner objectives of section 4-A-1 can be compared in isolation, with phi a task of
+:mod:`dscrl.tasks` (Loop by default) on one map of the preset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from dscrl.maps import LayoutGenerator, SignedDistanceField
+from dscrl.planner import MapEncoder, PlanningPolicy
+from dscrl.tasks import make_task
+
+__all__ = ["toy_setup", "sample_plan_batch", "path_length_reward"]
+
+
+def path_length_reward(plan: torch.Tensor) -> torch.Tensor:
+    """r^h of the toy: minus the length of the plan in metres, ``[B]``."""
+    return -(plan[:, 1:, :2] - plan[:, :-1, :2]).norm(dim=-1).sum(dim=-1)
+
+
+def toy_setup(
+    batch: int = 16,
+    task: str = "loop",
+    preset: str = "turtlebot3",
+    horizon: int = 20,
+    delta_g: float = 0.2,
+    resolution: int = 64,
+    seed: int = 0,
+    map_seed: int = 0,
+    d_model: int = 32,
+):
+    """``(planner, task, plan_batch)``: a small random-weight planner, a task, one sampled batch.
+
+    The map is the ``map_seed``-th layout of the preset (its regions kept free of obstacles), the
+    start is the layout's start, and the encoder is a small random frozen
+    :class:`~dscrl.planner.MapEncoder` (no pre-trained weights needed).
+    """
+    torch.manual_seed(seed)
+    the_task = make_task(task, preset=preset, horizon=horizon)
+    layout = LayoutGenerator.from_preset(preset, keep_free=the_task.keep_free).sample(
+        np.random.default_rng(map_seed)
+    )
+    mask = torch.as_tensor(layout.rasterize(resolution), dtype=torch.bool)
+    extent = torch.tensor(layout.extent, dtype=torch.float32)
+    sdf = SignedDistanceField(mask, extent)
+    encoder = MapEncoder(channels=(8, 16, 16, 32, 32), resolution=resolution, token_grid=4)
+    planner = PlanningPolicy(
+        horizon=horizon, delta_g=delta_g, encoder=encoder, d_model=d_model, nhead=2,
+        num_layers=1, dim_feedforward=2 * d_model,
+    )
+    world = {
+        "mask": mask,
+        "sdf": sdf.field[0],
+        "extent": extent,
+        "x0": torch.tensor(layout.start, dtype=torch.float32),
+    }
+    planner.toy_world = world  # plain attribute: not a parameter or buffer
+    return planner, the_task, sample_plan_batch(planner, world, batch)
+
+
+def sample_plan_batch(planner: PlanningPolicy, world: dict, batch: int) -> TensorDict:
+    """Sample ``batch`` plans on the toy world and attach ``reward_h = -(path length)``."""
+    td = TensorDict(
+        {
+            ("map", "mask"): world["mask"].expand(batch, *world["mask"].shape),
+            ("map", "sdf"): world["sdf"].expand(batch, *world["sdf"].shape),
+            ("map", "extent"): world["extent"].expand(batch, 4),
+            "x0": world["x0"].expand(batch, 2),
+        },
+        batch_size=[batch],
+    )
+    with torch.no_grad():
+        td = planner(td)
+    td.set("reward_h", path_length_reward(td["plan"]))
+    return td
