@@ -79,9 +79,9 @@ class PIDLagrangian(nn.Module):
         >>> pid = PIDLagrangian(kp=1.0, ki=0.5, kd=0.0, initial_value=1.0)
         >>> float(pid.value)
         1.0
-        >>> float(pid.update(torch.tensor(0.2)))   # I = 1 + 0.5 * 0.2, P = 0.2
+        >>> round(float(pid.update(torch.tensor(0.2))), 4)   # I = 1 + 0.5 * 0.2, P = 0.2
         1.3
-        >>> float(pid.update(0.0))                # I = 1.1, P = 0
+        >>> round(float(pid.update(0.0)), 4)                # I = 1.1, P = 0
         1.1
         >>> PIDLagrangian.constant(2.0).update(5.0).item()
         2.0
