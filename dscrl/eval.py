@@ -47,7 +47,7 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     ``records`` needs ``"robustness"`` (exact phi(tau)), ``"success"`` (reached g_T without
     collision), ``"collision"`` and ``"steps"``.
     """
-    if records.numel() == 0:
+    if records.batch_size[0] == 0:
         raise ValueError("no episodes to summarize: records is empty")
     satisfied = records["robustness"] > 0
     followed = records["success"].bool()
@@ -55,7 +55,7 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     steps = records["steps"].to(torch.float64)
     ttr = (steps[success] * control_period).mean().item() if success.any() else math.nan
     return EvalResult(
-        episodes=records.numel(),
+        episodes=records.batch_size[0],
         success_rate=success.double().mean().item(),
         time_to_reach=ttr,
         mean_robustness=records["robustness"].double().mean().item(),

@@ -313,7 +313,7 @@ def main(cfg: Config) -> dict:
             planner.train()
             for _ in range(cfg.planner_updates):
                 pending = []
-                while sum(r.numel() for r in pending) < cfg.planner_batch:
+                while sum(r.batch_size[0] for r in pending) < cfg.planner_batch:
                     control, records = next(batches)
                     counters["frames"] += control.numel()
                     if records is not None:

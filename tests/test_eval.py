@@ -1,0 +1,53 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dscrl.eval import EvalResult, format_table, summarize
+
+
+def _records(robustness, success, collision, steps):
+    return TensorDict(
+        {
+            "robustness": torch.tensor(robustness, dtype=torch.float32),
+            "success": torch.tensor(success),
+            "collision": torch.tensor(collision),
+            "steps": torch.tensor(steps),
+        },
+        batch_size=[len(steps)],
+    )
+
+
+def test_success_needs_both_satisfied_plan_and_followed_path():
+    # satisfied+followed, satisfied+collided, unsatisfied+followed, satisfied+stuck
+    records = _records([0.1, 0.2, -0.05, 0.3], [True, False, True, False], [False, True, False, False], [100, 40, 80, 300])
+    result = summarize(records, control_period=0.1)
+    assert result.episodes == 4
+    assert result.success_rate == pytest.approx(0.25)
+    assert result.plan_satisfaction == pytest.approx(0.75)
+    assert result.follow_rate == pytest.approx(0.5)
+    assert result.collision_rate == pytest.approx(0.25)
+
+
+def test_time_to_reach_counts_successful_episodes_only():
+    records = _records([0.1, 0.1, -1.0, 0.1], [True, True, True, False], [False] * 4, [100, 300, 10, 5])
+    result = summarize(records, control_period=0.1)
+    assert result.time_to_reach == pytest.approx(20.0)  # (10 s + 30 s) / 2; the unsatisfied one is not counted
+    assert result.mean_robustness == pytest.approx((0.1 + 0.1 - 1.0 + 0.1) / 4)
+
+
+def test_no_success_gives_nan_time_and_empty_records_are_refused():
+    result = summarize(_records([-0.1], [True], [False], [10]), control_period=0.1)
+    assert result.success_rate == 0 and math.isnan(result.time_to_reach)
+    with pytest.raises(ValueError, match="no episodes"):
+        summarize(_records([], [], [], []), control_period=0.1)
+
+
+def test_table_has_the_paper_layout():
+    result = EvalResult(1000, 0.981, 92.7, 0.05, 0.99, 0.99, 0.01)
+    table = format_table({"sequence": {"unaligned": None, "aligned": result}, "loop": {}})
+    lines = table.splitlines()
+    assert lines[0].startswith("| TurtleBot3 | SR w.o. | SR w. | TtR w.o. (s) | TtR w. (s)")
+    assert lines[2] == "| sequence | - | 98.1% | - | 92.7 | 1000 |"
+    assert lines[3] == "| loop | - | - | - | - | 0 |"
