@@ -1,0 +1,272 @@
+"""Tests of dscrl.planner: PlanningPolicy (eq. 6), MapEncoder and its pre-training, control modules."""
+
+import math
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules, tanh_deviation_log_prob
+from dscrl.planner.pretrain import pretrain_encoder, sdf_regression_loss
+
+EXTENT = torch.tensor([-1.21, -1.21, 1.21, 1.21])
+
+
+def synthetic_masks(n, size=224, seed=0):
+    """Random discs and boxes, True = obstacle (independent of dscrl.maps)."""
+    rng = np.random.default_rng(seed)
+    masks = np.zeros((n, size, size), np.uint8)
+    for m in masks:
+        for _ in range(rng.integers(3, 8)):
+            c = tuple(int(v) for v in rng.integers(0, size, 2))
+            if rng.random() < 0.5:
+                cv2.circle(m, c, int(rng.integers(size // 20, size // 8)), 1, -1)
+            else:
+                h = int(rng.integers(size // 20, size // 6))
+                cv2.rectangle(m, c, (c[0] + h, c[1] + h // 2), 1, -1)
+    return torch.from_numpy(masks.astype(bool))
+
+
+def synthetic_sdf(masks, extent=EXTENT):
+    """Signed distance in metres by OpenCV's distance transform, negative inside obstacles."""
+    cell = float(extent[2] - extent[0]) / masks.shape[-1]
+    out = []
+    for m in masks.numpy().astype(np.uint8):
+        outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+        inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+        out.append((outside - inside) * cell)
+    return torch.from_numpy(np.stack(out)).float()
+
+
+def batch(b=6, same_map=False, seed=0):
+    masks = synthetic_masks(1 if same_map else b, seed=seed)
+    if same_map:
+        masks = masks.expand(b, -1, -1)
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({("map", "mask"): masks, ("map", "extent"): EXTENT.expand(b, 4).clone(),
+                       "x0": torch.rand(b, 2, generator=g) * 2 - 1}, [b])
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    torch.manual_seed(0)
+    return MapEncoder()
+
+
+def make_planner(encoder, horizon=12, **kw):
+    torch.manual_seed(1)
+    return PlanningPolicy(horizon=horizon, delta_g=0.2, encoder=encoder, d_model=32, nhead=4, num_layers=2, **kw)
+
+
+@pytest.mark.parametrize("horizon", [1, 12, 40])
+def test_plan_shapes_keys_and_start(encoder, horizon):
+    planner = make_planner(encoder, horizon)
+    td = planner(batch(5))
+    assert td["plan"].shape == (5, horizon + 1, 2)
+    for key in ("plan_loc", "plan_scale", "plan_noise", "plan_pretanh"):
+        assert td[key].shape == (5, horizon, 2), key
+    assert td["plan_log_prob"].shape == (5,)
+    assert set(planner.out_keys) >= {"plan", "plan_loc", "plan_scale", "plan_noise", "plan_log_prob"}
+    assert planner.in_keys == [("map", "mask"), ("map", "extent"), "x0"]
+    assert torch.equal(td["plan"][:, 0], td["x0"])
+    assert (td["plan_scale"] > 0).all()
+
+
+def test_consecutive_subgoals_within_delta_g_per_coordinate(encoder):
+    planner = make_planner(encoder, 30)
+    with torch.no_grad():  # saturate tanh: huge loc and scale
+        planner.head.bias.view(-1, 4)[:, :2] = 50.0
+        planner.head.bias.view(-1, 4)[:, 2:] = 10.0
+    td = planner(batch(8))
+    step = td["plan"].diff(dim=1)
+    assert (step.abs() <= planner.delta_g + 1e-6).all()
+    assert (step.norm(dim=-1) <= math.sqrt(2) * planner.delta_g + 1e-6).all()
+    assert step.abs().max() > 0.9 * planner.delta_g  # the bound is reached, not trivially small
+    assert torch.isfinite(td["plan_log_prob"]).all()  # the stable Jacobian survives saturation
+
+
+def test_log_prob_matches_transformed_normal(encoder):
+    planner = make_planner(encoder, 10)
+    td = planner(batch(4))
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(td["plan_loc"], td["plan_scale"]),
+        [torch.distributions.TanhTransform(), torch.distributions.AffineTransform(0.0, planner.delta_g)])
+    expected = dist.log_prob(td["plan"].diff(dim=1).clamp(-0.2 + 1e-6, 0.2 - 1e-6)).sum(dim=(-2, -1))
+    torch.testing.assert_close(td["plan_log_prob"], expected, rtol=1e-4, atol=1e-3)
+    direct = tanh_deviation_log_prob(td["plan_pretanh"], td["plan_loc"], td["plan_scale"], planner.delta_g)
+    torch.testing.assert_close(td["plan_log_prob"], direct)
+
+
+def test_reparameterised_plan_carries_gradients_to_decoder_only(encoder):
+    planner = make_planner(encoder, 10)
+    td = planner(batch(4))
+    (td["plan"][..., 0].sum() + td["plan_log_prob"].sum()).backward()
+    decoder = [p for n, p in planner.named_parameters() if not n.startswith("encoder.")]
+    assert all(p.grad is not None for p in decoder)
+    assert any(float(p.grad.abs().sum()) > 0 for p in decoder)
+    assert all(p.grad is None and not p.requires_grad for p in planner.encoder.parameters())
+    assert not planner.encoder.training
+
+
+def test_unfreeze_lets_gradients_reach_encoder():
+    enc = MapEncoder(resolution=64, token_grid=4)
+    planner = PlanningPolicy(horizon=5, encoder=enc, freeze_encoder=False, d_model=16, nhead=2, num_layers=1)
+    td = batch(2)
+    td["map", "mask"] = td["map", "mask"][:, ::4, ::4].contiguous()
+    with torch.no_grad():
+        planner.head.weight.normal_()
+    planner(td)["plan"].sum().backward()
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in enc.features.parameters())
+
+
+def test_evaluate_reproduces_the_sampled_plan_with_grad(encoder):
+    planner = make_planner(encoder, 10)
+    td = planner(batch(4)).detach()
+    out = planner.evaluate(td)
+    torch.testing.assert_close(out["plan"], td["plan"])
+    torch.testing.assert_close(out["plan_log_prob"], td["plan_log_prob"])
+    assert out["plan"].requires_grad and out["plan_log_prob"].requires_grad
+    # Without the stored pre-tanh values the log-prob is recovered from the plan itself.
+    td_plan_only = td.exclude("plan_pretanh")
+    torch.testing.assert_close(planner.evaluate(td_plan_only)["plan_log_prob"], td["plan_log_prob"],
+                               rtol=1e-3, atol=1e-2)
+    # After a weight change, the stored plan keeps its noise but the new plan moves.
+    with torch.no_grad():
+        planner.head.bias.view(-1, 4)[:, 0] += 0.5
+    moved = planner.evaluate(td)
+    assert not torch.allclose(moved["plan"], td["plan"])
+    assert not torch.allclose(moved["plan_log_prob"], td["plan_log_prob"])
+
+
+def test_deterministic_mode_is_tanh_of_loc(encoder):
+    planner = make_planner(encoder, 10)
+    td = batch(4)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = planner(td.clone())
+        b = planner(td.clone())
+    assert torch.equal(a["plan"], b["plan"])
+    assert torch.equal(a["plan_noise"], torch.zeros_like(a["plan_noise"]))
+    expected = planner.plan_from_pretanh(td["x0"], a["plan_loc"])
+    torch.testing.assert_close(a["plan"], expected)
+    torch.testing.assert_close(planner.plan(td["map", "mask"], td["map", "extent"], td["x0"]), expected)
+    r1, r2 = planner(td.clone()), planner(td.clone())  # default: random
+    assert not torch.equal(r1["plan"], r2["plan"])
+
+
+def test_one_map_is_encoded_once_and_matches_per_row(encoder, monkeypatch):
+    shared = make_planner(encoder, 10)
+    td = batch(16, same_map=True)
+    calls = []
+    forward = encoder.forward
+    monkeypatch.setattr(encoder, "forward", lambda m: (calls.append(m.shape[0]), forward(m))[1])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = shared(td.clone())
+        b = shared(TensorDict({**{k: v for k, v in td.items(True, True)},
+                               ("map", "mask"): td["map", "mask"].clone()}, [16]))  # a copy, not a view
+        shared.same_map = False
+        c = shared(td.clone())
+    assert calls == [1, 1, 16]
+    torch.testing.assert_close(a["plan"], c["plan"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b["plan"], c["plan"], rtol=1e-5, atol=1e-5)
+    diff = batch(4)
+    assert not PlanningPolicy._is_one_map(diff["map", "mask"], diff["map", "extent"])
+
+
+def test_save_load_round_trip_gives_identical_plans(tmp_path, monkeypatch):
+    monkeypatch.setenv("DSCRL_CACHE", str(tmp_path))
+    torch.manual_seed(3)
+    enc = MapEncoder()
+    path = enc.save()
+    assert path.parent == tmp_path
+    planner = PlanningPolicy(horizon=20, encoder=MapEncoder.pretrained(on_missing="error"), d_model=32, nhead=4)
+    with torch.no_grad():
+        planner.head.weight.normal_(0, 0.1)
+    torch.save(planner.state_dict(), tmp_path / "planner.pt")
+    torch.manual_seed(99)
+    other = PlanningPolicy(horizon=20, encoder=MapEncoder(), d_model=32, nhead=4)
+    other.load_state_dict(torch.load(tmp_path / "planner.pt", weights_only=True))
+    td = batch(5)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.testing.assert_close(planner(td.clone())["plan"], other(td.clone())["plan"], rtol=0, atol=0)
+    assert torch.equal(MapEncoder.load(path).features[0].weight, enc.features[0].weight)
+
+
+def test_missing_weights_warn_or_raise(tmp_path, monkeypatch):
+    monkeypatch.setenv("DSCRL_CACHE", str(tmp_path / "empty"))
+    with pytest.raises(FileNotFoundError, match="dscrl.planner.pretrain"):
+        MapEncoder.pretrained(on_missing="error")
+    with pytest.warns(UserWarning, match="random frozen encoder"):
+        enc = MapEncoder.pretrained(on_missing="random")
+    assert enc.frozen
+    with pytest.raises(ValueError, match="on_missing"):
+        MapEncoder.pretrained(on_missing="download")
+
+
+def test_encoder_pretraining_reduces_sdf_loss():
+    masks = synthetic_masks(24, size=64, seed=5)
+    sdf = synthetic_sdf(masks)
+    extents = EXTENT.expand(24, 4)
+    torch.manual_seed(0)
+    enc = MapEncoder(resolution=64, token_grid=4)
+    with torch.no_grad():
+        before = float(sdf_regression_loss(enc, masks, sdf, extents))
+    history = []
+    pretrain_encoder(enc, masks, sdf, extents, steps=60, batch_size=8, lr=5e-3, progress=False, history=history)
+    with torch.no_grad():
+        after = float(sdf_regression_loss(enc, masks, sdf, extents))
+    assert enc.frozen and not any(p.requires_grad for p in enc.parameters())
+    assert after < 0.5 * before, (before, after)
+    assert len(history) == 60
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(horizon=0), "horizon"), (dict(horizon=5, delta_g=0.0), "delta_g"),
+    (dict(horizon=5, d_model=30, nhead=4), "divisible"), (dict(horizon=5, min_scale=1.0), "min_scale"),
+])
+def test_bad_constructor_arguments_raise(encoder, bad, match):
+    with pytest.raises(ValueError, match=match):
+        PlanningPolicy(encoder=encoder, **bad)
+
+
+def test_bad_inputs_raise_value_errors(encoder):
+    planner = make_planner(encoder, 5)
+    td = batch(3)
+    with pytest.raises(ValueError, match="x0"):
+        planner(TensorDict({("map", "mask"): td["map", "mask"], ("map", "extent"): td["map", "extent"],
+                            "x0": torch.zeros(3, 3)}, [3]))
+    with pytest.raises(ValueError, match="extent"):
+        planner(TensorDict({("map", "mask"): td["map", "mask"], ("map", "extent"): torch.zeros(3, 4),
+                            "x0": td["x0"]}, [3]))
+    with pytest.raises(ValueError, match="mask"):
+        MapEncoder()(torch.zeros(2, 3, 4, 5, dtype=torch.bool))
+
+
+def test_control_modules_feed_clip_ppo_loss():
+    from torchrl.data import Bounded
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    spec = Bounded(low=torch.tensor([-0.2, -2.0]), high=torch.tensor([0.2, 2.0]), shape=(2,))
+    actor, critic = make_control_modules(40, spec)
+    n, t = 4, 8
+    td = TensorDict({"observation": torch.randn(n, t, 40), "goal_obs": torch.randn(n, t, 2)}, [n, t])
+    with torch.no_grad():
+        actor(td)
+    assert (td["action"][..., 0].abs() <= 0.2).all() and (td["action"][..., 1].abs() <= 2.0).all()
+    td["next"] = TensorDict({"observation": torch.randn(n, t, 40), "goal_obs": torch.randn(n, t, 2),
+                             "reward": torch.randn(n, t, 1), "done": torch.zeros(n, t, 1, dtype=torch.bool),
+                             "terminated": torch.zeros(n, t, 1, dtype=torch.bool)}, [n, t])
+    GAE(gamma=0.99, lmbda=0.95, value_network=critic)(td)
+    loss_module = ClipPPOLoss(actor, critic)
+    losses = loss_module(td)
+    total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+    total.backward()
+    assert all(torch.isfinite(losses[k]) for k in ("loss_objective", "loss_critic", "loss_entropy"))
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in actor.parameters())
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in critic.parameters())
+    with pytest.raises(ValueError, match="observation_dim"):
+        make_control_modules(0, spec)
