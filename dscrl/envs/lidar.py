@@ -1,0 +1,215 @@
+"""A batched 2-D LiDAR cast against occupancy masks: the TurtleBot3's 36-beam range sensor (paper, section 5).
+
+The LiDAR works on any map a user brings (a generated layout, an image, a ROS map), because it is
+computed from the obstacle mask of ``dscrl.maps`` and not from analytic shapes. Outside the map's
+extent counts as obstacle (the arena's walls).
+
+To be fast at thousands of robots, the cast is split in two:
+
+* **Build, once per map** (:meth:`PolarRangeTable.from_masks`): for each of ``num_angles`` world
+  directions, the mask is resampled (``cv2.warpAffine``) onto a grid rotated so that the direction
+  runs along its rows; one reverse cumulative minimum per row then gives, for every sample, the
+  distance to the first obstacle ahead (and a cumulative maximum the one behind, for the opposite
+  direction). The result is warped back onto a ``resolution x resolution`` grid over the extent:
+  a table ``[M, resolution, resolution, num_angles]`` (float16, metres) of the range seen from each
+  cell centre in each direction.
+* **Look-up, every step** (:meth:`PolarRangeTable.ranges`): a robot's beams are the table's
+  directions rotated by its heading, so a cast is an integer gather at the robot's cell, a linear
+  interpolation between the two table directions around each beam, and a first-order correction
+  ``- (p - q) . u`` for the offset of the robot ``p`` from the cell centre ``q`` along the beam ``u``.
+
+Accuracy: within about one mask pixel of the exact range, except for beams that graze an
+obstacle's edge, where any sampled cast flips between hit and miss (tests pin this against
+analytic ray-circle and ray-box distances).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = ["PolarRangeTable"]
+
+
+def _check_masks_extents(masks, extents) -> tuple[np.ndarray, np.ndarray]:
+    masks = masks.detach().cpu().numpy() if isinstance(masks, torch.Tensor) else np.asarray(masks)
+    extents = extents.detach().cpu().double().numpy() if isinstance(extents, torch.Tensor) else np.asarray(extents, dtype=np.float64)
+    if masks.ndim == 2:
+        masks = masks[None]
+    if extents.ndim == 1:
+        extents = extents[None]
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be [H, W] or [M, H, W], got shape {masks.shape}")
+    if extents.shape != (masks.shape[0], 4):
+        raise ValueError(f"extents must be [M, 4] = (xmin, ymin, xmax, ymax) per mask, got shape {extents.shape} for {masks.shape[0]} masks")
+    if np.any(extents[:, 2] <= extents[:, 0]) or np.any(extents[:, 3] <= extents[:, 1]):
+        raise ValueError(f"extents must have xmax > xmin and ymax > ymin, got {extents.tolist()}")
+    return masks.astype(bool), extents
+
+
+class PolarRangeTable:
+    """Per-map table of LiDAR ranges from every cell centre in ``num_angles`` directions.
+
+    Args:
+        table: ``[M, R, R, A]`` float16 ranges in metres (direction ``a`` at world angle ``2 pi a / A``).
+        extent: ``[M, 4]`` world extents of the maps.
+        max_range: ranges are capped at this value (metres).
+
+    Example:
+        >>> mask = np.zeros((64, 64), bool); mask[:, 40:] = True     # a wall on the right
+        >>> table = PolarRangeTable.from_masks(mask, (-1.0, -1.0, 1.0, 1.0), num_angles=36, max_range=3.5)
+        >>> r = table.ranges(torch.tensor([0]), torch.zeros(1, 2), torch.zeros(1), num_beams=36)
+        >>> round(float(r[0, 0]), 2)                                  # straight ahead: wall at x = 0.25
+        0.25
+    """
+
+    def __init__(self, table: torch.Tensor, extent: torch.Tensor, max_range: float):
+        if table.ndim != 4 or table.shape[1] != table.shape[2]:
+            raise ValueError(f"table must be [M, R, R, A], got shape {tuple(table.shape)}")
+        self.table = table
+        self.extent = extent.to(device=table.device, dtype=torch.float32)
+        self.max_range = float(max_range)
+        self.num_maps, self.resolution, _, self.num_angles = (int(s) for s in table.shape)
+        self._flat = table.reshape(-1)
+
+    @property
+    def device(self) -> torch.device:
+        return self.table.device
+
+    def to(self, device) -> "PolarRangeTable":
+        return PolarRangeTable(self.table.to(device), self.extent.to(device), self.max_range)
+
+    @classmethod
+    def from_masks(
+        cls,
+        masks,
+        extents,
+        num_angles: int = 72,
+        max_range: float = 3.5,
+        resolution: int | None = None,
+        device=None,
+    ) -> "PolarRangeTable":
+        """Build the table of ``masks [M, H, W]`` (True = obstacle) over ``extents [M, 4]``.
+
+        Args:
+            num_angles: directions in the table (even; a multiple of the beam count is best).
+            max_range: cap on the ranges, metres.
+            resolution: cells per side of the table grid (default: the mask's width).
+        """
+        masks, extents = _check_masks_extents(masks, extents)
+        if int(num_angles) != num_angles or num_angles < 2 or num_angles % 2:
+            raise ValueError(f"num_angles must be an even integer >= 2, got {num_angles!r}")
+        if not max_range > 0:
+            raise ValueError(f"max_range must be > 0 metres, got {max_range!r}")
+        num_maps, height, width = masks.shape
+        resolution = int(resolution or width)
+        if resolution < 2:
+            raise ValueError(f"resolution must be >= 2 cells, got {resolution!r}")
+        out = np.empty((num_maps, resolution, resolution, num_angles), np.float16)
+        for m in range(num_maps):
+            out[m] = cls._build_one(masks[m], extents[m], num_angles, max_range, resolution)
+        return cls(torch.from_numpy(out).to(device or "cpu"), torch.from_numpy(extents).float(), max_range)
+
+    @staticmethod
+    def _build_one(mask: np.ndarray, extent: np.ndarray, num_angles: int, max_range: float, resolution: int, oversample: int = 2) -> np.ndarray:
+        height, width = mask.shape
+        xmin, ymin, xmax, ymax = (float(v) for v in extent)
+        cell_x, cell_y = (xmax - xmin) / width, (ymax - ymin) / height
+        # Rotated sampling grid: spacing of the finer mask axis, wide enough that every row starts
+        # and ends outside the extent (walls), so every beam hits something.
+        step = min(cell_x, cell_y) / oversample
+        diagonal = math.hypot(xmax - xmin, ymax - ymin)
+        size = int(math.ceil(diagonal / step)) + 5
+        half = (size - 1) / 2.0
+        cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
+        occupancy = mask.astype(np.uint8)
+        src = np.ascontiguousarray(occupancy)
+        columns = np.arange(size, dtype=np.float64)
+        grid_i, grid_j = np.mgrid[0:resolution, 0:resolution].astype(np.float64)
+        table = np.empty((resolution, resolution, num_angles), np.float32)
+        half_turn = num_angles // 2
+        # Table cell (it, jt) centre as continuous mask pixel coordinates (j, i).
+        for a in range(half_turn):
+            alpha = 2.0 * math.pi * a / num_angles
+            ca, sa = math.cos(alpha), math.sin(alpha)
+            # Rotated sample (k, r): world p = c + (k - half) step u + (half - r) step v,
+            # u = (cos a, sin a), v = (-sin a, cos a); mask pixel j = (x - xmin)/cell_x - 0.5,
+            # i = (ymax - y)/cell_y - 0.5 (the convention of dscrl.maps.transforms).
+            to_mask = np.array(
+                [
+                    [step * ca / cell_x, step * sa / cell_x,
+                     (cx - xmin) / cell_x - 0.5 - half * step * ca / cell_x - half * step * sa / cell_x],
+                    [-step * sa / cell_y, step * ca / cell_y,
+                     (ymax - cy) / cell_y - 0.5 + half * step * sa / cell_y - half * step * ca / cell_y],
+                ],
+                np.float64,
+            )
+            # Inverse: table cell (jt, it) -> mask pixel (j, i) -> rotated (k, r).
+            table_to_mask = np.array([[width / resolution, 0.0, 0.5 * width / resolution - 0.5],
+                                      [0.0, height / resolution, 0.5 * height / resolution - 0.5]])
+            mask_to_rot = cv2.invertAffineTransform(to_mask)
+            from_table = mask_to_rot[:, :2] @ table_to_mask[:, :2]
+            from_table = np.concatenate([from_table, (mask_to_rot[:, :2] @ table_to_mask[:, 2:] + mask_to_rot[:, 2:])], axis=1)
+            rotated = cv2.warpAffine(
+                src, to_mask, (size, size), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=1,
+            ).astype(bool)
+            # Ahead (+u): first obstacle sample at column >= k; the surface is half a sample before it.
+            ahead_idx = np.where(rotated, columns, np.float64(size + 1))
+            ahead = np.minimum.accumulate(ahead_idx[:, ::-1], axis=1)[:, ::-1]
+            # Behind (-u), the opposite direction, from the same resampled grid.
+            behind_idx = np.where(rotated, columns, np.float64(-size - 1))
+            behind = np.maximum.accumulate(behind_idx, axis=1)
+            # Back onto the table grid. Each table cell centre lands at a continuous rotated position
+            # (k_f, r_f): take the nearest row and the first sample at or past k_f in the beam's
+            # direction, and measure from k_f itself, so that only the mask's own rasterisation and
+            # the half-sample hit estimate remain as error.
+            k_f = from_table[0, 0] * grid_j + from_table[0, 1] * grid_i + from_table[0, 2]
+            r_f = from_table[1, 0] * grid_j + from_table[1, 1] * grid_i + from_table[1, 2]
+            rows = np.clip(np.rint(r_f), 0, size - 1).astype(np.int64)
+            k_ahead = np.clip(np.ceil(k_f), 0, size - 1).astype(np.int64)
+            k_behind = np.clip(np.floor(k_f), 0, size - 1).astype(np.int64)
+            table[:, :, a] = np.clip((ahead[rows, k_ahead] - k_f - 0.5) * step, 0.0, max_range)
+            table[:, :, a + half_turn] = np.clip((k_f - behind[rows, k_behind] - 0.5) * step, 0.0, max_range)
+        return table.astype(np.float16)
+
+    def ranges(
+        self,
+        map_index: torch.Tensor,
+        position: torch.Tensor,
+        heading: torch.Tensor,
+        num_beams: int = 36,
+    ) -> torch.Tensor:
+        """Ranges ``[N, num_beams]`` (metres, capped at ``max_range``) of robots on maps ``map_index [N]``.
+
+        Beam ``k`` points at ``heading + 2 pi k / num_beams`` (beam 0 straight ahead, counter-clockwise),
+        cast from ``position [N, 2]`` (world frame).
+        """
+        if self.num_angles % num_beams:
+            raise ValueError(f"num_beams must divide the table's num_angles={self.num_angles}, got {num_beams}")
+        spacing = self.num_angles // num_beams
+        extent = self.extent[map_index]
+        res = self.resolution
+        # Continuous table-cell coordinates of the robot, and the four cell centres around it.
+        col_f = ((position[:, 0] - extent[:, 0]) / (extent[:, 2] - extent[:, 0]) * res - 0.5).clamp_(0, res - 1)
+        row_f = ((extent[:, 3] - position[:, 1]) / (extent[:, 3] - extent[:, 1]) * res - 0.5).clamp_(0, res - 1)
+        col0 = col_f.floor().clamp_(max=res - 2)
+        row0 = row_f.floor().clamp_(max=res - 2)
+        wc = (col_f - col0).unsqueeze(-1)
+        wr = (row_f - row0).unsqueeze(-1)
+        # Beams snap to the nearest table direction (at most half a table spacing off), so every
+        # range is the range of a real ray; interpolating between directions would blend a hit and a
+        # miss at every obstacle edge.
+        direction = torch.remainder(torch.round(heading * (self.num_angles / (2.0 * math.pi))).long(), self.num_angles)
+        beam_offsets = torch.arange(0, self.num_angles, spacing, device=position.device)
+        directions = torch.remainder(direction.unsqueeze(-1) + beam_offsets, self.num_angles)
+        top_left = (((map_index * res + row0.long()) * res + col0.long()) * self.num_angles).unsqueeze(-1) + directions
+        row_stride = res * self.num_angles
+        flat = self._flat
+        # Bilinear in position: exact for a planar surface, where the range is linear in position.
+        top = torch.lerp(flat[top_left].float(), flat[top_left + self.num_angles].float(), wc)
+        bottom = torch.lerp(flat[top_left + row_stride].float(), flat[top_left + row_stride + self.num_angles].float(), wc)
+        return torch.lerp(top, bottom, wr).clamp_(0.0, self.max_range)

@@ -1,0 +1,435 @@
+"""A batched TurtleBot3 environment in pure torch (paper, section 5), TorchRL-native and in gymnasium.
+
+:class:`TurtleBotEnv` steps ``num_envs`` differential-drive robots at once, each on its own map of a
+``dscrl.maps.MapPool``, with tensor operations only. It owns:
+
+* the unicycle kinematics with the real robot's limits (Burger 0.22 m/s, 2.84 rad/s; Waffle
+  0.26 m/s, 1.82 rad/s), integrated exactly over the control period, with optional actuation and
+  odometry noise;
+* the observation of section 5: ``(x, y, sin theta, cos theta)`` and 36 LiDAR ranges over 360
+  degrees (normalised by the maximum range), cast by :class:`dscrl.envs.lidar.PolarRangeTable`;
+* collision (the robot's disc touches an obstacle or the arena wall) from the map's signed distance field.
+
+The goal-conditioned parts (eq. 10 reward, the goal in the robot frame, the flags, the map entries)
+come from :mod:`dscrl.envs.common`, shared with the Doggo env. :class:`TurtleBotGymEnv` is the
+single-robot numpy env registered as ``dscrl/TurtleBot3-v0``. Keys: ``docs/architecture.md``;
+user documentation of every entry: ``docs/envs.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from dscrl.envs.common import (
+    RobotMaps,
+    check_positive,
+    control_reward,
+    episode_flags,
+    goal_conditioned_observation_spec,
+    goal_in_robot_frame,
+    goal_state_spec,
+    sample_start_and_goal,
+)
+from dscrl.envs.lidar import PolarRangeTable
+
+__all__ = ["TurtleBotEnv", "TurtleBotGymEnv", "TurtleBotModel", "TURTLEBOT_MODELS"]
+
+
+@dataclass(frozen=True)
+class TurtleBotModel:
+    """Limits of a TurtleBot3 model (ROBOTIS e-manual): top linear and angular speed, footprint radius."""
+
+    name: str
+    max_linear_velocity: float
+    max_angular_velocity: float
+    radius: float
+
+
+TURTLEBOT_MODELS = {
+    "burger": TurtleBotModel("burger", 0.22, 2.84, 0.105),
+    "waffle": TurtleBotModel("waffle", 0.26, 1.82, 0.105),
+}
+
+OBSERVATION_POSE_DIM = 4
+
+
+def default_map_pool(preset: str = "turtlebot3", num_maps: int = 64, resolution: int = 224, seed: int = 0):
+    """A seeded pool of ``num_maps`` random layouts of ``preset`` (the env's default maps)."""
+    from dscrl.maps import LayoutGenerator, MapPool
+
+    return MapPool.generate(LayoutGenerator.from_preset(preset), num_maps=num_maps, resolution=resolution, seed=seed, progress=False)
+
+
+def unicycle_step(pose: torch.Tensor, linear: torch.Tensor, angular: torch.Tensor, dt: float) -> torch.Tensor:
+    """Exact integration of ``x' = v cos th, y' = v sin th, th' = w`` over ``dt`` for constant ``(v, w)``.
+
+    ``pose [N, 3]`` = (x, y, theta); returns the new pose (theta wrapped to ``(-pi, pi]``).
+    """
+    x, y, theta = pose.unbind(-1)
+    turn = angular * dt
+    new_theta = theta + turn
+    # The arc's chord is v dt sinc(w dt / 2) long, along the mean heading; exact for any w, and
+    # smooth through w = 0 (no division by w).
+    chord = linear * dt * torch.sinc(turn / (2.0 * math.pi))
+    mean_heading = theta + 0.5 * turn
+    new_x = x + chord * torch.cos(mean_heading)
+    new_y = y + chord * torch.sin(mean_heading)
+    new_theta = torch.atan2(torch.sin(new_theta), torch.cos(new_theta))
+    return torch.stack((new_x, new_y, new_theta), dim=-1)
+
+
+class TurtleBotEnv(EnvBase):
+    """``num_envs`` TurtleBot3 robots, each on its own map, as one batched torchrl env.
+
+    Args:
+        num_envs: number of robots (batch size ``[num_envs]``).
+        map_pool: a ``dscrl.maps.MapPool``; default: ``num_maps`` seeded layouts of ``preset``.
+        preset: layout preset used when no pool is given.
+        model: ``"burger"`` (0.22 m/s, 2.84 rad/s) or ``"waffle"`` (0.26 m/s, 1.82 rad/s).
+        control_period: seconds per step (0.1).
+        robot_radius: disc radius for collisions (default: the model's, 0.105 m).
+        num_beams: LiDAR beams over 360 degrees (36). max_range: LiDAR range cap (3.5 m).
+        goal_radius: ``goal_reached`` when the goal is this close (0.1 m).
+        max_episode_steps: truncation after this many steps (``None``: never).
+        terminate_on_goal: reaching the goal terminates (default ``True``; a plan-following
+            collector sets ``False`` and moves ``"goal"`` between steps).
+        actuation_noise: std of the executed velocities, as a fraction of the top speeds.
+        odometry_noise: std (metres / radians) of the pose entries of ``"observation"``.
+        range_noise: std (metres) of the LiDAR ranges.
+        min_goal_distance: drawn goals are at least this far from the start (metres).
+        include_map: write the ``("map", ...)`` entries (``[N, H, W]`` each step); ``False`` keeps
+            only ``"map_index"`` (look the maps up in ``env.map_pool``), much cheaper at large batches.
+        lidar_directions, lidar_resolution: size of the LiDAR's per-map range table.
+        num_maps, seed, device: default-pool size, seed of every random draw, torch device.
+
+    Example:
+        >>> env = TurtleBotEnv(num_envs=8, num_maps=4, seed=0)
+        >>> td = env.rollout(5)
+        >>> td["observation"].shape, td["next", "reward"].shape
+        (torch.Size([8, 5, 40]), torch.Size([8, 5, 1]))
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        map_pool=None,
+        preset: str = "turtlebot3",
+        model: str = "burger",
+        control_period: float = 0.1,
+        robot_radius: float | None = None,
+        num_beams: int = 36,
+        max_range: float = 3.5,
+        goal_radius: float = 0.1,
+        max_episode_steps: int | None = 300,
+        terminate_on_goal: bool = True,
+        actuation_noise: float = 0.0,
+        odometry_noise: float = 0.0,
+        range_noise: float = 0.0,
+        min_goal_distance: float = 0.3,
+        include_map: bool = True,
+        lidar_directions: int = 72,
+        lidar_resolution: int | None = 112,
+        num_maps: int = 64,
+        seed: int | None = 0,
+        device=None,
+    ):
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if model not in TURTLEBOT_MODELS:
+            raise ValueError(f"model must be one of {sorted(TURTLEBOT_MODELS)}, got {model!r}")
+        if int(num_beams) != num_beams or num_beams < 1 or lidar_directions % num_beams:
+            raise ValueError(f"num_beams must be a positive integer dividing lidar_directions={lidar_directions}, got {num_beams!r}")
+        if max_episode_steps is not None and (int(max_episode_steps) != max_episode_steps or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
+        num_envs = int(num_envs)
+        super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.model = TURTLEBOT_MODELS[model]
+        self.control_period = check_positive("control_period", control_period)
+        self.robot_radius = check_positive("robot_radius", self.model.radius if robot_radius is None else robot_radius)
+        self.num_beams = int(num_beams)
+        self.max_range = check_positive("max_range", max_range)
+        self.goal_radius = check_positive("goal_radius", goal_radius)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.terminate_on_goal = bool(terminate_on_goal)
+        self.actuation_noise = check_positive("actuation_noise", actuation_noise, allow_zero=True)
+        self.odometry_noise = check_positive("odometry_noise", odometry_noise, allow_zero=True)
+        self.range_noise = check_positive("range_noise", range_noise, allow_zero=True)
+        self.min_goal_distance = check_positive("min_goal_distance", min_goal_distance, allow_zero=True)
+
+        if map_pool is None:
+            map_pool = default_map_pool(preset, num_maps=num_maps, seed=0 if seed is None else int(seed))
+        self.map_pool = map_pool
+        self.maps = RobotMaps(map_pool, num_envs, self.device, include_map=include_map)
+        self.include_map = bool(include_map)
+        height, width = self.maps.map_shape
+        self.lidar = PolarRangeTable.from_masks(
+            self.maps.mask.cpu(), self.maps.extent.cpu(), num_angles=lidar_directions, max_range=self.max_range,
+            resolution=lidar_resolution or width, device=self.device,
+        )
+        self._sdf_flat = self.maps.sdf.reshape(-1)
+
+        self._generator = torch.Generator()
+        self._set_seed(seed)
+        self.pose = torch.zeros(num_envs, 3, device=self.device)
+        self.goal = torch.zeros(num_envs, 2, device=self.device)
+        self.step_count = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._make_specs(height, width)
+
+    # -- specs -----------------------------------------------------------------------------------
+
+    def _make_specs(self, height: int, width: int) -> None:
+        n, device = self.num_envs, self.device
+        observation = goal_conditioned_observation_spec(n, (height, width), self.maps.num_maps, device, self.include_map)
+        observation["observation"] = Unbounded(shape=(n, OBSERVATION_POSE_DIM + self.num_beams), dtype=torch.float32, device=device)
+        self.observation_spec = observation
+        self.state_spec = goal_state_spec(n, device)
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 2), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=device)
+        self.done_spec = Composite(
+            done=Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
+            terminated=Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
+            truncated=Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
+            shape=(n,),
+            device=device,
+        )
+
+    # -- random draws ----------------------------------------------------------------------------
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(int(seed))
+
+    def _randn(self, *shape) -> torch.Tensor:
+        return torch.randn(*shape, generator=self._generator).to(self.device)
+
+    # -- physics and sensors ---------------------------------------------------------------------
+
+    def clearance(self, position: torch.Tensor, map_index: torch.Tensor | None = None) -> torch.Tensor:
+        """Signed distance ``[N]`` (metres) from ``position [N, 2]`` to the nearest obstacle or wall of each robot's map.
+
+        Bilinear in the map's SDF grid; beyond the extent it is the (negative) distance outside the wall.
+        """
+        map_index = self.maps.map_index if map_index is None else map_index
+        extent = self.maps.extent[map_index]
+        height, width = self.maps.map_shape
+        # Continuous pixel coordinates (dscrl.maps.transforms convention: row 0 at ymax).
+        col_f = (position[:, 0] - extent[:, 0]) / (extent[:, 2] - extent[:, 0]) * width - 0.5
+        row_f = (extent[:, 3] - position[:, 1]) / (extent[:, 3] - extent[:, 1]) * height - 0.5
+        col_c = col_f.clamp(0, width - 1)
+        row_c = row_f.clamp(0, height - 1)
+        col0 = col_c.floor().clamp_(max=max(width - 2, 0))
+        row0 = row_c.floor().clamp_(max=max(height - 2, 0))
+        wc, wr = col_c - col0, row_c - row0
+        base = (map_index * height + row0.long()) * width + col0.long()
+        f = self._sdf_flat
+        top = torch.lerp(f[base], f[base + 1], wc)
+        bottom = torch.lerp(f[base + width], f[base + width + 1], wc)
+        inside = torch.lerp(top, bottom, wr)
+        # Distance to the arena wall (the box of the extent): negative outside.
+        wall = torch.minimum(
+            torch.minimum(position[:, 0] - extent[:, 0], extent[:, 2] - position[:, 0]),
+            torch.minimum(position[:, 1] - extent[:, 1], extent[:, 3] - position[:, 1]),
+        )
+        return torch.minimum(inside, wall)
+
+    def lidar_ranges(self, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Noise-free LiDAR ranges ``[N, num_beams]`` in metres; beam ``k`` at ``theta + 2 pi k / num_beams``."""
+        pose = self.pose if pose is None else pose
+        return self.lidar.ranges(self.maps.map_index, pose[:, :2], pose[:, 2], self.num_beams)
+
+    def _observe(self, tensordict: TensorDictBase) -> None:
+        pose = self.pose
+        ranges = self.lidar_ranges(pose)
+        if self.range_noise > 0:
+            ranges = (ranges + self.range_noise * self._randn(*ranges.shape)).clamp_(0.0, self.max_range)
+        observed = pose
+        if self.odometry_noise > 0:
+            observed = pose + self.odometry_noise * self._randn(*pose.shape)
+        theta = observed[:, 2]
+        observation = torch.cat(
+            (observed[:, :2], torch.sin(theta).unsqueeze(-1), torch.cos(theta).unsqueeze(-1), ranges * (1.0 / self.max_range)),
+            dim=-1,
+        )
+        tensordict.set("observation", observation)
+        tensordict.set("position", pose[:, :2].clone())
+        tensordict.set("goal", self.goal.clone())
+        tensordict.set("goal_obs", goal_in_robot_frame(self.goal, pose[:, :2], pose[:, 2]))
+        self.maps.write(tensordict)
+
+    def relative_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        """The world-frame ``goal [N, 2]`` in each robot's frame at its current pose: what ``"goal_obs"`` would be."""
+        goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device)
+        if goal.shape != (self.num_envs, 2):
+            raise ValueError(f"goal must be [{self.num_envs}, 2] world coordinates, got shape {tuple(goal.shape)}")
+        return goal_in_robot_frame(goal, self.pose[:, :2], self.pose[:, 2])
+
+    # -- torchrl ---------------------------------------------------------------------------------
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None:
+            env_ids = torch.arange(self.num_envs, device=self.device)
+        else:
+            env_ids = reset.reshape(self.num_envs).nonzero(as_tuple=True)[0]
+        if env_ids.numel():
+            map_index = self.maps.draw(env_ids.numel(), self._generator)
+            self.maps.assign(env_ids, map_index)
+            start, goal = sample_start_and_goal(
+                self.map_pool, map_index.to(self.map_pool.sdf.device), self.robot_radius + 0.02, self._generator, self.min_goal_distance,
+            )
+            given_goal = tensordict.get("goal", None) if tensordict is not None else None
+            if given_goal is not None:
+                goal = given_goal.to(self.device)[env_ids]
+            heading = (torch.rand(env_ids.numel(), generator=self._generator) * 2.0 - 1.0) * math.pi
+            pose = torch.cat((start.to(self.device), heading.to(self.device).unsqueeze(-1)), dim=-1)
+            self.pose = self.pose.index_copy(0, env_ids, pose)
+            self.goal = self.goal.index_copy(0, env_ids, goal.to(self.device, torch.float32))
+            self.step_count = self.step_count.index_fill(0, env_ids, 0)
+        out = TensorDict({}, batch_size=self.batch_size, device=self.device)
+        self._observe(out)
+        distance = torch.linalg.vector_norm(self.goal - self.pose[:, :2], dim=-1)
+        collision = self.clearance(self.pose[:, :2]) < self.robot_radius
+        flags = episode_flags(distance, self.goal_radius, collision, self.step_count, None, False)
+        out.set("goal_reached", flags["goal_reached"])
+        out.set("collision", flags["collision"])
+        false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        out.set("done", false)
+        out.set("terminated", false.clone())
+        out.set("truncated", false.clone())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").clamp(-1.0, 1.0)
+        goal = tensordict.get("goal", None)
+        if goal is not None:
+            self.goal = goal
+        linear = action[:, 0] * self.model.max_linear_velocity
+        angular = action[:, 1] * self.model.max_angular_velocity
+        if self.actuation_noise > 0:
+            noise = self.actuation_noise * self._randn(self.num_envs, 2)
+            linear = linear + noise[:, 0] * self.model.max_linear_velocity
+            angular = angular + noise[:, 1] * self.model.max_angular_velocity
+        before = self.pose[:, :2]
+        self.pose = unicycle_step(self.pose, linear, angular, self.control_period)
+        self.step_count = self.step_count + 1
+        after = self.pose[:, :2]
+        out = TensorDict({}, batch_size=self.batch_size, device=self.device)
+        self._observe(out)
+        reward = control_reward(self.goal, before, after)
+        distance = torch.linalg.vector_norm(self.goal - after, dim=-1)
+        collision = self.clearance(after) < self.robot_radius
+        flags = episode_flags(distance, self.goal_radius, collision, self.step_count, self.max_episode_steps, self.terminate_on_goal)
+        out.set("reward", reward)
+        for key, value in flags.items():
+            out.set(key, value)
+        return out
+
+    def render(self, index: int = 0, path=None, size: int = 448) -> np.ndarray:
+        """RGB array ``[size, size, 3]`` of robot ``index``: its map, pose, LiDAR rays, goal and ``path`` ``[L, 2]``."""
+        from dscrl.envs.render import render_top_down
+
+        if not 0 <= index < self.num_envs:
+            raise ValueError(f"index must be in [0, {self.num_envs}), got {index}")
+        m = int(self.maps.map_index[index])
+        pose = self.pose[index].cpu().numpy()
+        ranges = self.lidar_ranges()[index].cpu().numpy()
+        angles = pose[2] + np.arange(self.num_beams) * 2.0 * np.pi / self.num_beams
+        return render_top_down(
+            self.maps.mask[m].cpu().numpy(), self.maps.extent[m].cpu().numpy(), position=pose[:2], heading=float(pose[2]),
+            radius=self.robot_radius, goal=self.goal[index].cpu().numpy(), goal_radius=self.goal_radius,
+            ray_angles=angles, ray_ranges=ranges, path=path, size=size,
+        )
+
+
+
+class TurtleBotGymEnv(gymnasium.Env):
+    """One TurtleBot3 as a gymnasium env with numpy arrays (``gymnasium.make("dscrl/TurtleBot3-v0")``).
+
+    Observation: a ``Dict`` with ``"observation"`` (40: x, y, sin, cos, 36 ranges / max_range),
+    ``"goal_obs"`` (goal in the robot frame, metres) and ``"goal"`` (world frame). Action: ``Box(-1, 1, (2,))``
+    = (linear, angular) velocity as fractions of the model's top speeds. ``info`` carries
+    ``goal_reached``, ``collision`` and ``position``. Keyword arguments go to :class:`TurtleBotEnv`
+    (``num_envs`` is 1, ``include_map`` is off). ``render()`` returns the top-down RGB array.
+
+    Example:
+        >>> import gymnasium, dscrl.envs
+        >>> env = gymnasium.make("dscrl/TurtleBot3-v0", num_maps=2)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["observation"].shape
+        (40,)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, path_length: int = 100, **kwargs):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        kwargs.setdefault("num_maps", 16)
+        kwargs["num_envs"] = 1
+        kwargs["include_map"] = False
+        self.env = TurtleBotEnv(**kwargs)
+        self.render_mode = render_mode
+        self.path_length = int(path_length)
+        obs_dim = OBSERVATION_POSE_DIM + self.env.num_beams
+        box = lambda n: gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
+        self.observation_space = gymnasium.spaces.Dict({"observation": box(obs_dim), "goal_obs": box(2), "goal": box(2)})
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._td = None
+        self._path: list[np.ndarray] = []
+
+    def _obs(self, td) -> dict:
+        return {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
+
+    def _info(self, td) -> dict:
+        return {
+            "goal_reached": bool(td["goal_reached"][0, 0]),
+            "collision": bool(td["collision"][0, 0]),
+            "position": td["position"][0].cpu().numpy(),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.env.set_seed(seed)
+        td_in = None
+        if options and "goal" in options:
+            goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
+            td_in = TensorDict({"goal": goal}, batch_size=[1])
+        self._td = self.env.reset(td_in)
+        self._path = [self._td["position"][0].cpu().numpy()]
+        return self._obs(self._td), self._info(self._td)
+
+    def step(self, action):
+        if self._td is None:
+            raise RuntimeError("call reset() before step()")
+        action = torch.as_tensor(np.asarray(action, dtype=np.float32).reshape(1, 2))
+        td = self._td.exclude("next").set("action", action)
+        td = self.env.step(td)
+        nxt = td["next"]
+        self._td = nxt
+        self._path = (self._path + [nxt["position"][0].cpu().numpy()])[-self.path_length:]
+        return (
+            self._obs(nxt),
+            float(nxt["reward"][0, 0]),
+            bool(nxt["terminated"][0, 0]),
+            bool(nxt["truncated"][0, 0]),
+            self._info(nxt),
+        )
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.env.render(0, path=np.asarray(self._path))
