@@ -1,0 +1,322 @@
+"""STL predicates: the functions ``F: R^n -> R`` at the leaves of eq. (1).
+
+A :class:`Predicate` maps a path ``[B, T+1, d]`` to a robustness trace ``[B, T+1]``, positive where
+the state satisfies it. Each one states the state dimensions it reads in ``dims``. Geometric
+predicates return signed distances in metres (positive inside the region they describe), so
+robustness values of different predicates are comparable and the sign convention of eq. (3)
+holds. :class:`SDFPredicate` wraps any signed distance field (eq. 7), which is how
+``dscrl.maps.AvoidObstacles`` (eq. 8) plugs into the formula tree.
+
+Parameters are stored as float64 tensors and moved to the path's dtype and device on each call,
+so one predicate serves paths of any dtype on any device.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+
+__all__ = [
+    "Predicate",
+    "LinearPredicate",
+    "CirclePredicate",
+    "BoxPredicate",
+    "RotatedBoxPredicate",
+    "OutsideBoxPredicate",
+    "SDFPredicate",
+    "CallablePredicate",
+]
+
+
+def _vector(value, name: str, length: int | None = None) -> torch.Tensor:
+    try:
+        tensor = torch.as_tensor(value, dtype=torch.float64).detach().clone()
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise ValueError(f"{name} must be a sequence of numbers, got {value!r}") from error
+    if tensor.dim() != 1 or (length is not None and tensor.numel() != length):
+        want = f"{length} numbers" if length is not None else "a 1-d sequence of numbers"
+        raise ValueError(f"{name} must be {want}, got {value!r}")
+    if not torch.isfinite(tensor).all():
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return tensor
+
+
+def _dims(dims, name: str = "dims") -> tuple[int, ...]:
+    try:
+        out = tuple(int(d) for d in dims)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a sequence of state indices, got {dims!r}") from error
+    if not out or any(d < 0 for d in out) or len(set(out)) != len(out):
+        raise ValueError(f"{name} must be distinct non-negative state indices, got {dims!r}")
+    return out
+
+
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    # Euclidean norm with a finite gradient at 0 (torch's sqrt backward is inf there).
+    squared = (v * v).sum(-1)
+    return torch.sqrt(squared.clamp_min(torch.finfo(v.dtype).tiny))
+
+
+class Predicate:
+    """Base class: a callable ``path [B, T+1, d] -> [B, T+1]`` reading state dims ``dims``.
+
+    Subclasses implement :meth:`evaluate`; ``__call__`` checks the path first, so a wrong shape
+    fails with a message naming the predicate and the shape it got.
+
+    Example:
+        >>> import torch
+        >>> class AboveLine(Predicate):
+        ...     dims = (1,)
+        ...     def evaluate(self, path):
+        ...         return path[..., 1] - 0.5
+        >>> AboveLine()(torch.ones(2, 4, 2)).shape
+        torch.Size([2, 4])
+    """
+
+    dims: tuple[int, ...] = (0, 1)
+    name: str | None = None
+
+    def evaluate(self, path: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, path: torch.Tensor) -> torch.Tensor:
+        if not isinstance(path, torch.Tensor) or path.dim() != 3:
+            shape = tuple(path.shape) if isinstance(path, torch.Tensor) else type(path).__name__
+            raise ValueError(f"{self!r}: path must be a tensor [B, T+1, d], got {shape}")
+        need = max(self.dims) + 1 if self.dims else 0
+        if path.shape[-1] < need:
+            raise ValueError(
+                f"{self!r} reads state dims {self.dims} but the path has only d={path.shape[-1]}"
+            )
+        out = self.evaluate(path)
+        if out.shape != path.shape[:2]:
+            raise ValueError(
+                f"{self!r} returned shape {tuple(out.shape)}, expected [B, T+1] = {tuple(path.shape[:2])}"
+            )
+        return out
+
+    def _param(self, tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        return tensor.to(dtype=like.dtype, device=like.device)
+
+    def _states(self, path: torch.Tensor) -> torch.Tensor:
+        dims = self.dims
+        if dims == tuple(range(dims[0], dims[0] + len(dims))):
+            return path[..., dims[0]:dims[0] + len(dims)]
+        return path[..., list(dims)]
+
+
+class LinearPredicate(Predicate):
+    """``a . x >= b``: robustness ``a . x[dims] - b`` (scale ``a`` to a unit vector for metres).
+
+    Example:
+        >>> import torch
+        >>> p = LinearPredicate([1.0, 0.0], 0.5)          # x >= 0.5
+        >>> p(torch.tensor([[[1.0, 0.0], [0.0, 0.0]]])).tolist()
+        [[0.5, -0.5]]
+    """
+
+    def __init__(self, a: Sequence[float], b: float, dims: Sequence[int] | None = None):
+        self.a = _vector(a, "a")
+        self.dims = _dims(range(self.a.numel()) if dims is None else dims)
+        if len(self.dims) != self.a.numel():
+            raise ValueError(f"a has {self.a.numel()} entries but dims has {len(self.dims)}: {self.dims}")
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or not math.isfinite(b):
+            raise ValueError(f"b must be a finite number, got {b!r}")
+        self.b = float(b)
+
+    def evaluate(self, path):
+        return self._states(path) @ self._param(self.a, path) - self.b
+
+    def __repr__(self):
+        return f"LinearPredicate(a={self.a.tolist()}, b={self.b}, dims={self.dims})"
+
+
+class CirclePredicate(Predicate):
+    """Inside a disc: robustness ``radius - ||x[dims] - center||`` (metres).
+
+    Example:
+        >>> import torch
+        >>> p = CirclePredicate((0.0, 0.0), 0.5)
+        >>> p(torch.tensor([[[0.0, 0.0], [1.0, 0.0]]])).tolist()
+        [[0.5, -0.5]]
+    """
+
+    def __init__(self, center: Sequence[float], radius: float, dims: Sequence[int] = (0, 1)):
+        self.center = _vector(center, "center")
+        self.dims = _dims(dims)
+        if len(self.dims) != self.center.numel():
+            raise ValueError(f"center has {self.center.numel()} entries but dims is {self.dims}")
+        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius > 0 \
+                or not math.isfinite(radius):
+            raise ValueError(f"radius must be a positive finite number of metres, got {radius!r}")
+        self.radius = float(radius)
+
+    def evaluate(self, path):
+        return self.radius - _norm(self._states(path) - self._param(self.center, path))
+
+    def __repr__(self):
+        return f"CirclePredicate(center={self.center.tolist()}, radius={self.radius}, dims={self.dims})"
+
+
+def _box_signed_distance(local: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """Exact Euclidean signed distance to an origin-centred box (negative inside)."""
+    q = local.abs() - half
+    outside = _norm(q.clamp_min(0.0))
+    inside = q.amax(-1).clamp_max(0.0)
+    return outside + inside
+
+
+class BoxPredicate(Predicate):
+    """Inside the axis-aligned box ``low <= x[dims] <= high``: robustness = signed distance to
+    the box boundary, positive inside (metres).
+
+    Example:
+        >>> import torch
+        >>> p = BoxPredicate((0.0, 0.0), (1.0, 1.0))
+        >>> [round(v, 6) for v in p(torch.tensor([[[0.5, 0.5], [2.0, 0.5]]]))[0].tolist()]
+        [0.5, -1.0]
+    """
+
+    def __init__(self, low: Sequence[float], high: Sequence[float], dims: Sequence[int] = (0, 1)):
+        self.low = _vector(low, "low")
+        self.high = _vector(high, "high", self.low.numel())
+        if not (self.high > self.low).all():
+            raise ValueError(f"box needs low < high in every dim, got low={low!r}, high={high!r}")
+        self.dims = _dims(dims)
+        if len(self.dims) != self.low.numel():
+            raise ValueError(f"low/high have {self.low.numel()} entries but dims is {self.dims}")
+
+    def _signed_distance(self, path):
+        low, high = self._param(self.low, path), self._param(self.high, path)
+        return _box_signed_distance(self._states(path) - (low + high) / 2, (high - low) / 2)
+
+    def evaluate(self, path):
+        return -self._signed_distance(path)
+
+    def __repr__(self):
+        return f"BoxPredicate(low={self.low.tolist()}, high={self.high.tolist()}, dims={self.dims})"
+
+
+class OutsideBoxPredicate(BoxPredicate):
+    """Outside the axis-aligned box: robustness = distance to the box, negative inside (metres).
+
+    Example:
+        >>> import torch
+        >>> p = OutsideBoxPredicate((0.0, 0.0), (1.0, 1.0))
+        >>> [round(v, 6) for v in p(torch.tensor([[[0.5, 0.5], [2.0, 0.5]]]))[0].tolist()]
+        [-0.5, 1.0]
+    """
+
+    def evaluate(self, path):
+        return self._signed_distance(path)
+
+    def __repr__(self):
+        return f"OutsideBoxPredicate(low={self.low.tolist()}, high={self.high.tolist()}, dims={self.dims})"
+
+
+class RotatedBoxPredicate(Predicate):
+    """Inside a box of half-sizes ``half_extents`` centred at ``center`` and rotated by ``angle``
+    radians (counter-clockwise) in the plane of ``dims``; signed distance, positive inside.
+    ``inside=False`` gives the outside of the box (an obstacle to keep away from).
+
+    Example:
+        >>> import math, torch
+        >>> p = RotatedBoxPredicate((0.0, 0.0), (1.0, 0.1), math.pi / 2)   # a vertical bar
+        >>> [round(v, 6) for v in p(torch.tensor([[[0.0, 0.9], [0.9, 0.0]]]))[0].tolist()]
+        [0.1, -0.8]
+    """
+
+    def __init__(self, center: Sequence[float], half_extents: Sequence[float], angle: float,
+                 dims: Sequence[int] = (0, 1), inside: bool = True):
+        self.center = _vector(center, "center", 2)
+        self.half_extents = _vector(half_extents, "half_extents", 2)
+        if not (self.half_extents > 0).all():
+            raise ValueError(f"half_extents must be positive metres, got {half_extents!r}")
+        if isinstance(angle, bool) or not isinstance(angle, (int, float)) or not math.isfinite(angle):
+            raise ValueError(f"angle must be a finite number of radians, got {angle!r}")
+        self.angle = float(angle)
+        self.dims = _dims(dims)
+        if len(self.dims) != 2:
+            raise ValueError(f"a rotated box lives in a plane: dims must name 2 dims, got {self.dims}")
+        self.inside = bool(inside)
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        # Rows map world offsets to box coordinates (the inverse rotation).
+        self._rotation = torch.tensor([[c, s], [-s, c]], dtype=torch.float64)
+
+    def evaluate(self, path):
+        offset = self._states(path) - self._param(self.center, path)
+        local = offset @ self._param(self._rotation, path).T
+        distance = _box_signed_distance(local, self._param(self.half_extents, path))
+        return -distance if self.inside else distance
+
+    def __repr__(self):
+        return (f"RotatedBoxPredicate(center={self.center.tolist()}, half_extents={self.half_extents.tolist()}, "
+                f"angle={self.angle}, dims={self.dims}, inside={self.inside})")
+
+
+class SDFPredicate(Predicate):
+    """A signed distance field as a predicate (eq. 7): robustness ``fn(x[dims]) - margin``.
+
+    ``fn`` maps points ``[B, N, 2]`` to signed distances ``[B, N]`` in metres (positive in free
+    space); the path's ``T + 1`` states are the ``N`` points. ``margin`` (e.g. the robot radius)
+    shifts the zero level so that the robot body, not just its centre, stays clear.
+
+    Example:
+        >>> import torch
+        >>> disc_obstacle = lambda p: p.norm(dim=-1) - 0.3     # an obstacle of radius 0.3 at 0
+        >>> avoid = SDFPredicate(disc_obstacle, margin=0.1)
+        >>> [round(v, 6) for v in avoid(torch.tensor([[[1.0, 0.0], [0.0, 0.35]]]))[0].tolist()]
+        [0.6, -0.05]
+    """
+
+    def __init__(self, fn: Callable[[torch.Tensor], torch.Tensor], margin: float = 0.0,
+                 dims: Sequence[int] = (0, 1)):
+        if not callable(fn):
+            raise ValueError(f"fn must be a callable from points [B, N, 2] to [B, N], got {fn!r}")
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin):
+            raise ValueError(f"margin must be a finite number of metres, got {margin!r}")
+        self.fn = fn
+        self.margin = float(margin)
+        self.dims = _dims(dims)
+        if len(self.dims) != 2:
+            raise ValueError(f"an SDF reads (x, y): dims must name 2 dims, got {self.dims}")
+
+    def evaluate(self, path):
+        distance = self.fn(self._states(path))
+        if not isinstance(distance, torch.Tensor) or distance.shape != path.shape[:2]:
+            got = tuple(distance.shape) if isinstance(distance, torch.Tensor) else type(distance).__name__
+            raise ValueError(f"{self!r}: fn must map points [B, N, 2] to [B, N], got {got}")
+        return distance - self.margin
+
+    def __repr__(self):
+        return f"SDFPredicate(fn={self.fn!r}, margin={self.margin}, dims={self.dims})"
+
+
+class CallablePredicate(Predicate):
+    """Any user function ``path [B, T+1, d] -> [B, T+1]`` as a predicate.
+
+    Example:
+        >>> import torch
+        >>> fast = CallablePredicate(lambda path: 1.0 - path[..., 2].abs(), dims=(2,))   # |v| <= 1
+        >>> fast(torch.zeros(1, 3, 3)).tolist()
+        [[1.0, 1.0, 1.0]]
+    """
+
+    def __init__(self, fn: Callable[[torch.Tensor], torch.Tensor], dims: Sequence[int] = (0, 1),
+                 name: str | None = None):
+        if not callable(fn):
+            raise ValueError(f"fn must be a callable from a path [B, T+1, d] to [B, T+1], got {fn!r}")
+        self.fn = fn
+        self.dims = _dims(dims)
+        self.name = name
+
+    def evaluate(self, path):
+        out = self.fn(path)
+        if not isinstance(out, torch.Tensor):
+            raise ValueError(f"{self!r}: fn must return a tensor [B, T+1], got {type(out).__name__}")
+        return out
+
+    def __repr__(self):
+        return f"CallablePredicate(fn={self.fn!r}, dims={self.dims})"
