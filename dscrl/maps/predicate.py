@@ -1,0 +1,54 @@
+"""The STL predicate AvoidObstacles of the paper's eq. (8): ``SDF(g_t, M) - margin`` at every step.
+
+``AvoidObstacles = G[0,T] SDF(., M)``; the ``G`` is the formula's job (``dscrl.stl``), this module
+gives the predicate underneath it: a path ``[B, T+1, d]`` -> ``[B, T+1]`` reading dims (0, 1),
+each path row against its own map when the field holds a batch of maps.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .sdf import SignedDistanceField
+
+try:  # dscrl.stl is the lower layer; maps only needs its Predicate base class.
+    from dscrl.stl import Predicate as _PredicateBase
+except ImportError:  # pragma: no cover - only while dscrl.stl is not importable
+    _PredicateBase = object
+
+__all__ = ["AvoidObstacles"]
+
+
+class AvoidObstacles(_PredicateBase):
+    """Eq. (8) predicate: ``SDF(path[..., :2]) - margin`` (positive = clear of every obstacle by ``margin``).
+
+    Args:
+        sdf: a :class:`SignedDistanceField` over one map (shared by all paths) or over B maps (one per path).
+        margin: subtracted from the distance, usually the robot radius, so a positive value means
+            the robot's body (not just its centre) is clear.
+
+    Example:
+        >>> import numpy as np
+        >>> mask = np.zeros((32, 32), dtype=bool); mask[12:20, 12:20] = True
+        >>> avoid = AvoidObstacles(SignedDistanceField(mask, (-1, -1, 1, 1)), margin=0.1)
+        >>> path = torch.tensor([[[-0.8, 0.0], [0.1, 0.0]]])   # [B=1, T+1=2, 2]
+        >>> [round(v, 3) for v in avoid(path)[0].tolist()]   # 0.2 m from the wall; 0.15 m deep
+        [0.1, -0.25]
+    """
+
+    dims = (0, 1)
+
+    def __init__(self, sdf: SignedDistanceField, margin: float = 0.0, name: str = "avoid"):
+        if not isinstance(sdf, SignedDistanceField):
+            raise ValueError(f"AvoidObstacles needs a dscrl.maps.SignedDistanceField, got {type(sdf).__name__}")
+        self.sdf = sdf
+        self.margin = float(margin)
+        self.name = name
+
+    def __call__(self, path: torch.Tensor) -> torch.Tensor:
+        if path.ndim != 3 or path.shape[-1] < 2:
+            raise ValueError(f"path must be [B, T+1, d] with d >= 2, got shape {tuple(path.shape)}")
+        return self.sdf(path[..., :2]) - self.margin
+
+    def __repr__(self) -> str:
+        return f"AvoidObstacles(margin={self.margin}, maps={self.sdf.batch_size})"

@@ -1,0 +1,347 @@
+"""Signed distance fields of obstacle masks: the paper's eqs. (7) and (9), differentiable in torch.
+
+``SDF(g, M) = sign(g) * min_{p in M} ||g - p||`` (eq. 7) is negative inside obstacles, positive in
+free space, in metres, and treats everything outside the arena (the map's extent) as obstacle.
+:class:`SignedDistanceField` computes it for one mask or a batch of masks behind one interface
+with two methods:
+
+- ``method="kdtree"`` is eq. (9): a scikit-learn ``KDTree`` over the obstacle outline pixels
+  (``cv2.findContours``) returns the nearest outline pixel ``KDTree_M(T^{-1} g)``, the transform T
+  of :mod:`dscrl.maps.transforms` takes it to the world, and the distance ``||T KDTree_M(.) - g||``
+  is computed in torch so autograd sees the gradient ``(g - p) / ||g - p||``.
+- ``method="grid"`` (the default and the fast path) samples an exact Euclidean distance transform
+  (``cv2.distanceTransform`` inside and outside the obstacles) with bilinear interpolation
+  (one ``torch.nn.functional.grid_sample`` call for the whole batch).
+
+Outline pixel centres lie half a pixel beyond the rasterised boundary, so both methods subtract
+half a pixel from the pixel-centre distance; the zero level set then lies on the pixel edges
+between obstacle and free cells.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .transforms import check_extent, check_square_cells, pixel_to_world, world_to_grid, world_to_pixel
+
+__all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance"]
+
+_METHODS = ("grid", "kdtree")
+
+
+def as_mask_batch(mask, name: str = "mask") -> np.ndarray:
+    """Validate an obstacle mask ``[H, W]`` or ``[B, H, W]`` and return it as ``np.bool_ [B, H, W]``.
+
+    Boolean-like means bool, or numbers that are all 0 or 1. Raises ``ValueError`` naming the
+    problem for an empty (zero-size) array, a wrong number of dimensions, non-boolean values, and a
+    map without a single free cell.
+    """
+    if isinstance(mask, torch.Tensor):
+        arr = mask.detach().cpu().numpy()
+    else:
+        arr = np.asarray(mask)
+    if arr.size == 0:
+        raise ValueError(f"{name} is empty (shape {arr.shape}): expected an obstacle mask [H, W] or [B, H, W]")
+    if arr.ndim not in (2, 3):
+        raise ValueError(f"{name} must be 2-D [H, W] or a batch [B, H, W], got {arr.ndim}-D shape {arr.shape}")
+    if arr.dtype != np.bool_:
+        if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+            raise ValueError(f"{name} must be boolean-like (bool or 0/1 numbers), got dtype {arr.dtype}")
+        bad = ~((arr == 0) | (arr == 1))
+        if bad.any():
+            raise ValueError(
+                f"{name} must be boolean-like (True/1 = obstacle, False/0 = free), "
+                f"but holds other values such as {arr[bad].flat[0]!r} (dtype {arr.dtype})"
+            )
+        arr = arr.astype(bool)
+    if arr.ndim == 2:
+        arr = arr[None]
+    full = arr.reshape(arr.shape[0], -1).all(axis=1)
+    if full.any():
+        which = np.flatnonzero(full).tolist()
+        raise ValueError(
+            f"{name} has no free cell (map index {which} of {arr.shape[0]}): a map needs free space "
+            "for the start and the regions"
+        )
+    return np.ascontiguousarray(arr)
+
+
+def signed_distance_grid(mask: np.ndarray) -> np.ndarray:
+    """Signed distance in **pixels** at every pixel centre of one mask ``[H, W]`` (eq. 7 on the grid).
+
+    The map is padded with a ring of obstacle so the arena wall counts as obstacle. Exact
+    Euclidean transforms (``cv2.DIST_MASK_PRECISE``) give the distance from each free centre to
+    the nearest obstacle centre and from each obstacle centre to the nearest free centre; half a
+    pixel is taken off each so the zero crossing lies on the cell edges.
+    """
+    padded = np.pad(mask, 1, constant_values=True)
+    free = (~padded).astype(np.uint8)
+    outside = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    if mask.any():
+        inside = cv2.distanceTransform(padded.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float32)
+    return (outside - 0.5).astype(np.float32)
+
+
+def box_signed_distance(points: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+    """Signed distance to the arena wall: positive inside the extent, negative outside (metres).
+
+    ``extent`` is ``[4]`` or ``[B, 4]`` against ``points [B, N, 2]``.
+    """
+    if extent.ndim == 2:
+        extent = extent[:, None, :]
+    centre = 0.5 * (extent[..., :2] + extent[..., 2:])
+    half = 0.5 * (extent[..., 2:] - extent[..., :2])
+    q = (points - centre).abs() - half
+    # vector_norm has a zero subgradient at 0, so points inside get no NaN from the outside branch.
+    outside = torch.linalg.vector_norm(q.clamp_min(0.0), dim=-1)
+    inside = q.amax(dim=-1).clamp_max(0.0)
+    return -(outside + inside)
+
+
+def _outline_points(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outline pixels (row, col) of the obstacles and of the free space, via ``cv2.findContours``.
+
+    The obstacle outline (obstacle cells next to free cells, the wall ring included) is what a
+    free query is nearest to; the free outline is what an obstacle query is nearest to.
+    """
+    padded = np.pad(mask, 1, constant_values=True).astype(np.uint8)
+    outlines = []
+    for image in (padded, 1 - padded):
+        contours, _ = cv2.findContours(image, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+        if contours:
+            xy = np.concatenate([c.reshape(-1, 2) for c in contours], axis=0)
+            rc = np.unique(xy[:, ::-1], axis=0).astype(np.float64) - 1.0  # back to unpadded (row, col)
+        else:
+            rc = np.zeros((0, 2))
+        outlines.append(rc)
+    return outlines[0], outlines[1]
+
+
+class SignedDistanceField:
+    """Differentiable signed distance field of one or a batch of obstacle masks (eqs. 7 and 9).
+
+    Args:
+        mask: obstacle mask ``[H, W]`` or ``[B, H, W]``, True = obstacle, covering exactly ``extent``.
+        extent: ``(xmin, ymin, xmax, ymax)`` in metres, or ``[B, 4]`` (one per map).
+        method: ``"grid"`` (bilinear on an exact distance transform; fast) or ``"kdtree"`` (eq. 9).
+        dtype, device: of :attr:`field` and of the results.
+        check_finite: raise ``ValueError`` on NaN queries (one host sync per call; turn off in hot loops
+            that already guarantee finite points).
+
+    Calling it on points gives the signed distance in metres:
+
+    - ``points [B, N, 2]`` against a batch of B maps: row b against map b -> ``[B, N]``;
+    - ``points [..., 2]`` against a single map -> ``points.shape[:-1]``;
+    - ``points [N, 2]`` against B maps: every map at the same points -> ``[B, N]``.
+
+    Example:
+        >>> mask = np.zeros((64, 64), dtype=bool); mask[24:40, 24:40] = True
+        >>> sdf = SignedDistanceField(mask, (-1.0, -1.0, 1.0, 1.0))
+        >>> d = sdf(torch.tensor([[0.1, 0.0], [0.9, 0.0], [2.0, 0.0]]))   # inside, free, beyond the wall
+        >>> [round(v, 3) for v in d.tolist()]
+        [-0.15, 0.1, -1.0]
+    """
+
+    def __init__(
+        self,
+        mask,
+        extent,
+        method: str = "grid",
+        dtype: torch.dtype = torch.float32,
+        device: Union[str, torch.device, None] = None,
+        check_finite: bool = True,
+    ):
+        if method not in _METHODS:
+            raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+        masks = as_mask_batch(mask)
+        batch, height, width = masks.shape
+        extents = check_extent(extent)
+        if extents.ndim == 1:
+            extents = np.repeat(extents[None], batch, axis=0)
+        elif extents.shape[0] != batch:
+            raise ValueError(f"extent has {extents.shape[0]} rows but mask has {batch} maps; expected [{batch}, 4] or [4]")
+        cells = np.array([check_square_cells(e, (height, width)) for e in extents])
+        field = np.stack([signed_distance_grid(m) for m in masks]) * cells[:, None, None].astype(np.float32)
+        self.method = method
+        self.check_finite = check_finite
+        self._mask = torch.from_numpy(masks).to(device)
+        self.field = torch.from_numpy(field).to(device=device, dtype=dtype)
+        self.extent = torch.as_tensor(np.ascontiguousarray(extents), dtype=dtype, device=device)
+        self._trees = None
+        if method == "kdtree":
+            self._build_trees(masks, extents)
+
+    # -- construction ----------------------------------------------------------------------------
+
+    @classmethod
+    def from_field(cls, field, extent, check_finite: bool = True) -> "SignedDistanceField":
+        """Rebuild a grid-method field from precomputed signed distances ``[H, W]`` or ``[B, H, W]`` (metres),
+        e.g. ``td["map", "sdf"]`` and ``td["map", "extent"]``. No distance transform is run."""
+        field = torch.as_tensor(field)
+        if field.numel() == 0:
+            raise ValueError(f"field is empty (shape {tuple(field.shape)}): expected [H, W] or [B, H, W]")
+        if field.ndim == 2:
+            field = field[None]
+        if field.ndim != 3:
+            raise ValueError(f"field must be [H, W] or [B, H, W], got shape {tuple(field.shape)}")
+        if not field.is_floating_point():
+            field = field.float()
+        extent = torch.as_tensor(extent, dtype=field.dtype, device=field.device)
+        check_extent(extent)
+        if extent.ndim == 1:
+            extent = extent.expand(field.shape[0], 4)
+        if extent.shape[0] != field.shape[0]:
+            raise ValueError(f"extent has {extent.shape[0]} rows but field has {field.shape[0]} maps")
+        self = cls.__new__(cls)
+        self.method = "grid"
+        self.check_finite = check_finite
+        self._mask = None
+        self.field = field
+        self.extent = extent.contiguous()
+        self._trees = None
+        return self
+
+    def _build_trees(self, masks: np.ndarray, extents: np.ndarray) -> None:
+        from sklearn.neighbors import KDTree
+
+        self._trees = []
+        shape = masks.shape[1:]
+        for m, ext in zip(masks, extents):
+            obstacle_rc, free_rc = _outline_points(m)
+            trees = []
+            for rc in (obstacle_rc, free_rc):
+                # The KD-tree lives in pixel space (eq. 9 queries T^{-1} g); the hit goes back through T.
+                world = pixel_to_world(rc, ext, shape) if len(rc) else rc
+                trees.append((KDTree(rc) if len(rc) else None, world))
+            self._trees.append(trees)
+
+    # -- properties ------------------------------------------------------------------------------
+
+    @property
+    def batch_size(self) -> int:
+        return self.field.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.field.shape[-2:])
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """Obstacle mask ``[B, H, W]`` bool (from the field when built by :meth:`from_field`)."""
+        return self._mask if self._mask is not None else self.field < 0
+
+    @property
+    def cell_size(self) -> torch.Tensor:
+        """Side of a pixel in metres, ``[B]``."""
+        return (self.extent[:, 2] - self.extent[:, 0]) / self.field.shape[-1]
+
+    def to(self, *args, **kwargs) -> "SignedDistanceField":
+        """A copy with :attr:`field` and :attr:`extent` moved/cast like ``torch.Tensor.to``."""
+        other = self.__class__.__new__(self.__class__)
+        other.__dict__.update(self.__dict__)
+        other.field = self.field.to(*args, **kwargs)
+        other.extent = self.extent.to(*args, **kwargs)
+        if self._mask is not None:
+            other._mask = self._mask.to(device=other.field.device)
+        return other
+
+    def __getitem__(self, index) -> "SignedDistanceField":
+        """The fields of the maps selected by ``index`` (an int, slice, or index tensor)."""
+        if isinstance(index, int):
+            index = slice(index, index + 1 if index != -1 else None)
+        other = self.__class__.__new__(self.__class__)
+        other.__dict__.update(self.__dict__)
+        other.field = self.field[index]
+        other.extent = self.extent[index]
+        if self._mask is not None:
+            other._mask = self._mask[torch.as_tensor(index).cpu() if isinstance(index, torch.Tensor) else index]
+        if self._trees is not None:
+            picked = np.arange(len(self._trees))[index.cpu().numpy() if isinstance(index, torch.Tensor) else index]
+            other._trees = [self._trees[i] for i in np.atleast_1d(picked)]
+        return other
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    def __repr__(self) -> str:
+        return (
+            f"SignedDistanceField(method={self.method!r}, batch={self.batch_size}, shape={self.shape}, "
+            f"dtype={self.field.dtype}, device={self.field.device})"
+        )
+
+    # -- queries ---------------------------------------------------------------------------------
+
+    def _batched(self, points: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
+        """Arrange ``points`` as ``[B, N, 2]`` against the B maps; return them and the output shape."""
+        if points.shape[-1] != 2 or points.ndim < 1:
+            raise ValueError(f"points must be [..., 2] world (x, y), got shape {tuple(points.shape)}")
+        batch = self.batch_size
+        if batch == 1:
+            return points.reshape(1, -1, 2), tuple(points.shape[:-1])
+        if points.ndim == 2:
+            return points.unsqueeze(0).expand(batch, -1, -1), (batch, points.shape[0])
+        if points.shape[0] != batch:
+            raise ValueError(
+                f"points of shape {tuple(points.shape)} against {batch} maps: expected [{batch}, N, 2] "
+                "(one row per map) or [N, 2] (shared)"
+            )
+        return points.reshape(batch, -1, 2), tuple(points.shape[:-1])
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        """Signed distance in metres at world ``points``; differentiable in ``points``."""
+        points = torch.as_tensor(points)
+        if not points.is_floating_point():
+            points = points.to(self.field.dtype)
+        if self.check_finite and torch.isnan(points).any():
+            raise ValueError(
+                f"points contain NaN ({int(torch.isnan(points).any(-1).sum())} of "
+                f"{points[..., 0].numel()} queries): expected finite world coordinates"
+            )
+        flat, out_shape = self._batched(points)
+        if self.method == "grid":
+            dist = self._grid(flat)
+        else:
+            dist = self._kdtree(flat)
+        return dist.reshape(out_shape)
+
+    def _grid(self, points: torch.Tensor) -> torch.Tensor:
+        points = points.to(device=self.field.device, dtype=self.field.dtype)
+        grid = world_to_grid(points, self.extent).unsqueeze(2)  # [B, N, 1, 2]
+        sampled = F.grid_sample(
+            self.field.unsqueeze(1), grid, mode="bilinear", padding_mode="border", align_corners=False
+        )[:, 0, :, 0]
+        # Between the outermost pixel centres and the wall the field is held constant by the border
+        # padding; the analytic wall distance takes over there and outside the arena.
+        return torch.minimum(sampled, box_signed_distance(points, self.extent))
+
+    def _kdtree(self, points: torch.Tensor) -> torch.Tensor:
+        points = points.to(dtype=self.field.dtype)
+        device = points.device
+        shape = self.shape
+        extent_np = self.extent.detach().cpu().double().numpy()
+        query = points.detach().cpu().double().numpy()
+        # sign(g): from the bilinear field, so it is right everywhere except within half a pixel of
+        # the boundary (the nearest pixel's mask value can be wrong up to half a diagonal away).
+        with torch.no_grad():
+            in_obstacle_all = (self._grid(points.detach().to(self.field.device)) < 0).cpu().numpy()
+        nearest = np.empty_like(query)
+        for b, ((obstacle_tree, obstacle_world), (free_tree, free_world)) in enumerate(self._trees):
+            ij = world_to_pixel(query[b], extent_np[b], shape)
+            in_obstacle = in_obstacle_all[b]
+            for tree, world, which in ((obstacle_tree, obstacle_world, ~in_obstacle), (free_tree, free_world, in_obstacle)):
+                if which.any():
+                    # Eq. (9): nearest outline pixel of T^{-1} g, mapped back to the world by T.
+                    _, idx = tree.query(ij[which], k=1)
+                    nearest[b, which] = world[idx[:, 0]]
+        target = torch.from_numpy(nearest).to(device=device, dtype=points.dtype)
+        sign = 1.0 - 2.0 * torch.from_numpy(in_obstacle_all).to(device=device, dtype=points.dtype)
+        # Autograd sees ||g - p|| with p fixed: the gradient is (g - p) / ||g - p||.
+        dist = torch.linalg.vector_norm(points - target, dim=-1)
+        half_cell = 0.5 * self.cell_size.to(device=device, dtype=points.dtype)[:, None]
+        return torch.minimum(sign * (dist - half_cell), box_signed_distance(points, self.extent.to(device)))
