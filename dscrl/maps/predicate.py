@@ -7,19 +7,14 @@ each path row against its own map when the field holds a batch of maps.
 
 from __future__ import annotations
 
-import torch
+from dscrl.stl import SDFPredicate
 
 from .sdf import SignedDistanceField
-
-try:  # dscrl.stl is the lower layer; maps only needs its Predicate base class.
-    from dscrl.stl import Predicate as _PredicateBase
-except ImportError:  # pragma: no cover - only while dscrl.stl is not importable
-    _PredicateBase = object
 
 __all__ = ["AvoidObstacles"]
 
 
-class AvoidObstacles(_PredicateBase):
+class AvoidObstacles(SDFPredicate):
     """Eq. (8) predicate: ``SDF(path[..., :2]) - margin`` (positive = clear of every obstacle by ``margin``).
 
     Args:
@@ -28,7 +23,7 @@ class AvoidObstacles(_PredicateBase):
             the robot's body (not just its centre) is clear.
 
     Example:
-        >>> import numpy as np
+        >>> import numpy as np, torch
         >>> mask = np.zeros((32, 32), dtype=bool); mask[12:20, 12:20] = True
         >>> avoid = AvoidObstacles(SignedDistanceField(mask, (-1, -1, 1, 1)), margin=0.1)
         >>> path = torch.tensor([[[-0.8, 0.0], [0.1, 0.0]]])   # [B=1, T+1=2, 2]
@@ -36,19 +31,15 @@ class AvoidObstacles(_PredicateBase):
         [0.1, -0.25]
     """
 
-    dims = (0, 1)
-
-    def __init__(self, sdf: SignedDistanceField, margin: float = 0.0, name: str = "avoid"):
+    def __init__(self, sdf: SignedDistanceField, margin: float = 0.0):
         if not isinstance(sdf, SignedDistanceField):
             raise ValueError(f"AvoidObstacles needs a dscrl.maps.SignedDistanceField, got {type(sdf).__name__}")
-        self.sdf = sdf
-        self.margin = float(margin)
-        self.name = name
+        super().__init__(sdf, margin=margin, dims=(0, 1))
+        self.name = "avoid"
 
-    def __call__(self, path: torch.Tensor) -> torch.Tensor:
-        if path.ndim != 3 or path.shape[-1] < 2:
-            raise ValueError(f"path must be [B, T+1, d] with d >= 2, got shape {tuple(path.shape)}")
-        return self.sdf(path[..., :2]) - self.margin
+    @property
+    def sdf(self) -> SignedDistanceField:
+        return self.fn
 
     def __repr__(self) -> str:
-        return f"AvoidObstacles(margin={self.margin}, maps={self.sdf.batch_size})"
+        return f"AvoidObstacles(margin={self.margin}, maps={self.fn.batch_size}, method={self.fn.method!r})"
