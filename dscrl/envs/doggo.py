@@ -1,0 +1,630 @@
+"""Doggo, the paper's high-dimensional robot (section 5), as a batched torchrl env on MuJoCo.
+
+This module owns :class:`DoggoEnv` (a torchrl ``EnvBase`` of ``num_envs`` quadrupeds, each on its
+own map of a ``MapPool``) and :class:`DoggoGymEnv` (one robot, numpy, registered as
+``dscrl/Doggo-v0``). The model (robot MJCF, walls, obstacle geoms) is built in
+:mod:`dscrl.envs.doggo_model`; the goal-conditioned pieces shared with the TurtleBot3 (the control
+reward of eq. (10), the goal in the robot frame, the flags, the map bookkeeping, start and goal
+sampling) come from :mod:`dscrl.envs.common`.
+
+Physics batching: one compiled ``MjModel`` per map of the pool (built on first use and cached;
+every model has the same size signature because the obstacle geoms are padded to a fixed number of
+slots), and all robots stepped together by ``mujoco.rollout`` on a persistent thread pool, which
+runs outside the Python interpreter lock. A control period is ``frame_skip`` physics steps of
+0.01 s (0.1 s by default); the action is held over the period.
+
+The 74-D observation (``docs/doggo.md`` lists every entry), from MuJoCo state and sensors after the
+control period:
+
+====== ===== ==========================================================================
+index  size  content
+====== ===== ==========================================================================
+0      12    sin of the 12 joint angles (actuator order: 4 hip azimuths, 4 hip elevations, 4 ankles)
+12     12    cos of the same angles
+24     12    the 12 joint velocities (rad/s)
+36     4     foot touch sensors (N), legs fl, fr, bl, br
+40     4     foot contact flags (1.0 where the foot's touch sensor is > 0)
+44     3     accelerometer (m/s^2, torso frame)
+47     3     velocimeter (m/s, torso frame)
+50     3     gyro (rad/s, torso frame)
+53     3     magnetometer (torso frame)
+56     2     torso position (x, y), world frame, metres
+58     16    LiDAR: ranges to walls and obstacles / ``lidar_max_range``, 1.0 when nothing is hit;
+             beam k points at heading + 2 pi k / 16 in the horizontal plane through the torso
+====== ===== ==========================================================================
+
+Sensor values are MuJoCo's ``sensordata`` of the last physics step of the period, which, as in
+``mj_step``, are computed at the start of that step.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Optional
+
+import gymnasium
+import mujoco
+import numpy as np
+import torch
+from mujoco import rollout as mj_rollout
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from dscrl.envs import doggo_model
+from dscrl.envs.common import (
+    RobotMaps,
+    check_positive,
+    control_reward,
+    episode_flags,
+    goal_conditioned_observation_spec,
+    goal_in_robot_frame,
+    goal_state_spec,
+    sample_start_and_goal,
+)
+
+__all__ = ["DoggoEnv", "DoggoGymEnv", "OBSERVATION_DIM", "ACTION_DIM", "OBSERVATION_BLOCKS"]
+
+ACTION_DIM = 12
+LIDAR_BEAMS = 16
+#: Radius of the disc the robot's feet stay in when standing (metres), the ``doggo`` map preset's robot radius.
+ROBOT_RADIUS = 0.2
+#: Name -> slice of each block of the 74-D observation.
+OBSERVATION_BLOCKS = {
+    "joint_sin": slice(0, 12),
+    "joint_cos": slice(12, 24),
+    "joint_velocity": slice(24, 36),
+    "foot_touch": slice(36, 40),
+    "foot_contact": slice(40, 44),
+    "accelerometer": slice(44, 47),
+    "velocimeter": slice(47, 50),
+    "gyro": slice(50, 53),
+    "magnetometer": slice(53, 56),
+    "position": slice(56, 58),
+    "lidar": slice(58, 74),
+}
+OBSERVATION_DIM = 74
+
+_FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+_QPOS_OFFSET = 1  # the full-physics state starts with the time, then qpos, then qvel
+
+
+def _quaternion_yaw(quat: np.ndarray) -> np.ndarray:
+    """Heading (rad) of the torso's x axis projected on the floor, from ``[..., 4]`` (w, x, y, z)."""
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _default_pool(num_maps: int, resolution: int, seed: int):
+    from dscrl.maps import LayoutGenerator, MapPool
+
+    return MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=num_maps, resolution=resolution, seed=seed)
+
+
+class DoggoEnv(EnvBase):
+    """A batch of ``num_envs`` Doggo quadrupeds in MuJoCo, each on a map of ``map_pool``, goal-conditioned.
+
+    Keys (``docs/architecture.md``): ``"observation" [N, 74]``, ``"goal"`` (world frame, a state: set
+    it in the reset or step input to change it), ``"goal_obs"`` (robot frame), ``"position"``,
+    ``("map", "mask" | "sdf" | "extent")``, ``"map_index"``, ``"reward"`` (eq. 10, plus
+    ``upright_weight`` times the torso's up-axis z component), ``"goal_reached"``, ``"collision"``
+    with its reason in ``"obstacle_contact"`` (a robot geom other than a foot touches a wall or an
+    obstacle) and ``"fell"`` (torso below ``fall_height``), ``"done"``, ``"terminated"``, ``"truncated"``.
+
+    Args:
+        num_envs: number of robots.
+        map_pool: a ``dscrl.maps.MapPool``; default ``MapPool.generate`` of ``num_maps`` maps of the
+            ``"doggo"`` preset (3 x 3 m, 15 obstacles). Obstacle geoms come from ``map_pool.layouts``
+            when the pool keeps them, else are traced from its masks.
+        num_maps, map_resolution: size of the default pool.
+        goal_radius: goal reached within this distance of the torso (metres).
+        max_episode_steps: truncation after this many control steps (``None``: never).
+        terminate_on_goal: ``goal_reached`` terminates the episode (a collision always does).
+        fall_height: the robot has fallen when its torso centre is below this height (metres).
+        upright_weight: weight of the optional upright term added to eq. (10) (0: eq. 10 alone).
+        lidar_max_range: LiDAR range (metres) that normalises the beams to [0, 1].
+        frame_skip: physics steps of 0.01 s per control step.
+        num_threads: threads of the ``mujoco.rollout`` pool (default: ``min(2, cpu_count)``).
+        include_map: write the ``("map", ...)`` entries (the ``map_index`` is always written).
+        clearance: minimal distance of starts and goals to any obstacle (default: the preset's
+            robot radius, 0.2 m, plus 0.05 m).
+        min_goal_distance: goals closer than this to the start are redrawn (metres).
+        seed: seed of the env's generator (starts, goals, headings, maps).
+
+    Example:
+        >>> env = DoggoEnv(num_envs=4, num_maps=2, map_resolution=64, seed=0)
+        >>> td = env.rollout(3)
+        >>> td["observation"].shape, td["next", "reward"].shape
+        (torch.Size([4, 3, 74]), torch.Size([4, 3, 1]))
+    """
+
+    batch_locked = True
+    # The control period is ``frame_skip`` physics steps inside one ``mujoco.rollout`` call, so
+    # torchrl must not wrap the env in its own FrameSkipTransform.
+    _has_frame_skip = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        map_pool=None,
+        *,
+        num_maps: int = 16,
+        map_resolution: int = 224,
+        goal_radius: float = 0.2,
+        max_episode_steps: Optional[int] = 500,
+        terminate_on_goal: bool = True,
+        fall_height: float = 0.1,
+        upright_weight: float = 0.0,
+        lidar_max_range: float = 3.0,
+        frame_skip: int = 10,
+        num_threads: Optional[int] = None,
+        include_map: bool = True,
+        clearance: Optional[float] = None,
+        min_goal_distance: float = 0.5,
+        seed: Optional[int] = None,
+        device="cpu",
+    ):
+        if int(num_envs) != num_envs or int(num_envs) < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if int(frame_skip) != frame_skip or int(frame_skip) < 1:
+            raise ValueError(f"frame_skip must be a positive integer, got {frame_skip!r}")
+        if max_episode_steps is not None and (int(max_episode_steps) != max_episode_steps or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
+        num_envs = int(num_envs)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.goal_radius = check_positive("goal_radius", goal_radius)
+        self.fall_height = check_positive("fall_height", fall_height)
+        self.upright_weight = check_positive("upright_weight", upright_weight, allow_zero=True)
+        self.lidar_max_range = check_positive("lidar_max_range", lidar_max_range)
+        self.min_goal_distance = check_positive("min_goal_distance", min_goal_distance, allow_zero=True)
+        self.clearance = 0.25 if clearance is None else check_positive("clearance", clearance, allow_zero=True)
+        self.frame_skip = int(frame_skip)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.terminate_on_goal = bool(terminate_on_goal)
+        self.include_map = bool(include_map)
+
+        if map_pool is None:
+            map_pool = _default_pool(int(num_maps), int(map_resolution), 0 if seed is None else int(seed))
+        self.map_pool = map_pool
+        self.maps = RobotMaps(map_pool, num_envs, self.device, include_map=self.include_map)
+
+        # Obstacle primitives of every map, so that all models get the same body and geom counts.
+        self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
+        self.num_obstacle_bodies = max(1, max(len(groups) for groups in self._primitives))
+        self.num_obstacle_geoms = max(1, max(sum(len(g) for g in groups) for groups in self._primitives))
+        self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        model, _ = self._map_model(0)
+        self._standing_qpos = doggo_model.standing_pose(doggo_model.load_robot_spec().compile())
+        self._index_model(model)
+
+        threads = min(2, os.cpu_count() or 1) if num_threads is None else int(num_threads)
+        if threads < 1:
+            raise ValueError(f"num_threads must be >= 1, got {num_threads!r}")
+        self.num_threads = threads
+        self._rollout = mj_rollout.Rollout(nthread=threads if threads > 1 else 0)
+        self._thread_data = [mujoco.MjData(model) for _ in range(threads)]
+
+        n = num_envs
+        self._robot_models: list[mujoco.MjModel] = [model] * n
+        self._state = np.zeros((n, self._nstate))
+        self._control = np.zeros((n, self.frame_skip, model.nu))
+        self._state_out = np.zeros((n, self.frame_skip, self._nstate))
+        self._sensor_out = np.zeros((n, self.frame_skip, model.nsensordata))
+        self._last_sensors = np.zeros((n, model.nsensordata))
+        self._observation = np.zeros((n, OBSERVATION_DIM))
+        self._obstacle_contact = np.zeros(n, dtype=bool)
+        self._fell = np.zeros(n, dtype=bool)
+        # NaN until the first reset, so that any goal given to that reset counts as a change.
+        self._goal = torch.full((n, 2), float("nan"), dtype=torch.float32, device=self.device)
+        self._position = torch.zeros(n, 2, dtype=torch.float32, device=self.device)
+        self._heading = torch.zeros(n, dtype=torch.float32, device=self.device)
+        self._step_count = torch.zeros(n, dtype=torch.int64, device=self.device)
+        self._ray_dirs = np.zeros(3 * LIDAR_BEAMS)
+        self._ray_geomid = np.zeros(LIDAR_BEAMS, dtype=np.int32)
+        self._ray_dist = np.zeros(LIDAR_BEAMS)
+        self._ray_group = np.zeros(6, dtype=np.uint8)
+        self._ray_group[doggo_model.OBSTACLE_GROUP] = 1
+        self._beam_angles = 2.0 * math.pi * np.arange(LIDAR_BEAMS) / LIDAR_BEAMS
+
+        self._make_specs()
+        self._generator = torch.Generator()
+        self._set_seed(seed)
+
+    # ------------------------------------------------------------------ model bookkeeping
+    def _map_model(self, index: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        """The compiled model of map ``index`` and a data whose static geom poses are computed (for rays)."""
+        entry = self._models.get(index)
+        if entry is None:
+            extent = np.asarray(self.maps.extent[index].cpu(), dtype=np.float64)
+            model = doggo_model.build_model(extent, self._primitives[index], self.num_obstacle_bodies, self.num_obstacle_geoms)
+            data = mujoco.MjData(model)
+            mujoco.mj_kinematics(model, data)
+            entry = (model, data)
+            self._models[index] = entry
+        return entry
+
+    def _index_model(self, model: mujoco.MjModel) -> None:
+        self._nstate = mujoco.mj_stateSize(model, _FULL_STATE)
+        joint_ids = [model.joint(name).id for name in doggo_model.JOINT_NAMES]
+        self._joint_qpos = np.array([model.jnt_qposadr[j] for j in joint_ids])
+        self._joint_qvel = np.array([model.jnt_dofadr[j] for j in joint_ids])
+        adr = {model.sensor(i).name: (model.sensor_adr[i], model.sensor_dim[i]) for i in range(model.nsensor)}
+
+        def block(name):
+            start, dim = adr[name]
+            return slice(int(start), int(start + dim))
+
+        self._touch_adr = np.array([adr[f"touch_{leg}"][0] for leg in doggo_model.LEGS])
+        self._imu_blocks = [block(name) for name in ("accelerometer", "velocimeter", "gyro", "magnetometer")]
+        self._contact_all = int(adr["contact_robot_obstacles"][0])
+        self._contact_feet = np.array([adr[f"contact_foot_{leg}_obstacles"][0] for leg in doggo_model.LEGS])
+        self._torso_body = model.body("torso").id
+        self.model_facts = {
+            "timestep": float(model.opt.timestep),
+            "control_period": float(model.opt.timestep) * self.frame_skip,
+            "robot_mass": float(model.body_subtreemass[model.body("torso").id]),
+            "standing_height": float(self._standing_qpos[2]),
+            "nq": int(model.nq),
+            "nv": int(model.nv),
+            "nu": int(model.nu),
+        }
+
+    def _make_specs(self) -> None:
+        n = self.num_envs
+        observation = goal_conditioned_observation_spec(
+            n, self.maps.map_shape, self.maps.num_maps, device=self.device, include_map=self.include_map
+        )
+        observation["observation"] = Unbounded(shape=(n, OBSERVATION_DIM), dtype=torch.float32, device=self.device)
+        observation["obstacle_contact"] = Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device)
+        observation["fell"] = Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device)
+        self.observation_spec = observation
+        self.state_spec = goal_state_spec(n, device=self.device)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(n, ACTION_DIM), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            shape=(n,),
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: Optional[int]):
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self._generator.manual_seed(int(seed))
+        return seed
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self, rows: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+        """The 74-D observation of robots ``rows`` from their ``qpos``, ``qvel`` and ``sensordata``."""
+        count = len(rows)
+        obs = np.empty((count, OBSERVATION_DIM))
+        angles = qpos[:, self._joint_qpos]
+        obs[:, 0:12] = np.sin(angles)
+        obs[:, 12:24] = np.cos(angles)
+        obs[:, 24:36] = qvel[:, self._joint_qvel]
+        touch = sensors[:, self._touch_adr]
+        obs[:, 36:40] = touch
+        obs[:, 40:44] = touch > 0.0
+        for k, block in enumerate(self._imu_blocks):
+            obs[:, 44 + 3 * k : 47 + 3 * k] = sensors[:, block]
+        obs[:, 56:58] = qpos[:, 0:2]
+        obs[:, 58:74] = self._lidar(rows, qpos)
+        return obs
+
+    def _lidar(self, rows: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+        """16 horizontal rays from the torso centre against walls and obstacles (geom group 3)."""
+        out = np.empty((len(rows), LIDAR_BEAMS))
+        yaw = _quaternion_yaw(qpos[:, 3:7])
+        dirs = self._ray_dirs.reshape(LIDAR_BEAMS, 3)
+        for k, row in enumerate(rows):
+            model = self._robot_models[row]
+            data = self._models[int(self.maps.map_index[row])][1]
+            angles = yaw[k] + self._beam_angles
+            dirs[:, 0] = np.cos(angles)
+            dirs[:, 1] = np.sin(angles)
+            mujoco.mj_multiRay(
+                model, data, qpos[k, 0:3], self._ray_dirs, self._ray_group, 1, -1,
+                self._ray_geomid, self._ray_dist, None, LIDAR_BEAMS, self.lidar_max_range,
+            )
+            out[k] = self._ray_dist
+        hit = out >= 0.0
+        return np.where(hit, np.minimum(out, self.lidar_max_range) / self.lidar_max_range, 1.0)
+
+    def relative_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        """World-frame ``goal [N, 2]`` relative to each robot's current pose, in the robot frame (metres)."""
+        goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device)
+        if goal.shape != (self.num_envs, 2):
+            raise ValueError(f"goal must be [{self.num_envs}, 2] world coordinates, got shape {tuple(goal.shape)}")
+        return goal_in_robot_frame(goal, self._position, self._heading)
+
+    def _write_pose(self, rows: torch.Tensor, qpos: np.ndarray) -> None:
+        self._position[rows] = torch.as_tensor(qpos[:, 0:2], dtype=torch.float32, device=self.device)
+        self._heading[rows] = torch.as_tensor(_quaternion_yaw(qpos[:, 3:7]), dtype=torch.float32, device=self.device)
+
+    def _output(self, observation: np.ndarray, obstacle_contact, fell) -> TensorDict:
+        out = TensorDict(
+            {
+                "observation": torch.as_tensor(observation, dtype=torch.float32, device=self.device),
+                "goal": self._goal.clone(),
+                "goal_obs": goal_in_robot_frame(self._goal, self._position, self._heading),
+                "position": self._position.clone(),
+                "obstacle_contact": torch.as_tensor(obstacle_contact, device=self.device).reshape(-1, 1),
+                "fell": torch.as_tensor(fell, device=self.device).reshape(-1, 1),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+        self.maps.write(out)
+        return out
+
+    # ------------------------------------------------------------------ reset and step
+    def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDictBase:
+        n = self.num_envs
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            rows = torch.arange(n, device=self.device)
+        else:
+            rows = reset.reshape(n).nonzero(as_tuple=True)[0].to(self.device)
+        if rows.numel():
+            self._reset_rows(rows, tensordict)
+        if rows.numel():
+            index = rows.cpu().numpy()
+            qpos = self._state[index, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
+            qvel = self._state[index, _QPOS_OFFSET + self._nq : _QPOS_OFFSET + self._nq + self._nv]
+            self._observation[index] = self._observe(index, qpos, qvel, self._last_sensors[index])
+            self._obstacle_contact[index] = False
+            self._fell[index] = False
+        out = self._output(self._observation, self._obstacle_contact, self._fell)
+        distance = torch.linalg.vector_norm(self._goal - self._position, dim=-1, keepdim=True)
+        out.set("goal_reached", distance <= self.goal_radius)
+        out.set("collision", out["obstacle_contact"] | out["fell"])
+        return out
+
+    @property
+    def _nq(self) -> int:
+        return self._robot_models[0].nq
+
+    @property
+    def _nv(self) -> int:
+        return self._robot_models[0].nv
+
+    def _observe_all(self) -> np.ndarray:
+        qpos = self._state[:, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
+        qvel = self._state[:, _QPOS_OFFSET + self._nq : _QPOS_OFFSET + self._nq + self._nv]
+        return self._observe(np.arange(self.num_envs), qpos, qvel, self._last_sensors)
+
+    def _reset_rows(self, rows: torch.Tensor, given: Optional[TensorDictBase]) -> None:
+        """New map, start, heading and goal for ``rows``.
+
+        A ``"goal"`` in the reset input is used for the robots whose goal it changes; a robot whose
+        input goal equals its current one (torchrl carries the last goal into a partial reset) gets a
+        freshly sampled goal on its new map.
+        """
+        count = rows.numel()
+        map_index = self.maps.draw(count, self._generator)
+        self.maps.assign(rows, map_index)
+        start, goal = sample_start_and_goal(
+            self.map_pool, map_index, self.clearance, self._generator, min_goal_distance=self.min_goal_distance
+        )
+        goal = goal.to(self.device, torch.float32)
+        given_goal = None if given is None else given.get("goal", None)
+        if given_goal is not None:
+            given_goal = torch.as_tensor(given_goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2)[rows]
+            changed = (given_goal != self._goal[rows]).any(-1, keepdim=True)
+            goal = torch.where(changed, given_goal, goal)
+        heading = torch.rand(count, generator=self._generator, dtype=torch.float64) * 2.0 * math.pi - math.pi
+        self._goal[rows] = goal.to(self.device, torch.float32)
+        self._step_count[rows] = 0
+        for k in range(count):
+            row = int(rows[k])
+            model, data = self._map_model(int(map_index[k]))
+            self._robot_models[row] = model
+            scratch = self._thread_data[0]
+            mujoco.mj_resetData(model, scratch)
+            qpos = self._standing_qpos.copy()
+            qpos[0:2] = start[k].double().numpy()
+            yaw = float(heading[k])
+            qpos[3:7] = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+            scratch.qpos[:] = qpos
+            mujoco.mj_forward(model, scratch)
+            mujoco.mj_getState(model, scratch, self._state[row], _FULL_STATE)
+            self._last_sensors[row] = scratch.sensordata
+        state = self._state[rows.cpu().numpy()]
+        self._write_pose(rows, state[:, _QPOS_OFFSET : _QPOS_OFFSET + self._nq])
+
+    def _contact_and_fall(self, sensors: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per robot, over the physics steps of a period (``[N, steps, ...]``): did a non-foot robot
+        geom touch a wall or an obstacle, and did the torso drop below ``fall_height``."""
+        non_foot = sensors[:, :, self._contact_all] - sensors[:, :, self._contact_feet].sum(-1)
+        contact = (non_foot > 0.5).any(axis=1)
+        fell = (states[:, :, _QPOS_OFFSET + 2] < self.fall_height).any(axis=1)
+        return contact, fell
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(f"action must be [{self.num_envs}, {ACTION_DIM}], got shape {tuple(action.shape)}")
+        goal = tensordict.get("goal", None)
+        if goal is not None:
+            self._goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2).clone()
+        control = action.detach().to("cpu", torch.float64).clamp(-1.0, 1.0).numpy()
+        if not np.isfinite(control).all():
+            raise ValueError("action contains NaN or infinite values")
+        self._control[:] = control[:, None, :]
+        position_before = self._position.clone()
+        self._rollout.rollout(
+            self._robot_models, self._thread_data, self._state, self._control,
+            nstep=self.frame_skip, state=self._state_out, sensordata=self._sensor_out, skip_checks=True,
+        )
+        self._state[:] = self._state_out[:, -1]
+        self._last_sensors[:] = self._sensor_out[:, -1]
+        qpos = self._state[:, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
+        rows = torch.arange(self.num_envs, device=self.device)
+        self._write_pose(rows, qpos)
+        self._step_count += 1
+        observation = self._observation = self._observe_all()
+        contact, fell = self._contact_and_fall(self._sensor_out, self._state_out)
+        self._obstacle_contact, self._fell = contact, fell
+        reward = control_reward(self._goal, position_before, self._position)
+        if self.upright_weight:
+            up_z = 1.0 - 2.0 * (qpos[:, 4] ** 2 + qpos[:, 5] ** 2)  # torso z axis, world z component
+            reward = reward + self.upright_weight * torch.as_tensor(up_z, dtype=torch.float32, device=self.device).reshape(-1, 1)
+        collision = torch.as_tensor(contact | fell, device=self.device)
+        distance = torch.linalg.vector_norm(self._goal - self._position, dim=-1)
+        flags = episode_flags(distance, self.goal_radius, collision, self._step_count, self.max_episode_steps, self.terminate_on_goal)
+        out = self._output(observation, contact, fell)
+        out.set("reward", reward)
+        for key, value in flags.items():
+            out.set(key, value)
+        return out
+
+    # ------------------------------------------------------------------ rendering
+    def render_frame(self, index: int = 0, width: int = 480, height: int = 360, camera: str = "track") -> np.ndarray:
+        """RGB frame ``uint8 [height, width, 3]`` of robot ``index`` from MuJoCo's offscreen renderer.
+
+        Needs a GL backend (``MUJOCO_GL=egl`` or ``osmesa``); raises ``RuntimeError`` naming the
+        problem when none is available. :meth:`render` (top-down) works everywhere.
+        """
+        if not 0 <= int(index) < self.num_envs:
+            raise ValueError(f"index must be in [0, {self.num_envs}), got {index}")
+        model = self._robot_models[index]
+        data = mujoco.MjData(model)
+        mujoco.mj_setState(model, data, self._state[index], _FULL_STATE)
+        mujoco.mj_forward(model, data)
+        try:
+            renderer = mujoco.Renderer(model, height=height, width=width)
+        except Exception as exc:  # no GL context on this machine
+            raise RuntimeError(
+                f"MuJoCo's offscreen renderer is unavailable ({exc}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa "
+                "with that library installed, or use render() for the top-down view"
+            ) from exc
+        try:
+            renderer.update_scene(data, camera=camera)
+            return renderer.render().copy()
+        finally:
+            renderer.close()
+
+    def lidar_ranges(self) -> torch.Tensor:
+        """``[N, 16]`` LiDAR ranges in metres (the observation's last block times ``lidar_max_range``)."""
+        lidar = self._observation[:, OBSERVATION_BLOCKS["lidar"]] * self.lidar_max_range
+        return torch.as_tensor(lidar, dtype=torch.float32, device=self.device)
+
+    def render(self, index: int = 0, path=None, size: int = 448) -> np.ndarray:
+        """Top-down RGB ``uint8 [size, size, 3]`` of robot ``index``: map, pose, LiDAR, goal and ``path [L, 2]``.
+
+        Works everywhere (OpenCV drawing, :func:`dscrl.envs.render.render_top_down`); for a 3-D view
+        see :meth:`render_frame`.
+        """
+        from dscrl.envs.render import render_top_down
+
+        if not 0 <= int(index) < self.num_envs:
+            raise ValueError(f"index must be in [0, {self.num_envs}), got {index}")
+        m = int(self.maps.map_index[index])
+        heading = float(self._heading[index])
+        return render_top_down(
+            self.maps.mask[m].cpu().numpy(), self.maps.extent[m].cpu().numpy(),
+            position=self._position[index].cpu().numpy(), heading=heading, radius=ROBOT_RADIUS,
+            goal=self._goal[index].cpu().numpy(), goal_radius=self.goal_radius,
+            ray_angles=heading + self._beam_angles, ray_ranges=self.lidar_ranges()[index].cpu().numpy(),
+            path=path, size=size,
+        )
+
+    def close(self, *, raise_if_closed: bool = True):
+        rollout = getattr(self, "_rollout", None)
+        if rollout is not None:
+            rollout.close()
+            self._rollout = None
+        return super().close(raise_if_closed=raise_if_closed)
+
+
+class DoggoGymEnv(gymnasium.Env):
+    """One Doggo as a gymnasium env with numpy arrays (``gymnasium.make("dscrl/Doggo-v0")``).
+
+    Observation: a ``Dict`` with ``"observation"`` (the 74-D vector of :class:`DoggoEnv`),
+    ``"goal_obs"`` (goal in the robot frame, metres) and ``"goal"`` (world frame). Action:
+    ``Box(-1, 1, (12,))``, the 12 joint position commands. ``info`` carries ``goal_reached``,
+    ``collision``, ``obstacle_contact``, ``fell`` and ``position``. ``reset(options={"goal": (x, y)})``
+    sets the goal. Keyword arguments go to :class:`DoggoEnv` (``num_envs`` is 1, ``include_map`` is
+    off). ``render()`` returns the top-down RGB array (``render_mode="rgb_array"``).
+
+    Example:
+        >>> import gymnasium, dscrl.envs
+        >>> env = gymnasium.make("dscrl/Doggo-v0", num_maps=2, map_resolution=64)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["observation"].shape
+        (74,)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: Optional[str] = None, path_length: int = 100, **kwargs):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        kwargs["num_envs"] = 1
+        kwargs["include_map"] = False
+        kwargs.setdefault("num_threads", 1)
+        self.env = DoggoEnv(**kwargs)
+        self.render_mode = render_mode
+        self.path_length = int(path_length)
+        box = lambda n: gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
+        self.observation_space = gymnasium.spaces.Dict(
+            {"observation": box(OBSERVATION_DIM), "goal_obs": box(2), "goal": box(2)}
+        )
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        self._td = None
+        self._path: list[np.ndarray] = []
+
+    def _obs(self, td) -> dict:
+        return {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
+
+    def _info(self, td) -> dict:
+        return {
+            "goal_reached": bool(td["goal_reached"][0, 0]),
+            "collision": bool(td["collision"][0, 0]),
+            "obstacle_contact": bool(td["obstacle_contact"][0, 0]),
+            "fell": bool(td["fell"][0, 0]),
+            "position": td["position"][0].cpu().numpy(),
+        }
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.env.set_seed(seed)
+        td_in = None
+        if options and "goal" in options:
+            goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
+            td_in = TensorDict({"goal": goal}, batch_size=[1])
+        self._td = self.env.reset(td_in)
+        self._path = [self._td["position"][0].cpu().numpy()]
+        return self._obs(self._td), self._info(self._td)
+
+    def step(self, action):
+        if self._td is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        td = self._td.exclude("next").set("action", torch.as_tensor(action).reshape(1, ACTION_DIM))
+        nxt = self.env.step(td)["next"]
+        self._td = nxt
+        self._path = (self._path + [nxt["position"][0].cpu().numpy()])[-self.path_length:]
+        return (
+            self._obs(nxt),
+            float(nxt["reward"][0, 0]),
+            bool(nxt["terminated"][0, 0]),
+            bool(nxt["truncated"][0, 0]),
+            self._info(nxt),
+        )
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.env.render(0, path=np.asarray(self._path))
+
+    def close(self):
+        if not self.env.is_closed:
+            self.env.close()
