@@ -66,21 +66,38 @@ class PolarRangeTable:
         0.25
     """
 
-    def __init__(self, table: torch.Tensor, extent: torch.Tensor, max_range: float):
+    def __init__(self, table: torch.Tensor, extent: torch.Tensor, max_range: float, num_beams: int = 36):
         if table.ndim != 4 or table.shape[1] != table.shape[2]:
             raise ValueError(f"table must be [M, R, R, A], got shape {tuple(table.shape)}")
-        self.table = table
+        self.num_maps, self.resolution, _, self.num_angles = (int(s) for s in table.shape)
+        if int(num_beams) != num_beams or num_beams < 1 or self.num_angles % num_beams:
+            raise ValueError(f"num_beams must be a positive integer dividing num_angles={self.num_angles}, got {num_beams!r}")
+        self.num_beams = int(num_beams)
+        self.spacing = self.num_angles // self.num_beams
         self.extent = extent.to(device=table.device, dtype=torch.float32)
         self.max_range = float(max_range)
-        self.num_maps, self.resolution, _, self.num_angles = (int(s) for s in table.shape)
-        self._flat = table.reshape(-1)
+        # Stored phase-major: row (cell, phase p) holds directions p, p + spacing, p + 2 spacing, ...,
+        # i.e. exactly the beams of a robot whose heading snaps to a direction of phase p, in beam
+        # order up to a rotation. A cast then gathers four whole rows (the cells around the robot)
+        # instead of 4 x num_beams scattered entries.
+        m, r = self.num_maps, self.resolution
+        self._rows = (
+            table.reshape(m, r, r, self.num_beams, self.spacing).transpose(-1, -2).contiguous()
+            .reshape(m * r * r * self.spacing, self.num_beams)
+        )
+
+    @property
+    def table(self) -> torch.Tensor:
+        """The ranges as ``[M, R, R, A]``: direction ``a`` at world angle ``2 pi a / A``."""
+        m, r = self.num_maps, self.resolution
+        return self._rows.reshape(m, r, r, self.spacing, self.num_beams).transpose(-1, -2).reshape(m, r, r, self.num_angles)
 
     @property
     def device(self) -> torch.device:
         return self.table.device
 
     def to(self, device) -> "PolarRangeTable":
-        return PolarRangeTable(self.table.to(device), self.extent.to(device), self.max_range)
+        return PolarRangeTable(self.table.to(device), self.extent.to(device), self.max_range, self.num_beams)
 
     @classmethod
     def from_masks(
@@ -88,16 +105,20 @@ class PolarRangeTable:
         masks,
         extents,
         num_angles: int = 72,
+        num_beams: int = 36,
         max_range: float = 3.5,
         resolution: int | None = None,
+        oversample: int = 2,
         device=None,
     ) -> "PolarRangeTable":
         """Build the table of ``masks [M, H, W]`` (True = obstacle) over ``extents [M, 4]``.
 
         Args:
-            num_angles: directions in the table (even; a multiple of the beam count is best).
+            num_angles: directions in the table (even, a multiple of ``num_beams``); beams snap to them.
+            num_beams: beams over 360 degrees of the LiDAR the table serves.
             max_range: cap on the ranges, metres.
             resolution: cells per side of the table grid (default: the mask's width).
+            oversample: samples per mask pixel along each beam while building (finer = closer hits).
         """
         masks, extents = _check_masks_extents(masks, extents)
         if int(num_angles) != num_angles or num_angles < 2 or num_angles % 2:
@@ -110,8 +131,8 @@ class PolarRangeTable:
             raise ValueError(f"resolution must be >= 2 cells, got {resolution!r}")
         out = np.empty((num_maps, resolution, resolution, num_angles), np.float16)
         for m in range(num_maps):
-            out[m] = cls._build_one(masks[m], extents[m], num_angles, max_range, resolution)
-        return cls(torch.from_numpy(out).to(device or "cpu"), torch.from_numpy(extents).float(), max_range)
+            out[m] = cls._build_one(masks[m], extents[m], num_angles, max_range, resolution, oversample)
+        return cls(torch.from_numpy(out).to(device or "cpu"), torch.from_numpy(extents).float(), max_range, num_beams)
 
     @staticmethod
     def _build_one(mask: np.ndarray, extent: np.ndarray, num_angles: int, max_range: float, resolution: int, oversample: int = 2) -> np.ndarray:
@@ -127,7 +148,7 @@ class PolarRangeTable:
         cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
         occupancy = mask.astype(np.uint8)
         src = np.ascontiguousarray(occupancy)
-        columns = np.arange(size, dtype=np.float64)
+        columns_t = np.arange(size, dtype=np.int32)[:, None]
         grid_i, grid_j = np.mgrid[0:resolution, 0:resolution].astype(np.float64)
         table = np.empty((resolution, resolution, num_angles), np.float32)
         half_turn = num_angles // 2
@@ -157,12 +178,12 @@ class PolarRangeTable:
                 src, to_mask, (size, size), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT, borderValue=1,
             ).astype(bool)
-            # Ahead (+u): first obstacle sample at column >= k; the surface is half a sample before it.
-            ahead_idx = np.where(rotated, columns, np.float64(size + 1))
-            ahead = np.minimum.accumulate(ahead_idx[:, ::-1], axis=1)[:, ::-1]
-            # Behind (-u), the opposite direction, from the same resampled grid.
-            behind_idx = np.where(rotated, columns, np.float64(-size - 1))
-            behind = np.maximum.accumulate(behind_idx, axis=1)
+            # Scans run down axis 0 of the transposed grid (k first), which numpy vectorises over
+            # whole rows. Ahead (+u): first obstacle sample at k' >= k; the surface is half a
+            # sample before it. Behind (-u), the opposite direction, from the same grid.
+            occupied = rotated.T
+            ahead = np.minimum.accumulate(np.where(occupied, columns_t, np.int32(size + 1))[::-1], axis=0)[::-1].T
+            behind = np.maximum.accumulate(np.where(occupied, columns_t, np.int32(-size - 1)), axis=0).T
             # Back onto the table grid. Each table cell centre lands at a continuous rotated position
             # (k_f, r_f): take the nearest row and the first sample at or past k_f in the beam's
             # direction, and measure from k_f itself, so that only the mask's own rasterisation and
@@ -176,21 +197,12 @@ class PolarRangeTable:
             table[:, :, a + half_turn] = np.clip((k_f - behind[rows, k_behind] - 0.5) * step, 0.0, max_range)
         return table.astype(np.float16)
 
-    def ranges(
-        self,
-        map_index: torch.Tensor,
-        position: torch.Tensor,
-        heading: torch.Tensor,
-        num_beams: int = 36,
-    ) -> torch.Tensor:
+    def ranges(self, map_index: torch.Tensor, position: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
         """Ranges ``[N, num_beams]`` (metres, capped at ``max_range``) of robots on maps ``map_index [N]``.
 
         Beam ``k`` points at ``heading + 2 pi k / num_beams`` (beam 0 straight ahead, counter-clockwise),
-        cast from ``position [N, 2]`` (world frame).
+        cast from ``position [N, 2]`` (world frame); the heading snaps to the nearest table direction.
         """
-        if self.num_angles % num_beams:
-            raise ValueError(f"num_beams must divide the table's num_angles={self.num_angles}, got {num_beams}")
-        spacing = self.num_angles // num_beams
         extent = self.extent[map_index]
         res = self.resolution
         # Continuous table-cell coordinates of the robot, and the four cell centres around it.
@@ -204,12 +216,16 @@ class PolarRangeTable:
         # range is the range of a real ray; interpolating between directions would blend a hit and a
         # miss at every obstacle edge.
         direction = torch.remainder(torch.round(heading * (self.num_angles / (2.0 * math.pi))).long(), self.num_angles)
-        beam_offsets = torch.arange(0, self.num_angles, spacing, device=position.device)
-        directions = torch.remainder(direction.unsqueeze(-1) + beam_offsets, self.num_angles)
-        top_left = (((map_index * res + row0.long()) * res + col0.long()) * self.num_angles).unsqueeze(-1) + directions
-        row_stride = res * self.num_angles
-        flat = self._flat
+        phase = direction % self.spacing
+        shift = direction // self.spacing
+        top_left = (map_index * res + row0.long()) * res + col0.long()
+        corners = torch.tensor([0, 1, res, res + 1], device=position.device)
+        rows = (top_left.unsqueeze(-1) + corners) * self.spacing + phase.unsqueeze(-1)
+        values = self._rows.index_select(0, rows.reshape(-1)).view(-1, 4, self.num_beams).float()
         # Bilinear in position: exact for a planar surface, where the range is linear in position.
-        top = torch.lerp(flat[top_left].float(), flat[top_left + self.num_angles].float(), wc)
-        bottom = torch.lerp(flat[top_left + row_stride].float(), flat[top_left + row_stride + self.num_angles].float(), wc)
-        return torch.lerp(top, bottom, wr).clamp_(0.0, self.max_range)
+        top = torch.lerp(values[:, 0], values[:, 1], wc)
+        bottom = torch.lerp(values[:, 2], values[:, 3], wc)
+        ranges = torch.lerp(top, bottom, wr)
+        # Rotate the row into beam order: beam k is entry (shift + k) mod num_beams.
+        order = torch.remainder(torch.arange(self.num_beams, device=position.device) + shift.unsqueeze(-1), self.num_beams)
+        return ranges.gather(1, order).clamp_(0.0, self.max_range)

@@ -61,11 +61,31 @@ TURTLEBOT_MODELS = {
 OBSERVATION_POSE_DIM = 4
 
 
+_DEFAULT_POOLS: dict = {}
+
+
 def default_map_pool(preset: str = "turtlebot3", num_maps: int = 64, resolution: int = 224, seed: int = 0):
-    """A seeded pool of ``num_maps`` random layouts of ``preset`` (the env's default maps)."""
+    """A seeded pool of ``num_maps`` random layouts of ``preset`` (the env's default maps), cached per process."""
     from dscrl.maps import LayoutGenerator, MapPool
 
-    return MapPool.generate(LayoutGenerator.from_preset(preset), num_maps=num_maps, resolution=resolution, seed=seed, progress=False)
+    key = (preset, int(num_maps), int(resolution), int(seed))
+    if key not in _DEFAULT_POOLS:
+        _DEFAULT_POOLS[key] = MapPool.generate(
+            LayoutGenerator.from_preset(preset), num_maps=num_maps, resolution=resolution, seed=seed, progress=False
+        )
+    return _DEFAULT_POOLS[key]
+
+
+def lidar_table_for(pool, num_angles: int, num_beams: int, max_range: float, resolution: int, device) -> PolarRangeTable:
+    """The :class:`PolarRangeTable` of ``pool``, built once per pool and parameters (kept on the pool object)."""
+    cache = pool.__dict__.setdefault("_dscrl_lidar_tables", {})
+    key = (int(num_angles), int(num_beams), float(max_range), int(resolution), str(device))
+    if key not in cache:
+        cache[key] = PolarRangeTable.from_masks(
+            torch.as_tensor(pool.mask).cpu(), torch.as_tensor(pool.extent).cpu(), num_angles=num_angles,
+            num_beams=num_beams, max_range=max_range, resolution=resolution, device=device,
+        )
+    return cache[key]
 
 
 def unicycle_step(pose: torch.Tensor, linear: torch.Tensor, angular: torch.Tensor, dt: float) -> torch.Tensor:
@@ -173,10 +193,7 @@ class TurtleBotEnv(EnvBase):
         self.maps = RobotMaps(map_pool, num_envs, self.device, include_map=include_map)
         self.include_map = bool(include_map)
         height, width = self.maps.map_shape
-        self.lidar = PolarRangeTable.from_masks(
-            self.maps.mask.cpu(), self.maps.extent.cpu(), num_angles=lidar_directions, max_range=self.max_range,
-            resolution=lidar_resolution or width, device=self.device,
-        )
+        self.lidar = lidar_table_for(map_pool, lidar_directions, self.num_beams, self.max_range, lidar_resolution or width, self.device)
         self._sdf_flat = self.maps.sdf.reshape(-1)
 
         self._generator = torch.Generator()
@@ -248,7 +265,7 @@ class TurtleBotEnv(EnvBase):
     def lidar_ranges(self, pose: torch.Tensor | None = None) -> torch.Tensor:
         """Noise-free LiDAR ranges ``[N, num_beams]`` in metres; beam ``k`` at ``theta + 2 pi k / num_beams``."""
         pose = self.pose if pose is None else pose
-        return self.lidar.ranges(self.maps.map_index, pose[:, :2], pose[:, 2], self.num_beams)
+        return self.lidar.ranges(self.maps.map_index, pose[:, :2], pose[:, 2])
 
     def _observe(self, tensordict: TensorDictBase) -> None:
         pose = self.pose
