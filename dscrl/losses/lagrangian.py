@@ -138,7 +138,7 @@ class PIDLagrangian(nn.Module):
 
     def forward(self) -> torch.Tensor:
         """The current lambda (a detached scalar tensor)."""
-        return self.value.detach()
+        return self.value.detach().clone()
 
     def _clip(self, x: float) -> float:
         x = max(0.0, x)

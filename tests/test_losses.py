@@ -1,0 +1,220 @@
+"""The planner losses on a fixed batch from the real planner, task and signed distance field."""
+
+import warnings
+
+import pytest
+import torch
+
+from dscrl.losses import (
+    PIDLagrangian,
+    RewardMachineLoss,
+    RewardShapingLoss,
+    STLConstrainedPGLoss,
+)
+from dscrl.losses.toy import sample_plan_batch, toy_setup
+from dscrl.maps import SignedDistanceField
+
+LOSSES = (STLConstrainedPGLoss, RewardShapingLoss, RewardMachineLoss)
+
+
+@pytest.fixture(scope="module")
+def toy():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return toy_setup(batch=12, seed=3)
+
+
+def _trainable(planner):
+    return [p for p in planner.parameters() if p.requires_grad]
+
+
+def _grads(scalar, params):
+    grads = torch.autograd.grad(scalar, params, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g for g, p in zip(grads, params)]
+
+
+def _reference_phi_and_log_prob(planner, task, td, semantics="sound", temperature=10.0):
+    evaluated = planner.evaluate(td)
+    sdf = SignedDistanceField.from_field(td["map", "sdf"], td["map", "extent"])
+    phi = task.robustness(evaluated["plan"], sdf, semantics=semantics, temperature=temperature)
+    return phi, evaluated["plan_log_prob"]
+
+
+def test_loss_stl_gradient_equals_autograd_of_lambda_phi_and_is_nonzero(toy):
+    planner, task, td = toy
+    params = _trainable(planner)
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=2.5, semantics="sound", temperature=10.0)
+    got = _grads(loss(td)["loss_stl"], params)
+    phi, _ = _reference_phi_and_log_prob(planner, task, td)
+    expected = _grads(-(2.5 * phi).mean(), params)
+    total = sum(g.abs().sum() for g in got)
+    assert total > 0
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-7)
+
+
+def test_loss_pg_equals_hand_computed_score_function_estimator(toy):
+    planner, task, td = toy
+    params = _trainable(planner)
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=PIDLagrangian())
+    out = loss(td)
+    _, log_prob = _reference_phi_and_log_prob(planner, task, td)
+    reward = td["reward_h"]
+    hand = -(log_prob * (reward - reward.mean())).mean()
+    torch.testing.assert_close(out["loss_pg"], hand)
+    for g, e in zip(_grads(out["loss_pg"], params), _grads(hand, params)):
+        torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-7)
+
+
+class _SpyTask:
+    """The real task, recording whether phi was asked for on a plan that carries grad."""
+
+    def __init__(self, task):
+        self.task = task
+        self.calls_with_grad = 0
+
+    def __getattr__(self, name):
+        return getattr(self.task, name)
+
+    def robustness(self, plan, sdf, **kwargs):
+        self.calls_with_grad += int(plan.requires_grad)
+        return self.task.robustness(plan, sdf, **kwargs)
+
+
+def test_reward_shaping_gives_no_gradient_through_phi(toy):
+    planner, task, td = toy
+    params = _trainable(planner)
+    spy = _SpyTask(task)
+    loss = RewardShapingLoss(planner, spy, lagrangian=3.0, semantics="sound", temperature=10.0)
+    out = loss(td)
+    assert spy.calls_with_grad == 0
+    assert [k for k in out.keys() if k.startswith("loss_")] == ["loss_pg"]
+    # Its whole gradient is the score-function estimator of eq. (5) with phi a constant.
+    phi, log_prob = _reference_phi_and_log_prob(planner, task, td)
+    shaped = td["reward_h"] + 3.0 * phi.detach()
+    hand = -(log_prob * (shaped - shaped.mean())).mean()
+    torch.testing.assert_close(out["loss_pg"], hand)
+    for g, e in zip(_grads(out["loss_pg"], params), _grads(hand, params)):
+        torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-7)
+
+
+def test_ours_sends_phi_gradient_but_baselines_do_not(toy):
+    planner, task, td = toy
+    spies = {cls: _SpyTask(task) for cls in LOSSES}
+    for cls, spy in spies.items():
+        cls(planner, spy, lagrangian=1.0)(td)
+    assert spies[STLConstrainedPGLoss].calls_with_grad == 1
+    assert spies[RewardShapingLoss].calls_with_grad == 0
+    assert spies[RewardMachineLoss].calls_with_grad == 0
+
+
+def test_logged_statistics_use_exact_semantics(toy):
+    planner, task, td = toy
+    sdf = SignedDistanceField.from_field(td["map", "sdf"], td["map", "extent"])
+    exact = task.robustness(td["plan"], sdf, semantics="exact")
+    for cls in LOSSES:
+        out = cls(planner, task, lagrangian=0.5, semantics="logsumexp")(td)
+        torch.testing.assert_close(out["robustness"], exact.mean())
+        torch.testing.assert_close(out["satisfaction"], (exact > 0).float().mean())
+        torch.testing.assert_close(out["violation"], torch.relu(-exact).mean())
+        assert float(out["lambda"]) == 0.5
+
+
+def test_renamed_keys_give_the_same_losses(toy):
+    planner, task, td = toy
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=1.0)
+    reference = loss(td)
+    renamed = td.clone()
+    renamed.rename_key_("reward_h", "control_feedback")
+    renamed.rename_key_(("map", "sdf"), "distance_field")
+    renamed.rename_key_("plan_noise", ("planner", "noise"))
+    loss.set_keys(reward_h="control_feedback", map_sdf="distance_field", plan_noise=("planner", "noise"))
+    out = loss(renamed)
+    for key in ("loss_pg", "loss_stl", "robustness", "satisfaction"):
+        torch.testing.assert_close(out[key], reference[key])
+    with pytest.raises(KeyError, match="noise"):
+        loss(td)
+
+
+def test_learned_baseline_trains_only_itself_through_loss_baseline(toy):
+    planner, task, td = toy
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=1.0, baseline="learned")
+    out = loss(td)
+    assert "loss_baseline" in out.keys()
+    baseline_params = list(loss.baseline_network.parameters())
+    assert sum(g.abs().sum() for g in _grads(out["loss_baseline"], baseline_params)) > 0
+    assert all(g.abs().sum() == 0 for g in _grads(out["loss_baseline"], _trainable(planner)))
+
+
+def test_lagrangian_state_is_in_the_loss_state_dict(toy):
+    planner, task, _ = toy
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=PIDLagrangian(kp=1.0, ki=0.5))
+    for cost in (0.3, 0.6):
+        loss.lagrangian.update(cost)
+    state = loss.state_dict()
+    assert "lagrangian.value" in state and "lagrangian.integral" in state
+    fresh = STLConstrainedPGLoss(planner, task, lagrangian=PIDLagrangian(kp=1.0, ki=0.5))
+    fresh.load_state_dict(state)
+    assert float(fresh.lagrangian.value) == float(loss.lagrangian.value) != 1.0
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(semantics="fuzzy"), "semantics"),
+    (dict(baseline="median"), "baseline"),
+    (dict(temperature=0.0), "temperature"),
+])
+def test_bad_settings_are_named(toy, kwargs, word):
+    planner, task, _ = toy
+    for cls in LOSSES:
+        with pytest.raises(ValueError, match=word):
+            cls(planner, task, **kwargs)
+
+
+def test_wrong_planner_or_task_is_named(toy):
+    planner, task, _ = toy
+    with pytest.raises(TypeError, match="evaluate"):
+        STLConstrainedPGLoss(torch.nn.Linear(2, 2), task)
+    with pytest.raises(TypeError, match="robustness"):
+        STLConstrainedPGLoss(planner, object())
+
+
+def _train(loss_cls, steps=4, seed=0):
+    """The recipe a user writes; only ``loss_cls`` differs between the three runs."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        planner, task, _ = toy_setup(batch=8, seed=seed)
+    loss = loss_cls(planner, task, lagrangian=PIDLagrangian(kp=1.0, ki=0.2), semantics="sound",
+                    temperature=10.0, baseline="mean")
+    optimiser = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    torch.manual_seed(seed)
+    history = []
+    for _ in range(steps):
+        batch = sample_plan_batch(planner, planner.toy_world, 8)
+        out = loss(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimiser.zero_grad()
+        total.backward()
+        optimiser.step()
+        loss.lagrangian.update(out["violation"])
+        history.append(out.detach())
+    return planner, loss, history
+
+
+def test_swapping_the_loss_class_changes_nothing_else():
+    runs = {cls: _train(cls) for cls in LOSSES}
+    logged = {cls: {k for k in h[0].keys() if not k.startswith(("loss_", "rm_"))} for cls, (_, _, h) in runs.items()}
+    common = {"lambda", "robustness", "satisfaction", "violation"}
+    for cls, keys in logged.items():
+        assert common <= keys, cls
+    first = {cls: h[0] for cls, (_, _, h) in runs.items()}
+    # Same seed, same first batch: every loss saw the same plans before its first step.
+    ref = first[STLConstrainedPGLoss]
+    for cls in LOSSES:
+        torch.testing.assert_close(first[cls]["robustness"], ref["robustness"])
+        torch.testing.assert_close(first[cls]["reward_h"], ref["reward_h"])
+    for cls, (planner, loss, history) in runs.items():
+        assert all(torch.isfinite(h["loss_pg"]) for h in history), cls
+        assert int(loss.lagrangian.num_updates) == len(history)
+    # The three objectives train the planner differently.
+    finals = [torch.cat([p.detach().flatten() for p in _trainable(runs[cls][0])]) for cls in LOSSES]
+    assert not torch.allclose(finals[0], finals[1]) and not torch.allclose(finals[0], finals[2])
