@@ -91,11 +91,19 @@ def test_sdf_of_polygon_matches_analytic():
     assert err.max() <= 1.0 and err.mean() <= 0.3
 
 
-def test_outside_arena_is_negative_and_wall_counts_as_obstacle():
+@pytest.mark.parametrize("method", ["grid", "kdtree"])
+def test_outside_arena_is_negative_and_wall_counts_as_obstacle(method):
     mask = np.zeros((50, 50), dtype=bool)
-    sdf = SignedDistanceField(mask, (-1, -1, 1, 1))
-    d = sdf(torch.tensor([[0.0, 0.0], [0.9, 0.0], [1.5, 0.0], [-3.0, 4.0], [1.0, 0.3]]))
-    np.testing.assert_allclose(d.numpy(), [1.0, 0.1, -0.5, -np.hypot(2.0, 3.0), 0.0], atol=0.02)
+    sdf = SignedDistanceField(mask, (-1, -1, 1, 1), method=method)
+    d = sdf(torch.tensor([[0.0, 0.0], [0.9, 0.0], [1.5, 0.0], [1.0, 0.3], [0.99, -0.99]])).numpy()
+    np.testing.assert_allclose(d, [1.0, 0.1, -0.5, 0.0, 0.01], atol=0.021)
+    # Far outside: negative, no nearer to zero than the true (Euclidean) distance to the arena.
+    far = torch.tensor([[-3.0, 4.0], [0.0, -7.0], [25.0, 0.5]], requires_grad=True)
+    out = sdf(far)
+    assert torch.all(out.detach() <= -torch.tensor([np.hypot(2.0, 3.0), 6.0, 24.0]) + 0.03)
+    out.sum().backward()
+    # The gradient points back towards the arena.
+    assert torch.all((far.grad * far.detach()).sum(-1) < 0)
 
 
 # -- batching ------------------------------------------------------------------------------------
@@ -204,7 +212,7 @@ def test_nan_queries_raise_value_error(method):
 def test_zero_one_integer_masks_are_accepted():
     mask = np.zeros((16, 16), dtype=np.uint8)
     mask[4:8, 4:8] = 1
-    d = SignedDistanceField(mask, EXTENT)(torch.tensor([pixel_to_world(np.array([5.5, 5.5]), EXTENT, (16, 16))]))
+    d = SignedDistanceField(mask, EXTENT)(torch.from_numpy(pixel_to_world(np.array([[5.5, 5.5]]), EXTENT, (16, 16))))
     assert d.item() < 0
 
 

@@ -56,7 +56,7 @@ class MapPool:
         masks = np.stack([layout.rasterize(resolution) for layout in layouts])
         extents = np.array([layout.extent for layout in layouts], dtype=np.float64)
         starts = np.array([layout.start for layout in layouts], dtype=np.float64)
-        sdf = SignedDistanceField(masks, extents).field
+        sdf = SignedDistanceField(masks, extents).field.contiguous()
         return cls(torch.from_numpy(masks), sdf, extents, starts, layouts=layouts)
 
     @classmethod

@@ -16,6 +16,12 @@ with two methods:
 Outline pixel centres lie half a pixel beyond the rasterised boundary, so both methods subtract
 half a pixel from the pixel-centre distance; the zero level set then lies on the pixel edges
 between obstacle and free cells.
+
+Outside the arena: the grid method keeps the field with a one-pixel ring of wall around it (so the
+zero crossing lies exactly on the arena's edge) and continues it beyond with the L1 distance past
+the ring, so every point outside is negative and still has a gradient pointing back in. This
+costs a few element-wise operations on top of the single ``grid_sample``; nothing else runs per
+query.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .transforms import check_extent, check_square_cells, pixel_to_world, world_to_grid, world_to_pixel
+from .transforms import check_extent, check_square_cells, grid_affine, pixel_to_world, world_to_pixel
 
 __all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance"]
 
@@ -71,21 +77,30 @@ def as_mask_batch(mask, name: str = "mask") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+# Half a pixel is the offset from a pixel centre to the cell edge. Inside convex obstacles the
+# bilinear interpolation of the (convex) field -depth and the pixel-centre sampling both make the
+# depth come out short: on random turtlebot3 layouts the mean signed error inside is +0.2 px with
+# an offset of 0.5 (up to +1.05 px at the deepest points), and 0.35 centres it (max 0.9 px). The
+# zero crossing then lies 0.07 px into the free cell, on the safe side for obstacle avoidance.
+_FREE_OFFSET = 0.5
+_INSIDE_OFFSET = 0.35
+
+
 def signed_distance_grid(mask: np.ndarray) -> np.ndarray:
     """Signed distance in **pixels** at every pixel centre of one mask ``[H, W]`` (eq. 7 on the grid).
 
     The map is padded with a ring of obstacle so the arena wall counts as obstacle. Exact
     Euclidean transforms (``cv2.DIST_MASK_PRECISE``) give the distance from each free centre to
-    the nearest obstacle centre and from each obstacle centre to the nearest free centre; half a
-    pixel is taken off each so the zero crossing lies on the cell edges.
+    the nearest obstacle centre and from each obstacle centre to the nearest free centre; about
+    half a pixel is taken off each so the zero crossing lies on the cell edges.
     """
     padded = np.pad(mask, 1, constant_values=True)
     free = (~padded).astype(np.uint8)
     outside = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     if mask.any():
         inside = cv2.distanceTransform(padded.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-        return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float32)
-    return (outside - 0.5).astype(np.float32)
+        return np.where(mask, _INSIDE_OFFSET - inside, outside - _FREE_OFFSET).astype(np.float32)
+    return (outside - _FREE_OFFSET).astype(np.float32)
 
 
 def box_signed_distance(points: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
@@ -171,11 +186,35 @@ class SignedDistanceField:
         self.method = method
         self.check_finite = check_finite
         self._mask = torch.from_numpy(masks).to(device)
-        self.field = torch.from_numpy(field).to(device=device, dtype=dtype)
-        self.extent = torch.as_tensor(np.ascontiguousarray(extents), dtype=dtype, device=device)
+        self._set(
+            torch.from_numpy(field).to(device=device, dtype=dtype),
+            torch.as_tensor(np.ascontiguousarray(extents), dtype=dtype, device=device),
+        )
         self._trees = None
         if method == "kdtree":
             self._build_trees(masks, extents)
+
+    def _set(self, field: torch.Tensor, extent: torch.Tensor) -> None:
+        """Store the field with its wall ring and the grid transform of the ringed extent."""
+        self.extent = extent
+        cell = ((extent[:, 2:] - extent[:, :2]) / torch.tensor(field.shape[-1:-3:-1], dtype=extent.dtype, device=extent.device))
+        # The ring pixel beyond each edge is wall: the edge value continued one pixel outward.
+        ringed = F.pad(field.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
+        step = cell.mean(-1)[:, None]
+        ringed[:, 0, 0, :] -= step
+        ringed[:, 0, -1, :] -= step
+        ringed[:, 0, :, 0] -= step
+        ringed[:, 0, :, -1] -= step
+        self._ringed = ringed.contiguous()
+        ringed_extent = torch.cat((extent[:, :2] - cell, extent[:, 2:] + cell), dim=-1)
+        self._scale, self._offset = grid_affine(ringed_extent)
+        # Metres per grid unit, to continue the field beyond the ring: [B, 1, 2].
+        self._half_size = (0.5 * (ringed_extent[:, 2:] - ringed_extent[:, :2])).unsqueeze(1)
+
+    @property
+    def field(self) -> torch.Tensor:
+        """Signed distance at every pixel centre, metres, ``[B, H, W]``."""
+        return self._ringed[:, 0, 1:-1, 1:-1]
 
     # -- construction ----------------------------------------------------------------------------
 
@@ -202,8 +241,7 @@ class SignedDistanceField:
         self.method = "grid"
         self.check_finite = check_finite
         self._mask = None
-        self.field = field
-        self.extent = extent.contiguous()
+        self._set(field, extent.contiguous())
         self._trees = None
         return self
 
@@ -245,8 +283,7 @@ class SignedDistanceField:
         """A copy with :attr:`field` and :attr:`extent` moved/cast like ``torch.Tensor.to``."""
         other = self.__class__.__new__(self.__class__)
         other.__dict__.update(self.__dict__)
-        other.field = self.field.to(*args, **kwargs)
-        other.extent = self.extent.to(*args, **kwargs)
+        other._set(self.field.to(*args, **kwargs), self.extent.to(*args, **kwargs))
         if self._mask is not None:
             other._mask = self._mask.to(device=other.field.device)
         return other
@@ -257,8 +294,7 @@ class SignedDistanceField:
             index = slice(index, index + 1 if index != -1 else None)
         other = self.__class__.__new__(self.__class__)
         other.__dict__.update(self.__dict__)
-        other.field = self.field[index]
-        other.extent = self.extent[index]
+        other._set(self.field[index], self.extent[index])
         if self._mask is not None:
             other._mask = self._mask[torch.as_tensor(index).cpu() if isinstance(index, torch.Tensor) else index]
         if self._trees is not None:
@@ -298,11 +334,15 @@ class SignedDistanceField:
         points = torch.as_tensor(points)
         if not points.is_floating_point():
             points = points.to(self.field.dtype)
-        if self.check_finite and torch.isnan(points).any():
-            raise ValueError(
-                f"points contain NaN ({int(torch.isnan(points).any(-1).sum())} of "
-                f"{points[..., 0].numel()} queries): expected finite world coordinates"
-            )
+        # One reduction, no full-size temporary: a NaN or inf anywhere makes the sum non-finite.
+        if self.check_finite and not torch.isfinite(points.sum()):
+            bad = ~torch.isfinite(points).all(-1)
+            if bad.any():
+                kind = "NaN" if torch.isnan(points).any() else "inf"
+                raise ValueError(
+                    f"points contain {kind} ({int(bad.sum())} of {bad.numel()} queries, first at index "
+                    f"{tuple(int(v) for v in bad.nonzero()[0])}): expected finite world coordinates"
+                )
         flat, out_shape = self._batched(points)
         if self.method == "grid":
             dist = self._grid(flat)
@@ -311,14 +351,18 @@ class SignedDistanceField:
         return dist.reshape(out_shape)
 
     def _grid(self, points: torch.Tensor) -> torch.Tensor:
-        points = points.to(device=self.field.device, dtype=self.field.dtype)
-        grid = world_to_grid(points, self.extent).unsqueeze(2)  # [B, N, 1, 2]
+        points = points.to(device=self._ringed.device, dtype=self._ringed.dtype)
+        grid = torch.addcmul(self._offset, points, self._scale)  # [B, N, 2] in grid_sample units
         sampled = F.grid_sample(
-            self.field.unsqueeze(1), grid, mode="bilinear", padding_mode="border", align_corners=False
+            self._ringed, grid.unsqueeze(2), mode="bilinear", padding_mode="border", align_corners=False
         )[:, 0, :, 0]
-        # Between the outermost pixel centres and the wall the field is held constant by the border
-        # padding; the analytic wall distance takes over there and outside the arena.
-        return torch.minimum(sampled, box_signed_distance(points, self.extent))
+        # Beyond the wall ring the border value is continued by the L1 distance past it; one cheap
+        # reduction tells whether any query is out there (usually none is).
+        low, high = torch.aminmax(grid)
+        if low < -1.0 or high > 1.0:
+            beyond = grid.abs().sub_(1.0).clamp_(min=0.0)
+            sampled = sampled - (beyond * self._half_size).sum(-1)
+        return sampled
 
     def _kdtree(self, points: torch.Tensor) -> torch.Tensor:
         points = points.to(dtype=self.field.dtype)
@@ -344,4 +388,5 @@ class SignedDistanceField:
         # Autograd sees ||g - p|| with p fixed: the gradient is (g - p) / ||g - p||.
         dist = torch.linalg.vector_norm(points - target, dim=-1)
         half_cell = 0.5 * self.cell_size.to(device=device, dtype=points.dtype)[:, None]
+        # Outside the arena everything is obstacle: the wall distance bounds the outline distance.
         return torch.minimum(sign * (dist - half_cell), box_signed_distance(points, self.extent.to(device)))

@@ -26,6 +26,7 @@ __all__ = [
     "world_to_pixel",
     "pixel_to_world",
     "world_to_grid",
+    "grid_affine",
     "pixel_centres",
     "check_extent",
     "cell_size",
@@ -116,17 +117,34 @@ def pixel_to_world(pixels: ArrayLike, extent: ArrayLike, shape: Sequence[int]) -
     return _stack(x, y, pixels)
 
 
-def world_to_grid(points: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
-    """World ``(x, y)`` -> ``torch.nn.functional.grid_sample`` coordinates (``align_corners=False``).
+def grid_affine(extent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(scale, offset)`` with ``grid = points * scale + offset`` the grid_sample coordinates of world points.
 
-    grid_sample's ``(-1, -1)`` is the top-left corner of the top-left pixel and its first grid
-    coordinate indexes columns, so this is :func:`world_to_pixel` rescaled: ``u = 2 (j + 0.5) / W - 1``,
-    ``v = 2 (i + 0.5) / H - 1``, which no longer depends on ``H`` and ``W``.
+    ``torch.nn.functional.grid_sample`` (``align_corners=False``) puts ``(-1, -1)`` at the top-left
+    corner of the top-left pixel and reads ``(column, row)``, so this is :func:`world_to_pixel`
+    rescaled: ``u = 2 (j + 0.5) / W - 1``, ``v = 2 (i + 0.5) / H - 1``, independent of ``H`` and ``W``.
+    ``extent [4]`` gives ``[1, 2]`` tensors, ``[B, 4]`` gives ``[B, 1, 2]`` (to broadcast against ``[B, N, 2]``).
     """
-    xmin, ymin, xmax, ymax = _split_extent(extent, points)
-    u = (points[..., 0] - xmin) * (2.0 / (xmax - xmin)) - 1.0
-    v = (ymax - points[..., 1]) * (2.0 / (ymax - ymin)) - 1.0
-    return torch.stack((u, v), dim=-1)
+    lo, hi = extent[..., :2], extent[..., 2:]
+    size = hi - lo
+    sign = torch.tensor([1.0, -1.0], dtype=extent.dtype, device=extent.device)
+    scale = 2.0 * sign / size
+    # u = 2 (x - xmin) / w - 1 and v = 2 (ymax - y) / h - 1.
+    anchor = torch.stack((lo[..., 0], hi[..., 1]), dim=-1)
+    offset = -anchor * scale - 1.0
+    return scale.unsqueeze(-2), offset.unsqueeze(-2)
+
+
+def world_to_grid(points: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+    """World ``(x, y)`` -> ``grid_sample`` coordinates (``align_corners=False``); see :func:`grid_affine`.
+
+    ``points [B, N, 2]`` with ``extent [B, 4]``, or ``points [N, 2]`` with ``extent [4]``.
+    """
+    extent = torch.as_tensor(extent, dtype=points.dtype, device=points.device)
+    scale, offset = grid_affine(extent)
+    if extent.ndim == 1:
+        scale, offset = scale[0], offset[0]
+    return torch.addcmul(offset, points, scale)
 
 
 def pixel_centres(extent, shape: Sequence[int]) -> np.ndarray:

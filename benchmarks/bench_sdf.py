@@ -1,0 +1,105 @@
+"""Benchmark of dscrl.maps.SignedDistanceField: kdtree (eq. 9) versus grid, speed and accuracy.
+
+One million uniformly random queries on a 224 x 224 mask of a ten-obstacle turtlebot3 layout
+(circles and rectangles, so the analytic field is exact), forward and forward + backward, for
+``method="kdtree"`` (scikit-learn KD-tree over outline pixels) and ``method="grid"`` (bilinear
+``grid_sample`` on an exact distance transform). Also the raw scikit-learn ``KDTree.query``
+throughput on the same outline as the peer figure, and the error of each method against the
+analytic signed distance in pixels.
+
+Target (issue 3): grid throughput >= 50 x kdtree, mean error <= 0.3 px.
+
+Run:  python benchmarks/bench_sdf.py [--queries 1000000] [--repeats 3] [--batch 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from dscrl.maps import LayoutGenerator, SignedDistanceField
+from dscrl.maps.sdf import _outline_points
+from dscrl.maps.transforms import world_to_pixel
+
+
+def best_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--queries", type=int, default=1_000_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--resolution", type=int, default=224)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    gen = LayoutGenerator.from_preset("turtlebot3", shapes=("circle", "rectangle"))
+    layout = gen.sample(np.random.default_rng(0))
+    mask = layout.rasterize(args.resolution)
+    extent = layout.extent
+    cell = (extent[2] - extent[0]) / args.resolution
+    rng = np.random.default_rng(1)
+    points_np = rng.uniform(extent[:2], extent[2:], size=(args.queries, 2))
+    truth = layout.signed_distance(points_np)
+    points = torch.from_numpy(points_np).float()
+
+    print(f"mask {mask.shape}, {len(layout.obstacles)} obstacles, {args.queries:,} queries, "
+          f"torch threads {torch.get_num_threads()}, device {args.device}")
+
+    # Peer: scikit-learn's KD-tree query alone on the same outline pixels.
+    from sklearn.neighbors import KDTree
+
+    obstacle_outline, _ = _outline_points(mask)
+    tree = KDTree(obstacle_outline)
+    ij = world_to_pixel(points_np, extent, mask.shape)
+    t_peer = best_time(lambda: tree.query(ij, k=1), max(1, args.repeats - 1))
+    print(f"peer sklearn KDTree.query:           {args.queries / t_peer / 1e6:8.2f} M queries/s")
+
+    results = {}
+    for method in ("kdtree", "grid"):
+        sdf = SignedDistanceField(mask, extent, method=method).to(args.device)
+        p = points.to(args.device)
+        sync = torch.cuda.synchronize if p.is_cuda else (lambda: None)
+
+        def forward():
+            with torch.no_grad():
+                sdf(p)
+            sync()
+
+        def forward_backward():
+            q = p.clone().requires_grad_(True)
+            sdf(q).sum().backward()
+            sync()
+
+        reps = max(1, args.repeats - 1) if method == "kdtree" else args.repeats
+        t_fwd = best_time(forward, reps)
+        t_bwd = best_time(forward_backward, reps)
+        with torch.no_grad():
+            err = np.abs(sdf(p).double().cpu().numpy() - truth) / cell
+        results[method] = (t_fwd, t_bwd, err)
+        print(f"{method:6s} forward:                      {args.queries / t_fwd / 1e6:8.2f} M queries/s")
+        print(f"{method:6s} forward + backward:           {args.queries / t_bwd / 1e6:8.2f} M queries/s")
+        print(f"{method:6s} error vs analytic: mean {err.mean():.3f} px, max {err.max():.3f} px, "
+              f"p99 {np.quantile(err, 0.99):.3f} px")
+
+    kd, grid = results["kdtree"], results["grid"]
+    print(f"grid / kdtree throughput: forward {kd[0] / grid[0]:.0f}x, forward + backward {kd[1] / grid[1]:.0f}x")
+    print(f"grid / sklearn KDTree.query alone: forward {t_peer / grid[0]:.0f}x")
+    ok = kd[0] / grid[0] >= 50 and grid[2].mean() <= 0.3
+    print(f"target (grid >= 50x kdtree forward, mean error <= 0.3 px): {'met' if ok else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()
