@@ -138,6 +138,8 @@ class TurtleBotEnv(EnvBase):
     """
 
     batch_locked = True
+    # ``reset(td, set_state=True)`` honours a ``"goal"`` in ``td`` (torchrl's deterministic-reset switch).
+    _supports_set_state = True
 
     def __init__(
         self,
@@ -295,7 +297,7 @@ class TurtleBotEnv(EnvBase):
 
     # -- torchrl ---------------------------------------------------------------------------------
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         if reset is None:
             env_ids = torch.arange(self.num_envs, device=self.device)
@@ -307,7 +309,7 @@ class TurtleBotEnv(EnvBase):
             start, goal = sample_start_and_goal(
                 self.map_pool, map_index.to(self.map_pool.sdf.device), self.robot_radius + 0.02, self._generator, self.min_goal_distance,
             )
-            given_goal = tensordict.get("goal", None) if tensordict is not None else None
+            given_goal = tensordict.get("goal", None) if (tensordict is not None and set_state) else None
             if given_goal is not None:
                 goal = given_goal.to(self.device)[env_ids]
             heading = (torch.rand(env_ids.numel(), generator=self._generator) * 2.0 - 1.0) * math.pi
