@@ -75,7 +75,7 @@ class _DecoderLayer(nn.Module):
     """Pre-norm transformer decoder layer (self-attention over steps, cross-attention to the map).
 
     Written out (rather than ``nn.TransformerDecoderLayer``) so the map's keys and values are
-    projected once per *map* and broadcast to every start on it: 1024 starts on one map cost one
+    projected once per *map* and shared by every start on it: 1024 starts on one map cost one
     projection, not 1024.
     """
 
@@ -102,11 +102,12 @@ class _DecoderLayer(nn.Module):
         q, k, v = self.qkv_self(self.norm_self(x)).chunk(3, dim=-1)
         a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
         x = x + self.out_self(a.transpose(1, 2).reshape(b, t, d))
-        k, v = self.kv_cross(memory).chunk(2, dim=-1)        # [1 or B, N, d]
-        k, v = self._heads(k), self._heads(v)
-        if k.shape[0] != b:
-            k, v = k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1)
-        a = F.scaled_dot_product_attention(self._heads(self.q_cross(self.norm_cross(x))), k, v)
+        # Rows are grouped map-major: memory has M maps, row b uses map b // (B / M). Cross-attention
+        # treats queries independently, so the B / M rows of a map become one long query sequence.
+        m = memory.shape[0]
+        k, v = self.kv_cross(memory).chunk(2, dim=-1)        # [M, N, d]
+        q = self.q_cross(self.norm_cross(x)).reshape(m, (b // m) * t, d)
+        a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
         x = x + self.out_cross(a.transpose(1, 2).reshape(b, t, d))
         return x + self.ff(self.norm_ff(x))
 
@@ -127,6 +128,9 @@ class PlanningPolicy(TensorDictModuleBase):
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
+
+    Optional in key: ``("map", "embedding")`` ``[B, N, C]``, the frozen encoder's output
+    (:meth:`encode_maps`) precomputed per map; when present the encoder is skipped.
 
     Out keys: ``"plan"`` ``[B, T+1, 2]`` (``plan[:, 0] == x0``), ``"plan_loc"``, ``"plan_scale"``,
     ``"plan_noise"``, ``"plan_pretanh"`` (``u = loc + scale * noise``) ``[B, T, 2]`` and
@@ -210,21 +214,36 @@ class PlanningPolicy(TensorDictModuleBase):
             return False
         return bool((mask == mask[:1]).all())
 
-    def map_tokens(self, mask: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
-        """Projected map tokens ``[1 or B, N, d_model]``; one encoding when all rows share a map."""
+    def encode_maps(self, mask: torch.Tensor, extent: torch.Tensor | None = None) -> torch.Tensor:
+        """Map embedding ``E`` ``[1 or B, N, C]`` from the encoder; one encoding when all rows share a map.
+
+        With a frozen encoder ``E`` is a constant of the map: a training loop may compute it once
+        per map and pass it as ``("map", "embedding")`` to skip the encoder.
+        """
+        if extent is None:
+            extent = torch.zeros(mask.shape[0], 4)
         one = self.same_map if self.same_map is not None else self._is_one_map(mask, extent)
         m = mask[:1] if one else mask
         if self.encoder.frozen:
             with torch.no_grad():
-                tokens = self.encoder(m)
-        else:
-            tokens = self.encoder(m)
-        return self.token_proj(tokens) + self.token_pos
+                return self.encoder(m)
+        return self.encoder(m)
 
-    def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor):
-        """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``."""
+    def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
+                            embedding: torch.Tensor | None = None):
+        """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``.
+
+        ``embedding`` (optional, frozen encoder only): ``[M, N, C]`` for M maps with B a multiple
+        of M, rows grouped map-major (row b on map ``b // (B / M)``); each map's keys and values
+        are then computed once for its B / M starts.
+        """
         self._check_inputs(mask, extent, x0)
-        memory = self.map_tokens(mask, extent)
+        if embedding is None or not self.encoder.frozen:
+            embedding = self.encode_maps(mask, extent)
+        if x0.shape[0] % embedding.shape[0]:
+            raise ValueError(f"embedding holds {embedding.shape[0]} maps, which does not divide the batch "
+                             f"of {x0.shape[0]} starts (rows must be grouped map-major)")
+        memory = self.token_proj(embedding) + self.token_pos
         lo, hi = extent[:, :2], extent[:, 2:]
         x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
         x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
@@ -255,12 +274,12 @@ class PlanningPolicy(TensorDictModuleBase):
         mask = td.get(self.in_keys[0])
         extent = td.get(self.in_keys[1]).to(torch.float32)
         x0 = td.get(self.in_keys[2]).to(torch.float32)
-        return mask, extent, x0
+        return mask, extent, x0, td.get(("map", "embedding"), None)
 
     # ------------------------------------------------------------------ TensorDict API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        mask, extent, x0 = self._read(tensordict)
-        loc, scale = self.distribution_params(mask, extent, x0)
+        mask, extent, x0, embedding = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding)
         if interaction_type() in _DETERMINISTIC:
             noise = torch.zeros_like(loc)
         else:
@@ -282,8 +301,8 @@ class PlanningPolicy(TensorDictModuleBase):
         ``"plan_log_prob"`` - the log-probability of the *stored* plan, read from
         ``"plan_pretanh"`` (or, if absent, recovered from ``"plan"`` by atanh, clamped).
         """
-        mask, extent, x0 = self._read(tensordict)
-        loc, scale = self.distribution_params(mask, extent, x0)
+        mask, extent, x0, embedding = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding)
         noise = tensordict.get("plan_noise")
         stored = tensordict.get("plan_pretanh", None)
         if stored is None:
@@ -295,6 +314,18 @@ class PlanningPolicy(TensorDictModuleBase):
             "plan_loc": loc, "plan_scale": scale,
             "plan_log_prob": tanh_deviation_log_prob(stored.detach(), loc, scale, self.delta_g),
         }, batch_size=tensordict.batch_size)
+
+    def sample(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
+               embedding: torch.Tensor | None = None, deterministic: bool = False) -> TensorDict:
+        """The forward pass on tensors, with grad; ``embedding`` may hold fewer maps than rows
+        (see :meth:`distribution_params`) - how a training loop draws several starts per map cheaply."""
+        loc, scale = self.distribution_params(mask, extent, x0, embedding)
+        noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
+        pre_tanh = loc + scale * noise
+        return TensorDict({"plan": self.plan_from_pretanh(x0, pre_tanh), "plan_loc": loc, "plan_scale": scale,
+                           "plan_noise": noise, "plan_pretanh": pre_tanh,
+                           "plan_log_prob": tanh_deviation_log_prob(pre_tanh, loc, scale, self.delta_g)},
+                          batch_size=[x0.shape[0]])
 
     # ------------------------------------------------------------------ convenience
     @torch.no_grad()

@@ -2,7 +2,7 @@
 
 Owns the pre-training task and its command::
 
-    python -m dscrl.planner.pretrain [--maps 512] [--steps 600] [--out PATH]
+    python -m dscrl.planner.pretrain [--maps 256] [--steps 400] [--out PATH]
 
 The task: from an obstacle mask of a generated layout (``dscrl.maps.LayoutGenerator``), regress
 the map's signed distance field (eq. 7, computed by ``dscrl.maps``, divided by the map width and
@@ -70,7 +70,7 @@ def _augment(masks: torch.Tensor, sdf: torch.Tensor, generator: torch.Generator)
 
 def pretrain_encoder(encoder: MapEncoder | None = None, masks: torch.Tensor | None = None,
                      sdf: torch.Tensor | None = None, extents: torch.Tensor | None = None,
-                     num_maps: int = 512, steps: int = 600, batch_size: int = 32, lr: float = 3e-3,
+                     num_maps: int = 256, steps: int = 400, batch_size: int = 16, lr: float = 3e-3,
                      seed: int = 0, progress: bool = True, history: list | None = None) -> MapEncoder:
     """Pre-train ``encoder`` (default a new :class:`MapEncoder`) on SDF regression; returns it frozen.
 
@@ -114,9 +114,9 @@ def pretrain_encoder(encoder: MapEncoder | None = None, masks: torch.Tensor | No
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--maps", type=int, default=512, help="number of generated layouts")
-    parser.add_argument("--steps", type=int, default=600)
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--maps", type=int, default=256, help="number of generated layouts")
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="weights file (default: the cache file MapEncoder.pretrained reads)")

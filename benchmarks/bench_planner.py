@@ -1,0 +1,77 @@
+"""Benchmark of the planning policy (issue 6): latency and throughput on the CPU, end to end from the mask.
+
+For T = 25, 50, 100 and 200 it measures
+- latency at batch 1 (mask -> encoder -> decoder -> plan, deterministic), median over repeats;
+- throughput at batch 1024 with 1024 starts on one map (the map is detected as shared, encoded once);
+- throughput at batch 1024 with 1024 different maps (1024 encodings).
+
+Targets (issue 6): <= 5 ms per plan at batch 1, flat in T; >= 10,000 plans/s at batch 1024 on one map.
+The paper reports < 0.5 s per plan; its earlier network planner 1.4-4.8 ms, a MILP 0.08-0.22 s.
+No peer planner is installed, so no ratio is printed. Weights do not change the cost: a random
+frozen encoder is used when none is cached.
+
+    python benchmarks/bench_planner.py [--threads 2] [--repeats 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.planner import MapEncoder, PlanningPolicy
+
+
+def timed(fn, repeats):
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--horizons", type=int, nargs="+", default=[25, 50, 100, 200])
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        encoder = MapEncoder.pretrained(on_missing="random")
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), 64, seed=0, progress=False)
+    rng = np.random.default_rng(0)
+    many = torch.as_tensor(rng.integers(0, 64, 1024))
+    masks_diff, extent_diff = pool.mask[many].contiguous(), pool.extent[many].float()
+    x0 = pool.sample_free_points(many, clearance=0.105, generator=torch.Generator().manual_seed(0))
+    mask_one = pool.mask[:1].expand(1024, -1, -1).contiguous()  # a real copy: sharing must be detected
+    extent_one = pool.extent[:1].float().expand(1024, 4)
+    print(f"CPU threads {args.threads}, load average (1 min) {os.getloadavg()[0]:.2f}, "
+          f"torch {torch.__version__}")
+    print(f"{'T':>4} | {'batch 1 latency':>16} | {'1024 starts, one map':>22} | {'1024 different maps':>20}")
+    rows = []
+    for T in args.horizons:
+        planner = PlanningPolicy(horizon=T, encoder=encoder).eval()
+        with torch.inference_mode():
+            lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats)
+            reps = max(3, args.repeats // 5)
+            one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), reps)
+            diff = 1024 / timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))
+        rows.append((T, lat, one, diff))
+        print(f"{T:>4} | {lat * 1e3:>13.2f} ms | {one:>16,.0f} plans/s | {diff:>14,.0f} plans/s")
+    lats = [r[1] for r in rows]
+    print(f"batch-1 latency max {max(lats) * 1e3:.2f} ms (target <= 5 ms), max/min over T {max(lats) / min(lats):.2f}; "
+          f"one-map throughput min {min(r[2] for r in rows):,.0f} plans/s (target >= 10,000)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""Planner-only training on phi (the "unaligned" planner of the paper's Table I; section 4-A-1).
+
+Gradient ascent on the sound smooth robustness phi(tau) of a task spec, ``task & G[0,T] avoid``
+(eq. 8, ``avoid`` from each map's SDF), for the planning policy of eq. 6 on random maps: the
+lambda * phi(tau) term of eq. 4 without the control feedback. Evaluation uses the *exact*
+robustness of the deterministic plan (``tanh(loc)``) on held-out maps and starts.
+
+    python examples/train_planner_stl.py --task loop --preset turtlebot3
+    python examples/train_planner_stl.py --task signal --time-budget-s 900 --out-dir runs/planner_signal
+
+Reads top to bottom: config, maps (train / validation / test pools), planner, the loop (sample
+starts -> plan -> phi -> step), then the held-out test, a CSV log (torchrl ``CSVLogger``),
+checkpoints (resumed automatically) and a plot of sample plans on held-out maps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
+from dscrl.planner import MapEncoder, PlanningPolicy  # noqa: E402
+from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
+
+
+@dataclass
+class Config:
+    task: str = "sequence"               # one of dscrl.tasks.TASK_NAMES
+    preset: str = "turtlebot3"
+    horizon: int = 0                     # 0: the task's default horizon
+    delta_g: float = 0.2                 # max deviation per coordinate between subgoals (eq. 6)
+    d_model: int = 64
+    num_layers: int = 2
+    train_maps: int = 1024
+    val_maps: int = 256                  # early stopping looks at these, never at the test maps
+    test_maps: int = 1000
+    maps_per_batch: int = 32             # each step: this many train maps ...
+    starts_per_map: int = 8              # ... times this many random starts on each
+    lr: float = 2e-3
+    max_steps: int = 4000
+    time_budget_s: float = 840.0         # training wall time (the issue allows 15 minutes per task)
+    temperature_start: float = 20.0      # sound-semantics temperature, geometric curriculum ...
+    temperature_end: float = 200.0       # ... up to here (robustness is in metres)
+    margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
+    eval_every: int = 100
+    stop_at: float = 0.998               # stop when this fraction of validation plans satisfy phi
+    seed: int = 0
+    threads: int = 2
+    out_dir: str = ""                    # default runs/planner_<task>_<preset>
+    resume: bool = True
+
+
+def parse_config() -> Config:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    types = {"int": int, "float": float, "str": str, "bool": lambda s: s.lower() in ("1", "true", "yes")}
+    for f in dataclasses.fields(Config):
+        parser.add_argument("--" + f.name.replace("_", "-"), type=types[str(f.type)], default=f.default)
+    cfg = Config(**vars(parser.parse_args()))
+    if cfg.task not in TASK_NAMES:
+        raise ValueError(f"--task must be one of {TASK_NAMES}, got {cfg.task!r}")
+    cfg.out_dir = cfg.out_dir or f"runs/planner_{cfg.task}_{cfg.preset}"
+    return cfg
+
+
+def batch_of(pool: MapPool, embedding: torch.Tensor, idx: torch.Tensor, x0: torch.Tensor) -> TensorDict:
+    return TensorDict({("map", "mask"): pool.mask[idx], ("map", "extent"): pool.extent[idx],
+                       ("map", "embedding"): embedding[idx], "x0": x0}, [len(idx)])
+
+
+def free_start_bank(pool: MapPool, per_map: int, clearance: float, generator) -> torch.Tensor:
+    """``per_map`` random starts per map with SDF >= clearance, ``[N * per_map, 2]`` (map-major), drawn
+    once: pixel centres of free cells (a half-cell safety added to the clearance) jittered in their cell."""
+    h, w = pool.mask.shape[-2:]
+    out = []
+    for n in range(len(pool.mask)):
+        cell = float(pool.extent[n, 2] - pool.extent[n, 0]) / w
+        free = torch.nonzero(pool.sdf[n] >= clearance + cell).float()
+        pick = free[torch.randint(len(free), (per_map,), generator=generator)]
+        pick = pick + (torch.rand(per_map, 2, generator=generator) - 0.5)
+        out.append(pixel_to_world(pick, pool.extent[n].float(), (h, w)))
+    return torch.cat(out).float()
+
+
+@torch.no_grad()
+def satisfaction(planner, task, pool, embedding, chunk=250):
+    """Exact phi(tau) of the deterministic plan from each map's own start -> ([N] robustness, plans)."""
+    rho, plans = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for lo in range(0, len(pool.mask), chunk):
+            idx = torch.arange(lo, min(lo + chunk, len(pool.mask)))
+            td = planner(batch_of(pool, embedding, idx, pool.starts[idx].float()))
+            rho.append(task.robustness(td["plan"], pool.sdf_at(idx), semantics="exact"))
+            plans.append(td["plan"])
+    return torch.cat(rho), torch.cat(plans)
+
+
+def plot_plans(path, task, pool, plans, rho, n=8):
+    cols = 4
+    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(3.2 * cols, 3.2 * math.ceil(n / cols)))
+    for k, ax in enumerate(axes.flat):
+        xmin, ymin, xmax, ymax = pool.extent[k].tolist()
+        ax.imshow(pool.mask[k].numpy(), extent=(xmin, xmax, ymin, ymax), origin="upper", cmap="Greys")
+        for region in task.regions:
+            ax.add_patch(plt.Circle(region.center, region.radius, color="tab:blue", alpha=0.35))
+            ax.text(*region.center, region.name, ha="center", va="center", fontsize=8)
+        p = plans[k].numpy()
+        ax.plot(p[:, 0], p[:, 1], ".-", color="tab:red" if rho[k] <= 0 else "tab:green", ms=3, lw=1)
+        ax.plot(p[0, 0], p[0, 1], "k^", ms=6)
+        ax.set_title(f"map {k}: phi = {rho[k]:+.3f}", fontsize=9)
+        ax.set_xlim(xmin, xmax), ax.set_ylim(ymin, ymax), ax.set_xticks([]), ax.set_yticks([])
+    fig.suptitle(f"{task.name}: deterministic plans on held-out maps (green: phi > 0)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(cfg: Config) -> dict:
+    t_script = time.perf_counter()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    task = make_task(cfg.task, preset=cfg.preset, **({"horizon": cfg.horizon} if cfg.horizon else {}))
+    clearance = PRESETS[cfg.preset].robot_radius
+
+    # --- maps: disjoint seeds for train / validation / test pools, regions kept free by the generator
+    gen = LayoutGenerator.from_preset(cfg.preset, keep_free=task.keep_free)
+    train_pool = MapPool.generate(gen, cfg.train_maps, seed=cfg.seed)
+    val_pool = MapPool.generate(gen, cfg.val_maps, seed=cfg.seed + 1_000_003)
+    test_pool = MapPool.generate(gen, cfg.test_maps, seed=cfg.seed + 2_000_003)
+
+    # --- planner: frozen pre-trained encoder, so each map's embedding is computed once
+    encoder = MapEncoder.pretrained(on_missing="pretrain")
+    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
+                             d_model=cfg.d_model, num_layers=cfg.num_layers)
+    embed = {name: torch.cat([planner.encode_maps(p.mask[i:i + 256]) for i in range(0, len(p.mask), 256)])
+             for name, p in (("train", train_pool), ("val", val_pool), ("test", test_pool))}
+    bank = 64
+    start_bank = free_start_bank(train_pool, bank, clearance, torch.Generator().manual_seed(cfg.seed))
+    optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr)
+    logger = CSVLogger(exp_name="train", log_dir=str(out))
+    ckpt_path = out / "checkpoint.pt"
+    step, elapsed, best = 0, 0.0, -1.0
+    if cfg.resume and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        planner.load_state_dict(ckpt["planner"]), optimizer.load_state_dict(ckpt["optimizer"])
+        step, elapsed, best = ckpt["step"], ckpt["elapsed"], ckpt["best"]
+        print(f"resumed from {ckpt_path} at step {step} ({elapsed:.0f} s trained)")
+
+    gen_t = torch.Generator().manual_seed(cfg.seed + step)
+    bar = tqdm(total=cfg.max_steps, initial=step, desc=f"planner {cfg.task}")
+    t_start = time.perf_counter() - elapsed
+    while step < cfg.max_steps and time.perf_counter() - t_start < cfg.time_budget_s:
+        frac = min(1.0, (time.perf_counter() - t_start) / cfg.time_budget_s)
+        temperature = cfg.temperature_start * (cfg.temperature_end / cfg.temperature_start) ** frac
+        map_idx = torch.randint(cfg.train_maps, (cfg.maps_per_batch,), generator=gen_t)
+        idx = map_idx.repeat_interleave(cfg.starts_per_map)
+        x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
+        # reparameterised tau; each map's embedding is attended once for all its starts
+        td = planner.sample(train_pool.mask[idx], train_pool.extent[idx], x0, embedding=embed["train"][map_idx])
+        rho = task.robustness(td["plan"], train_pool.sdf_at(idx), semantics="sound", temperature=temperature)
+        loss = F.relu(cfg.margin - rho).mean()                               # -E[min(phi - margin, 0)]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), 1.0)
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        if step % 10 == 0:
+            logger.log_scalar("loss", loss.item(), step)
+            logger.log_scalar("sound_satisfaction", (rho > 0).float().mean().item(), step)
+            logger.log_scalar("temperature", temperature, step)
+        if step % cfg.eval_every == 0:
+            val_rho, _ = satisfaction(planner, task, val_pool, embed["val"])
+            val_sat = (val_rho > 0).float().mean().item()
+            elapsed = time.perf_counter() - t_start
+            logger.log_scalar("val_satisfaction", val_sat, step)
+            logger.log_scalar("wall_s", elapsed, step)
+            bar.set_postfix(loss=f"{loss.item():.4f}", val=f"{val_sat:.3f}", T=f"{temperature:.0f}")
+            torch.save({"planner": planner.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+                        "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg)},
+                       ckpt_path)
+            if val_sat > best:
+                best = val_sat
+                torch.save(planner.state_dict(), out / "planner_best.pt")
+            if val_sat >= cfg.stop_at:
+                break
+    bar.close()
+    train_wall = time.perf_counter() - t_start
+    if (out / "planner_best.pt").exists():
+        planner.load_state_dict(torch.load(out / "planner_best.pt", weights_only=True))
+
+    # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
+    rho, plans = satisfaction(planner, task, test_pool, embed["test"])
+    result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
+              "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
+              "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
+              "val_best": best, "total_wall_s": round(time.perf_counter() - t_script, 1),
+              "load_avg_1min": os.getloadavg()[0]}
+    logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)
+    plot_plans(out / "plans.png", task, test_pool, plans, rho)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main(parse_config())
