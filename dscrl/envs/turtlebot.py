@@ -402,15 +402,25 @@ class TurtleBotGymEnv(gymnasium.Env):
         self.env = TurtleBotEnv(**kwargs)
         self.render_mode = render_mode
         self.path_length = int(path_length)
-        obs_dim = OBSERVATION_POSE_DIM + self.env.num_beams
-        box = lambda n: gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
-        self.observation_space = gymnasium.spaces.Dict({"observation": box(obs_dim), "goal_obs": box(2), "goal": box(2)})
+        # Finite bounds: positions stay within the arena (a collision ends the episode within a step),
+        # so a few arena sizes bound the pose and any goal a user may set.
+        reach = 4.0 * float(self.env.maps.extent.abs().max())
+        low = np.concatenate(([-reach, -reach, -1.0, -1.0], np.zeros(self.env.num_beams))).astype(np.float32)
+        high = np.concatenate(([reach, reach, 1.0, 1.0], np.ones(self.env.num_beams))).astype(np.float32)
+        box = lambda bound: gymnasium.spaces.Box(-bound, bound, shape=(2,), dtype=np.float32)  # noqa: E731
+        self.observation_space = gymnasium.spaces.Dict(
+            {"observation": gymnasium.spaces.Box(low, high, dtype=np.float32), "goal_obs": box(2 * reach), "goal": box(reach)}
+        )
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._td = None
         self._path: list[np.ndarray] = []
 
     def _obs(self, td) -> dict:
-        return {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
+        obs = {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
+        # Keep within the declared bounds (odometry noise on a robot at the wall could step past them).
+        space = self.observation_space["observation"]
+        obs["observation"] = np.clip(obs["observation"], space.low, space.high)
+        return obs
 
     def _info(self, td) -> dict:
         return {
@@ -427,7 +437,7 @@ class TurtleBotGymEnv(gymnasium.Env):
         if options and "goal" in options:
             goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
             td_in = TensorDict({"goal": goal}, batch_size=[1])
-        self._td = self.env.reset(td_in)
+        self._td = self.env.reset(td_in, set_state=td_in is not None)
         self._path = [self._td["position"][0].cpu().numpy()]
         return self._obs(self._td), self._info(self._td)
 
