@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -64,6 +65,7 @@ class Config:
     seed: int = 0
     threads: int = 2
     out_dir: str = ""                    # default runs/planner_<task>_<preset>
+    pool_cache: str = "runs/map_pools"   # generated map pools are kept here for reruns
     resume: bool = True
 
 
@@ -142,9 +144,20 @@ def main(cfg: Config) -> dict:
 
     # --- maps: disjoint seeds for train / validation / test pools, regions kept free by the generator
     gen = LayoutGenerator.from_preset(cfg.preset, keep_free=task.keep_free)
-    train_pool = MapPool.generate(gen, cfg.train_maps, seed=cfg.seed)
-    val_pool = MapPool.generate(gen, cfg.val_maps, seed=cfg.seed + 1_000_003)
-    test_pool = MapPool.generate(gen, cfg.test_maps, seed=cfg.seed + 2_000_003)
+
+    def pool(num_maps, seed):  # generated once per (preset, regions, size, seed), then read from disk
+        key = hashlib.sha1(repr((cfg.preset, task.keep_free, num_maps, seed)).encode()).hexdigest()[:10]
+        path = Path(cfg.pool_cache) / f"pool_{cfg.preset}_{key}.pt"
+        if path.exists():
+            return MapPool.load(path)
+        maps = MapPool.generate(gen, num_maps, seed=seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        maps.save(path)
+        return maps
+
+    train_pool = pool(cfg.train_maps, cfg.seed)
+    val_pool = pool(cfg.val_maps, cfg.seed + 1_000_003)
+    test_pool = pool(cfg.test_maps, cfg.seed + 2_000_003)
 
     # --- planner: frozen pre-trained encoder, so each map's embedding is computed once
     encoder = MapEncoder.pretrained(on_missing="pretrain")

@@ -195,8 +195,13 @@ def test_save_load_round_trip_gives_identical_plans(tmp_path, monkeypatch):
     assert torch.equal(MapEncoder.load(path).features[0].weight, enc.features[0].weight)
 
 
-def test_missing_weights_warn_or_raise(tmp_path, monkeypatch):
+def test_packaged_weights_load_and_missing_weights_warn_or_raise(tmp_path, monkeypatch):
     monkeypatch.setenv("DSCRL_CACHE", str(tmp_path / "empty"))
+    shipped = MapEncoder().packaged_weights_path()
+    assert shipped.exists(), "dscrl ships pre-trained encoder weights for the default config"
+    assert torch.equal(MapEncoder.pretrained(on_missing="error").features[0].weight,
+                       MapEncoder.load(shipped).features[0].weight)
+    monkeypatch.setattr(MapEncoder, "packaged_weights_path", lambda self: tmp_path / "none.pt")
     with pytest.raises(FileNotFoundError, match="dscrl.planner.pretrain"):
         MapEncoder.pretrained(on_missing="error")
     with pytest.warns(UserWarning, match="random frozen encoder"):
@@ -270,3 +275,22 @@ def test_control_modules_feed_clip_ppo_loss():
     assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in critic.parameters())
     with pytest.raises(ValueError, match="observation_dim"):
         make_control_modules(0, spec)
+
+
+def test_grouped_embedding_matches_per_row_encoding(encoder):
+    planner = make_planner(encoder, 10)
+    td = batch(4)
+    maps = td["map", "mask"]
+    idx = torch.arange(4).repeat_interleave(3)        # 4 maps x 3 starts, map-major
+    x0 = torch.rand(12, 2) - 0.5
+    with torch.no_grad():
+        emb = planner.encode_maps(maps)
+        grouped = planner.sample(maps[idx], td["map", "extent"][idx], x0, embedding=emb, deterministic=True)
+        planner.same_map = False
+        per_row = planner.sample(maps[idx], td["map", "extent"][idx], x0, deterministic=True)
+        via_td = planner(TensorDict({("map", "mask"): maps[idx], ("map", "extent"): td["map", "extent"][idx],
+                                     ("map", "embedding"): emb[idx], "x0": x0}, [12]))
+    torch.testing.assert_close(grouped["plan_loc"], per_row["plan_loc"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(via_td["plan_loc"], per_row["plan_loc"], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="does not divide"):
+        planner.sample(maps[idx], td["map", "extent"][idx], x0, embedding=torch.cat([emb, emb[:1]]))

@@ -146,6 +146,10 @@ class MapEncoder(nn.Module):
     def default_weights_path(self) -> Path:
         return cache_dir() / f"{self.config_tag()}.pt"
 
+    def packaged_weights_path(self) -> Path:
+        """Weights shipped with dscrl for this config (pre-trained by ``dscrl.planner.pretrain``)."""
+        return Path(__file__).parent / "weights" / f"{self.config_tag()}.pt"
+
     def save(self, path: str | os.PathLike | None = None) -> Path:
         """Write ``{"config", "state_dict"}`` to ``path`` (default: the cache file for this config)."""
         path = Path(path) if path is not None else self.default_weights_path()
@@ -165,10 +169,11 @@ class MapEncoder(nn.Module):
 
     @classmethod
     def pretrained(cls, on_missing: str = "pretrain", **config) -> "MapEncoder":
-        """The pre-trained, frozen encoder from the cache directory (:func:`cache_dir`).
+        """The pre-trained, frozen encoder: from the cache directory (:func:`cache_dir`) if a file
+        for this config is there, else the weights shipped in ``dscrl/planner/weights/``.
 
         Args:
-            on_missing: what to do when no cached weights exist for this config:
+            on_missing: what to do when neither exists for this config:
                 ``"pretrain"`` runs :func:`dscrl.planner.pretrain.pretrain_encoder` now (about a
                 minute on two CPU cores) and caches the result; ``"random"`` warns and returns a
                 randomly initialised frozen encoder; ``"error"`` raises ``FileNotFoundError``.
@@ -178,8 +183,9 @@ class MapEncoder(nn.Module):
             raise ValueError(f"on_missing must be 'pretrain', 'random' or 'error', got {on_missing!r}")
         enc = cls(**config)
         path = enc.default_weights_path()
-        if path.exists():
-            return cls.load(path)
+        for candidate in (path, enc.packaged_weights_path()):
+            if candidate.exists():
+                return cls.load(candidate)
         if on_missing == "error":
             raise FileNotFoundError(
                 f"no pre-trained MapEncoder weights at {path}; run `python -m dscrl.planner.pretrain`")
