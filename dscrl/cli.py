@@ -67,7 +67,7 @@ def _eval(argv):
         return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
 
     records, _ = run_episodes(env, planner, actor, cfg.subgoal_budget, robustness_fn, progress=True)
-    result = summarize(records, float(getattr(env, "dt", 0.1)))
+    result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
     print(format_table({cfg.task: {"aligned": EvalResult(**result.as_dict())}}))
     return result

@@ -132,7 +132,7 @@ def evaluate(
     For the paper's 1,000 episodes, build ``env`` with ``num_envs=1000`` on a held-out map pool.
     """
     records, _ = run_episodes(env, planner, actor, subgoal_budget, robustness_fn, progress=progress)
-    period = control_period if control_period is not None else float(getattr(env, "dt", 0.1))
+    period = control_period if control_period is not None else float(env.control_period)
     return summarize(records, period)
 
 

@@ -75,6 +75,8 @@ class PlanFollowTransform(Transform):
         self.record = record
         self._records: list[TensorDict] = []
         self._state: TensorDict | None = None
+        self._embedding_cache: dict | None = None
+        self._embedding_cache_pool = None
 
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec):
@@ -84,23 +86,50 @@ class PlanFollowTransform(Transform):
         return observation_spec
 
     # ------------------------------------------------------------ env hooks
-    def _plan(self, tensordict_reset: TensorDictBase, rows: torch.Tensor) -> TensorDictBase:
+    def _maps(self, tensordict: TensorDictBase, rows: torch.Tensor) -> dict:
+        """The ``("map", ...)`` entries of robots ``rows``: from the env's map pool by
+        ``"map_index"`` when it has one (so the env need not copy maps into every step), else
+        from the tensordict."""
+        pool = getattr(self.parent.base_env, "map_pool", None)
+        if pool is None:
+            return {key: tensordict.get(key)[rows] for key in MAP_KEYS}
+        index = tensordict.get("map_index")[rows].to(pool.mask.device)
+        return {("map", "mask"): pool.mask[index], ("map", "sdf"): pool.sdf[index],
+                ("map", "extent"): pool.extent[index].float()}
+
+    def _embedding(self, tensordict: TensorDictBase, rows: torch.Tensor, mask: torch.Tensor):
+        """The frozen encoder's map embeddings, computed once per map of the pool and cached."""
+        encoder = getattr(self.planner, "encoder", None)
+        pool = getattr(self.parent.base_env, "map_pool", None)
+        if pool is None or encoder is None or not getattr(encoder, "frozen", False):
+            return None
+        index = tensordict.get("map_index")[rows].cpu()
+        if self._embedding_cache is None or self._embedding_cache_pool is not pool:
+            self._embedding_cache, self._embedding_cache_pool = {}, pool
+        missing = sorted({int(i) for i in index.tolist()} - self._embedding_cache.keys())
+        if missing:
+            with torch.no_grad():
+                fresh = self.planner.encode_maps(pool.mask[torch.tensor(missing)])
+            fresh = fresh.expand(len(missing), *fresh.shape[1:]) if fresh.shape[0] == 1 else fresh
+            self._embedding_cache.update(zip(missing, fresh))
+        return torch.stack([self._embedding_cache[int(i)] for i in index.tolist()])
+
+    def _plan(self, tensordict_reset: TensorDictBase, rows: torch.Tensor) -> tuple[TensorDictBase, dict]:
+        maps = self._maps(tensordict_reset, rows)
         planner_input = TensorDict(
-            {
-                ("map", "mask"): tensordict_reset.get(("map", "mask"))[rows],
-                ("map", "extent"): tensordict_reset.get(("map", "extent"))[rows],
-                "x0": tensordict_reset.get("position")[rows],
-            },
-            batch_size=[rows.numel()],
+            {**maps, "x0": tensordict_reset.get("position")[rows]}, batch_size=[rows.numel()]
         )
+        embedding = self._embedding(tensordict_reset, rows, maps[("map", "mask")])
+        if embedding is not None:
+            planner_input.set(("map", "embedding"), embedding)
         with torch.no_grad():
-            return self.planner(planner_input)
+            return self.planner(planner_input), maps
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         num_envs = tensordict_reset.batch_size[0]
         device = tensordict_reset.device
         rows = _reset_rows(tensordict, num_envs, device)
-        planned = self._plan(tensordict_reset, rows)
+        planned, maps = self._plan(tensordict_reset, rows)
         plan = planned.get("plan")
         if self._state is None or self._state.batch_size[0] != num_envs:
             horizon = plan.shape[1] - 1
@@ -128,9 +157,7 @@ class PlanFollowTransform(Transform):
         if self.robustness_fn is not None:
             with torch.no_grad():
                 state["robustness"][rows] = self.robustness_fn(
-                    plan,
-                    tensordict_reset.get(("map", "sdf"))[rows],
-                    tensordict_reset.get(("map", "extent"))[rows],
+                    plan, maps[("map", "sdf")], maps[("map", "extent")]
                 ).to(device)
         state["subgoal_index"][rows] = 1
         state["subgoal_steps"][rows] = 0
@@ -204,7 +231,7 @@ class PlanFollowTransform(Transform):
                 "collision": collision[rows],
                 "steps": steps,
                 "subgoals_reached": (state["subgoal_index"][rows] - 1).clamp(max=horizon),
-                **{key: next_tensordict.get(key)[rows] for key in MAP_KEYS},
+                **self._maps(next_tensordict, rows),
             },
             batch_size=[rows.numel()],
         )
@@ -256,7 +283,9 @@ class PlanFollowCollector:
         self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn)
         # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
         # the plan-level records carry each episode's map.
-        self.env = TransformedEnv(env, Compose(self.transform, ExcludeTransform(*MAP_KEYS)))
+        has_maps = ("map", "mask") in env.observation_spec.keys(True)
+        transform = Compose(self.transform, ExcludeTransform(*MAP_KEYS)) if has_maps else self.transform
+        self.env = TransformedEnv(env, transform)
         kwargs = dict(frames_per_batch=frames_per_batch, total_frames=total_frames)
         if exploration_type is not None:
             kwargs["exploration_type"] = exploration_type

@@ -31,7 +31,6 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.envs import ExcludeTransform, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
@@ -46,7 +45,6 @@ from dscrl.plots import plot_training_curves, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
 
 PLANNER_LOSSES = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
-MAP_KEYS = [("map", "mask"), ("map", "sdf"), ("map", "extent")]
 
 
 # ----------------------------------------------------------------------------- config
@@ -128,7 +126,12 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, plan_following: bool, se
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
-    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=not plan_following, seed=seed, device=cfg.device)
+    # Plan following ends episodes itself (last subgoal, stuck subgoal, collision); random-goal
+    # episodes end at the goal or after the env's own step limit.
+    limit = None if plan_following else 300
+    # The maps stay in the pool: plan following reads them by "map_index".
+    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=not plan_following,
+               max_episode_steps=limit, include_map=False, seed=seed, device=cfg.device)
 
 
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
@@ -185,7 +188,7 @@ def main(cfg: Config) -> dict:
     layouts = LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free)
     train_pool = MapPool.generate(layouts, num_maps=cfg.num_maps, resolution=cfg.resolution, seed=cfg.seed)
     eval_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution, seed=10_000 + cfg.seed)
-    clearance = task.robot_radius if hasattr(task, "robot_radius") else 0.105
+    clearance = task.robot_radius + 0.02
 
     def robustness_fn(plan, sdf_field, extent):
         from dscrl.maps import SignedDistanceField
@@ -205,7 +208,7 @@ def main(cfg: Config) -> dict:
                       normalize_advantage=True)
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     control_optim = torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control)
-    lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, lambda_init=cfg.lambda_init)
+    lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, initial_value=cfg.lambda_init)
     planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
                                             temperature=cfg.temperature)
     planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
@@ -245,7 +248,7 @@ def main(cfg: Config) -> dict:
         eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, plan_following=True, seed=10_000 + cfg.seed)
         records, paths = run_episodes(eval_env, planner, actor, cfg.subgoal_budget, robustness_fn,
                                       trajectories=cfg.plot_episodes, progress=True)
-        summary = summarize(records, float(getattr(eval_env, "dt", 0.1)))
+        summary = summarize(records, eval_env.control_period)
         episodes = []
         for i in range(cfg.plot_episodes):
             ok = bool(records["success"][i]) and float(records["robustness"][i]) > 0
@@ -274,8 +277,7 @@ def main(cfg: Config) -> dict:
             actor.load_state_dict(state["actor"])
             critic.load_state_dict(state["critic"])
         else:
-            goal_env = TransformedEnv(make_env(cfg, train_pool, cfg.num_envs, plan_following=False, seed=cfg.seed + 1),
-                                      ExcludeTransform(*MAP_KEYS))
+            goal_env = make_env(cfg, train_pool, cfg.num_envs, plan_following=False, seed=cfg.seed + 1)
             collector = Collector(goal_env, actor, frames_per_batch=cfg.frames_per_batch,
                                   total_frames=cfg.control_pretrain_frames)
             for batch in tqdm(collector, desc="control on random goals",
