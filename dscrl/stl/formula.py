@@ -243,21 +243,7 @@ class Formula:
             >>> phi.trace(path, predicates={"A": CirclePredicate((0.0, 0.0), 0.25)}).tolist()
             [[0.25, 0.25, 0.25, 0.25]]
         """
-        path = _check_path(path)
-        chosen = resolve_semantics(semantics, temperature)
-        table = self._predicate_table(predicates)
-        traces: dict[str, torch.Tensor] = {}
-
-        def predicate_trace(name):
-            if name not in traces:
-                traces[name] = table[name](path)
-            return traces[name]
-
-        node = self._nnf()
-        if node[0] == "const":
-            value = math.inf if node[1] else -math.inf
-            return torch.full(path.shape[:2], value, dtype=path.dtype, device=path.device)
-        return _evaluate(node, chosen, predicate_trace)
+        return self._run(path, semantics, temperature, predicates, need=None)
 
     def robustness(self, path: torch.Tensor, semantics: str | Semantics | None = None,
                    temperature: float | None = None,
@@ -273,7 +259,25 @@ class Formula:
             >>> round(phi.robustness(path).item(), 6)
             0.2
         """
-        return self.trace(path, semantics, temperature, predicates)[:, 0]
+        return self._run(path, semantics, temperature, predicates, need=0)[:, 0]
+
+    def _run(self, path, semantics, temperature, predicates, need):
+        path = _check_path(path)
+        chosen = resolve_semantics(semantics, temperature)
+        table = self._predicate_table(predicates)
+        traces: dict[str, torch.Tensor] = {}
+
+        def predicate_trace(name):
+            if name not in traces:
+                traces[name] = table[name](path)
+            return traces[name]
+
+        node = self._nnf()
+        horizon = path.shape[1] - 1
+        if node[0] == "const":
+            value = math.inf if node[1] else -math.inf
+            return torch.full(path.shape[:2], value, dtype=path.dtype, device=path.device)
+        return _evaluate(node, chosen, predicate_trace, horizon if need is None else need, horizon)
 
     def _predicate_table(self, predicates):
         table = dict(self.bound_predicates())
@@ -650,20 +654,36 @@ def _to_nnf(node: Formula, negated: bool):
     raise TypeError(f"unknown formula node {node!r}")
 
 
-def _evaluate(node, sem: Semantics, predicate_trace) -> torch.Tensor:
+def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int) -> torch.Tensor:
+    """Trace of an NNF node on steps ``0..need`` (``[B, need + 1]``).
+
+    Only the steps a parent reads are computed: ``robustness`` asks the root for step 0 alone,
+    a window ``[a, b]`` asks its child for ``need + b`` steps. A child trace cut short this way
+    is never read past its end (every window it serves ends before it), so the end-of-path
+    rules apply only to traces that reach the real final step ``horizon``.
+    """
     kind = node[0]
     if kind == "pred":
-        trace = predicate_trace(node[1])
+        trace = predicate_trace(node[1])[..., :need + 1]
         return -trace if node[2] else trace
     if kind == "comb":
-        return sem.combine([_evaluate(c, sem, predicate_trace) for c in node[2]], node[1])
+        return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon) for c in node[2]], node[1])
     if kind == "next":
-        return sem.shift(_evaluate(node[1], sem, predicate_trace))
+        child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon)
+        return sem.shift(child)[..., :need + 1]
     if kind == "win":
-        _, op, a, b, child = node
-        return sem.window(_evaluate(child, sem, predicate_trace), a, b, op)
+        _, op, a, b, child_node = node
+        child_need = horizon if b is None else min(need + b, horizon)
+        child = _evaluate(child_node, sem, predicate_trace, child_need, horizon)
+        if need == 0:  # one window: a plain reduction (the final step alone if it starts past T)
+            if a >= child.shape[-1]:
+                return child[..., -1:]
+            return sem.reduce(child[..., a:None if b is None else b + 1], -1, op).unsqueeze(-1)
+        return sem.window(child, a, b, op)[..., :need + 1]
     if kind == "until":
         _, release, a, b, left, right = node
-        return sem.until(_evaluate(left, sem, predicate_trace), _evaluate(right, sem, predicate_trace),
-                         a, b, release=release)
+        child_need = horizon if b is None else min(need + b, horizon)
+        return sem.until(_evaluate(left, sem, predicate_trace, child_need, horizon),
+                         _evaluate(right, sem, predicate_trace, child_need, horizon),
+                         a, b, release=release, out_len=need + 1)
     raise AssertionError(f"constant {node!r} below the root")  # folded away by _to_nnf

@@ -54,9 +54,8 @@ def _dims(dims, name: str = "dims") -> tuple[int, ...]:
 
 
 def _norm(v: torch.Tensor) -> torch.Tensor:
-    # Euclidean norm with a finite gradient at 0 (torch's sqrt backward is inf there).
-    squared = (v * v).sum(-1)
-    return torch.sqrt(squared.clamp_min(torch.finfo(v.dtype).tiny))
+    # vector_norm's backward is 0 (finite) at the origin, unlike sqrt(sum(v^2)).
+    return torch.linalg.vector_norm(v, dim=-1)
 
 
 class Predicate:

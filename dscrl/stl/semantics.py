@@ -34,9 +34,10 @@ steps ``0..T``; an interval ``[a, b]`` is inclusive at both ends; a window that 
 of the path is cut at ``T``; a window that starts past the end (``t + a > T``) sees the final step
 alone. For exact semantics this is the same as holding the path at its last state forever.
 
-No Python loop over batch or time: bounded windows are one ``max_pool1d`` (exact) or one
-``unfold`` + reduction (smooth); unbounded windows are ``cummax`` / ``logcumsumexp`` on the
-time-reversed trace; a bounded Until is one ``unfold`` of width ``b + 1`` (``O(B T b)``).
+No Python loop over batch or time: a bounded window is a van Herk / Gil-Werman pass (one
+within-block prefix scan and one suffix scan, ``O(B T)`` whatever the width) with ``cummax`` /
+``cummin`` (exact) or ``logcumsumexp`` (smooth); unbounded windows are one scan of the
+time-reversed trace; a bounded Until is one gather of width ``b + 1`` (``O(B T b)``).
 """
 
 from __future__ import annotations
@@ -105,22 +106,14 @@ class Semantics:
     def cum_max(self, x: torch.Tensor) -> torch.Tensor:
         if self.name == "exact":
             return torch.cummax(x, -1).values
-        t = self.temperature
         if self.name == "logsumexp":
-            return torch.logcumsumexp(x * t, -1) / t
-        # sound: running softmax-weighted mean. It is shift-equivariant, so shift x to y >= 1
-        # and carry log(y) inside the log-cum-sum-exp to keep everything in log space (stable).
-        shift = x.detach().amin(-1, keepdim=True) - 1.0
-        y = x - shift
-        num = torch.logcumsumexp(y * t + torch.log(y), -1)
-        den = torch.logcumsumexp(y * t, -1)
-        return shift + torch.exp(num - den)
+            return _scan_logsumexp(x * self.temperature) / self.temperature
+        return _scan_weighted_mean(x, self.temperature)
 
     def cum_min(self, x: torch.Tensor) -> torch.Tensor:
         if self.name == "exact":
             return torch.cummin(x, -1).values
-        t = self.temperature
-        return -torch.logcumsumexp(x * -t, -1) / t
+        return -_scan_logsumexp(x * -self.temperature) / self.temperature
 
     def reduce(self, x: torch.Tensor, dim: int, op: str) -> torch.Tensor:
         return self.reduce_max(x, dim) if op == "max" else self.reduce_min(x, dim)
@@ -132,8 +125,13 @@ class Semantics:
     def combine(self, traces: list[torch.Tensor], op: str) -> torch.Tensor:
         if len(traces) == 1:
             return traces[0]
-        if self.name == "exact" and len(traces) == 2:
-            return torch.maximum(*traces) if op == "max" else torch.minimum(*traces)
+        if self.name == "exact":
+            # Pairwise: cheaper forward and backward than stack + amax (no scatter).
+            pick = torch.maximum if op == "max" else torch.minimum
+            out = traces[0]
+            for trace in traces[1:]:
+                out = pick(out, trace)
+            return out
         return self.reduce(torch.stack(torch.broadcast_tensors(*traces), -1), -1, op)
 
     # ----- temporal windows.
@@ -152,40 +150,60 @@ class Semantics:
         elif a == b:
             y = x[..., a:]
         else:
-            width = b - a + 1
-            pad_value = -math.inf if op == "max" else math.inf
-            if self.name == "exact":
-                sign = 1.0 if op == "max" else -1.0
-                padded = F.pad((x[..., a:] * sign).unsqueeze(-2), (0, width - 1), value=-math.inf)
-                y = F.max_pool1d(padded, width, stride=1).squeeze(-2) * sign
-            else:
-                padded = F.pad(x[..., a:], (0, width - 1), value=pad_value)
-                y = self.reduce(padded.unfold(-1, width, 1), -1, op)
+            y = self.sliding(x[..., a:], b - a + 1, op)
         if inside == horizon + 1:
             return y
         return torch.cat([y, x[..., -1:].expand(*x.shape[:-1], horizon + 1 - inside)], -1)
+
+    def sliding(self, x: torch.Tensor, width: int, op: str) -> torch.Tensor:
+        """``y[s] = op(x[s .. s + width - 1])`` along the last dim, windows cut at the end.
+
+        Windows up to ``_DOUBLING_WIDTH`` wide: doubling, ``op`` over ``[s, s + 2^k)`` from two
+        halves for k = 1, 2, ..., then the binary digits of ``width`` (at most 2 log2(64)
+        elementwise ops, no scan). Wider: van Herk / Gil-Werman, blocks of ``width`` in which a
+        window is the suffix of one block and the prefix of the next, so one within-block prefix
+        scan and one suffix scan give every window in ``O(L)`` whatever the width. Smooth windows
+        are exact sums of ``exp`` over the window (see ``_slide_sum``), not approximations.
+        """
+        length = x.shape[-1]
+        if self.name == "exact":
+            pad = -math.inf if op == "max" else math.inf
+            pick = torch.maximum if op == "max" else torch.minimum
+            if width <= _DOUBLING_WIDTH:
+                return _doubling(F.pad(x, (0, width - 1), value=pad), width, length, pick)
+            blocks, padded_length = _blocks(length, width)
+            scan = torch.cummax if op == "max" else torch.cummin
+            padded = F.pad(x, (0, padded_length - length), value=pad).unflatten(-1, (blocks, width))
+            prefix = scan(padded, -1).values.flatten(-2)
+            suffix = scan(padded.flip(-1), -1).values.flip(-1).flatten(-2)
+            return pick(suffix[..., :length], prefix[..., width - 1:width - 1 + length])
+        if self.name == "sound" and op == "max":
+            return _slide_weighted_mean(x, self.temperature, width)
+        sign = 1.0 if op == "max" else -1.0
+        return _slide_logsumexp(x * (sign * self.temperature), width) * (sign / self.temperature)
 
     def shift(self, x: torch.Tensor, steps: int = 1) -> torch.Tensor:
         """Next: ``y[t] = x[min(t + steps, T)]``."""
         return self.window(x, steps, steps, "max")
 
     def until(self, left: torch.Tensor, right: torch.Tensor, a: int, b: int | None,
-              release: bool = False) -> torch.Tensor:
+              release: bool = False, out_len: int | None = None) -> torch.Tensor:
         """Until (or, with ``release=True``, its dual Release) over interval ``[a, b]``.
 
         Until: ``y[t] = max_{t' in [t+a, t+b]} min(right[t'], min_{t <= s < t'} left[s])``.
         Release: ``y[t] = min_{t' in [t+a, t+b]} max(right[t'], max_{t <= s < t'} left[s])``,
         so that ``~(l U r) = (~l) R (~r)``. Windows are cut at ``T``; when ``t + a > T`` the
         only ``t'`` is the final step, held from ``t + a`` on: ``min(right[T], min left[t..T])``.
-        Cost ``O(B T (b + 1))``; an unbounded interval is ``b = T``.
+        Cost ``O(B T (b + 1))``; an unbounded interval is ``b = T``. ``out_len`` limits the
+        output to the first steps (all ``T + 1`` by default).
         """
         outer, inner = ("min", "max") if release else ("max", "min")
         horizon = left.shape[-1] - 1
         left, right = torch.broadcast_tensors(left, right)
-        b = horizon if b is None else min(b, horizon + a)
+        b = horizon if b is None else min(b, horizon)
         b = max(b, a)
         width = b + 1  # offsets k = t' - t in 0..b
-        steps = torch.arange(horizon + 1, device=left.device)
+        steps = torch.arange(horizon + 1 if out_len is None else min(out_len, horizon + 1), device=left.device)
         offsets = torch.arange(width, device=left.device)
         # Indices clamped to T: the held final state. Values at invalid t' are masked below,
         # and prefixes only read indices <= T - 1 unless t' is the held final step.
@@ -263,3 +281,120 @@ def semantics(name: str = "exact", temperature: float = DEFAULT_TEMPERATURE):
         yield chosen
     finally:
         stack.pop()
+
+
+# ----- smooth scans. Fast path: one shift per row and plain (cum)sums of exp(z - max), which are
+# sums of positive numbers (no cancellation) and cannot underflow while the row's spread of z
+# stays below _SPREAD (exp(-spread) is a normal float). Otherwise: torch.logcumsumexp, exact
+# in any range but several times slower on the CPU.
+_SPREAD = {torch.float64: 600.0, torch.float32: 70.0}
+
+
+def _fast(z: torch.Tensor) -> bool:
+    limit = _SPREAD.get(z.dtype)
+    if limit is None or z.shape[-1] == 0:
+        return False
+    zd = z.detach()
+    return bool((zd.amax(-1) - zd.amin(-1)).max() <= limit)
+
+
+def _scan_logsumexp(z: torch.Tensor) -> torch.Tensor:
+    """Inclusive cumulative logsumexp along the last dim."""
+    if _fast(z):
+        top = z.detach().amax(-1, keepdim=True)
+        return top + torch.log(torch.cumsum(torch.exp(z - top), -1))
+    return torch.logcumsumexp(z, -1)
+
+
+def _weighted_mean_parts(x, temperature):
+    # The softmax-weighted mean is shift-equivariant: shift x to y >= 1 so that both sums below
+    # are of positive terms.
+    shift = x.detach().amin(-1, keepdim=True) - 1.0
+    y = x - shift
+    return shift, y, y * temperature
+
+
+def _scan_weighted_mean(x: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Running softmax-weighted mean ``sum_{j<=i} softmax(T x)_j x_j`` along the last dim."""
+    shift, y, z = _weighted_mean_parts(x, temperature)
+    if _fast(z):
+        weights = torch.exp(z - z.detach().amax(-1, keepdim=True))
+        return shift + torch.cumsum(weights * y, -1) / torch.cumsum(weights, -1)
+    num = torch.logcumsumexp(z + torch.log(y), -1)
+    return shift + torch.exp(num - torch.logcumsumexp(z, -1))
+
+
+_DOUBLING_WIDTH = 64
+
+
+def _doubling(padded: torch.Tensor, width: int, length: int, combine) -> torch.Tensor:
+    """``combine`` over every window ``[s, s + width)``, ``s < length``, of ``padded`` (length
+    ``length + width - 1``), from power-of-two windows built by doubling. ``combine`` must be
+    associative; the windows used are disjoint, so it need not be idempotent (sums work)."""
+    result, offset, level, size, remaining = None, 0, padded, 1, width
+    while True:
+        if remaining & 1:  # this binary digit of width: the block [s + offset, s + offset + size)
+            part = level[..., offset:offset + length]
+            result = part if result is None else combine(result, part)
+            offset += size
+        remaining >>= 1
+        if not remaining:
+            return result
+        level = combine(level[..., :-size], level[..., size:])
+        size *= 2
+
+
+def _blocks(length, width):
+    blocks = -(-(length + width - 1) // width)
+    return blocks, blocks * width
+
+
+def _slide_sum(weights: torch.Tensor, width: int, length: int) -> torch.Tensor:
+    """Sliding sums of non-negative ``weights`` over windows of ``width`` (van Herk / Gil-Werman
+    with sums: the suffix of one block plus the prefix of the next), or doubling when narrow."""
+    if width <= _DOUBLING_WIDTH:
+        return _doubling(F.pad(weights, (0, width - 1)), width, length, torch.add)
+    blocks, padded_length = _blocks(length, width)
+    padded = F.pad(weights, (0, padded_length - length)).unflatten(-1, (blocks, width))
+    prefix = torch.cumsum(padded, -1).flatten(-2)
+    suffix = torch.cumsum(padded.flip(-1), -1).flip(-1).flatten(-2)
+    aligned = (torch.arange(length, device=weights.device) % width) == 0
+    tail = prefix[..., width - 1:width - 1 + length].masked_fill(aligned, 0.0)
+    return suffix[..., :length] + tail
+
+
+def _slide_logsumexp(z: torch.Tensor, width: int) -> torch.Tensor:
+    """``log sum exp(z[s .. s + width - 1])`` along the last dim, windows cut at the end."""
+    length = z.shape[-1]
+    if _fast(z):
+        top = z.detach().amax(-1, keepdim=True)
+        return top + torch.log(_slide_sum(torch.exp(z - top), width, length))
+    return _slide_logcumsumexp(z, width, length)
+
+
+def _slide_weighted_mean(x: torch.Tensor, temperature: float, width: int) -> torch.Tensor:
+    """Softmax-weighted mean over every window of ``width`` along the last dim."""
+    length = x.shape[-1]
+    shift, y, z = _weighted_mean_parts(x, temperature)
+    if _fast(z):
+        weights = torch.exp(z - z.detach().amax(-1, keepdim=True))
+        sums = _slide_sum(torch.stack([weights * y, weights]), width, length)
+        return shift + sums[0] / sums[1]
+    windowed = _slide_logcumsumexp(torch.stack([z + torch.log(y), z]), width, length)
+    return shift + torch.exp(windowed[0] - windowed[1])
+
+
+def _slide_logcumsumexp(logits, width, length):
+    blocks, padded_length = _blocks(length, width)
+    # A finite pad far below every entry: exp(pad - entry) is exactly 0, and unlike -inf it
+    # keeps logcumsumexp's backward finite on all-pad blocks.
+    pad = logits.detach().amin() - 1e4
+    padded = torch.cat([logits, pad.expand(*logits.shape[:-1], padded_length - length)], -1)
+    padded = padded.unflatten(-1, (blocks, width))
+    prefix = torch.logcumsumexp(padded, -1).flatten(-2)
+    suffix = torch.logcumsumexp(padded.flip(-1), -1).flip(-1).flatten(-2)
+    head = suffix[..., :length]
+    both = torch.logaddexp(head, prefix[..., width - 1:width - 1 + length])
+    # A window that starts on a block boundary is that whole block: the suffix alone.
+    aligned = (torch.arange(length, device=logits.device) % width) == 0
+    return torch.where(aligned, head, both)
