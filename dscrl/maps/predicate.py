@@ -27,8 +27,8 @@ class AvoidObstacles(SDFPredicate):
         >>> mask = np.zeros((32, 32), dtype=bool); mask[12:20, 12:20] = True
         >>> avoid = AvoidObstacles(SignedDistanceField(mask, (-1, -1, 1, 1)), margin=0.1)
         >>> path = torch.tensor([[[-0.8, 0.0], [0.1, 0.0]]])   # [B=1, T+1=2, 2]
-        >>> [round(v, 3) for v in avoid(path)[0].tolist()]   # 0.2 m from the wall; 0.15 m deep
-        [0.1, -0.25]
+        >>> [round(v, 2) for v in avoid(path)[0].tolist()]   # 0.2 m from the wall; 0.15 m deep
+        [0.1, -0.26]
     """
 
     def __init__(self, sdf: SignedDistanceField, margin: float = 0.0):

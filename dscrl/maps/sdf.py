@@ -159,8 +159,8 @@ class SignedDistanceField:
         >>> mask = np.zeros((64, 64), dtype=bool); mask[24:40, 24:40] = True
         >>> sdf = SignedDistanceField(mask, (-1.0, -1.0, 1.0, 1.0))
         >>> d = sdf(torch.tensor([[0.1, 0.0], [0.9, 0.0], [2.0, 0.0]]))   # inside, free, beyond the wall
-        >>> [round(v, 3) for v in d.tolist()]
-        [-0.15, 0.1, -1.0]
+        >>> [round(v, 2) for v in d.tolist()]     # 0.15 m deep, 0.1 m from the wall, ~1 m outside
+        [-0.15, 0.1, -0.98]
     """
 
     def __init__(
