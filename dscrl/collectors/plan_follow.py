@@ -289,6 +289,7 @@ class PlanFollowCollector:
         kwargs = dict(frames_per_batch=frames_per_batch, total_frames=total_frames)
         if exploration_type is not None:
             kwargs["exploration_type"] = exploration_type
+        collector_kwargs.setdefault("auto_register_policy_transforms", False)
         self.collector = Collector(self.env, policy, **kwargs, **collector_kwargs)
         self.frames = 0
 

@@ -219,6 +219,7 @@ def main(cfg: Config) -> dict:
     log_dir = out_dir / "logs"
     checkpoint_path = out_dir / "checkpoint.pt"
     counters = {"iteration": 0, "frames": 0, "stage": "pretrain"}
+    resumed = None
     results: dict = {}
 
     def save_checkpoint():
@@ -242,6 +243,8 @@ def main(cfg: Config) -> dict:
         torch.set_rng_state(state["torch_rng"])
         counters.update(state["counters"])
         results.update(state["results"])
+        resumed = {"iteration": counters["iteration"], "stage": counters["stage"],
+                   "lagrangian": {k: v.tolist() for k, v in planner_loss.lagrangian.state_dict().items()}}
         print(f"resumed from {checkpoint_path} at iteration {counters['iteration']} ({counters['stage']})")
 
     def evaluate_pair(label: str) -> dict:
@@ -279,7 +282,7 @@ def main(cfg: Config) -> dict:
         else:
             goal_env = make_env(cfg, train_pool, cfg.num_envs, plan_following=False, seed=cfg.seed + 1)
             collector = Collector(goal_env, actor, frames_per_batch=cfg.frames_per_batch,
-                                  total_frames=cfg.control_pretrain_frames)
+                                  total_frames=cfg.control_pretrain_frames, auto_register_policy_transforms=False)
             for batch in tqdm(collector, desc="control on random goals",
                               total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
@@ -344,7 +347,7 @@ def main(cfg: Config) -> dict:
 
     table = format_table({cfg.task: {k: EvalResult(**v) for k, v in results.items() if k in ("unaligned", "aligned")}})
     report = {"config": dataclasses.asdict(cfg), "results": results, "frames": counters["frames"],
-              "wall_clock_s": time.time() - start_time}
+              "iteration": counters["iteration"], "resumed": resumed, "wall_clock_s": time.time() - start_time}
     (out_dir / "results.json").write_text(json.dumps(report, indent=2, default=float))
     (out_dir / "table.md").write_text(table + "\n")
     if (log_dir / "scalars" / "train" / "success_rate.csv").exists():

@@ -1,0 +1,97 @@
+"""PlanFollowCollector / PlanFollowTransform on a small real TurtleBotEnv."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs import TransformedEnv
+
+from dscrl.collectors import PlanFollowCollector, PlanFollowTransform
+from dscrl.envs.turtlebot import TurtleBotEnv
+from dscrl.maps import LayoutGenerator, MapPool
+
+HORIZON = 5
+NUM_ENVS = 4
+
+
+@pytest.fixture(scope="module")
+def pool():
+    return MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=4, resolution=112, seed=0)
+
+
+def make_env(pool):
+    return TurtleBotEnv(num_envs=NUM_ENVS, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+                        include_map=False, seed=0)
+
+
+class FixedOffsetPlanner(torch.nn.Module):
+    """A stand-in planning policy: subgoal t is x0 + t * offset (the collector only reads its keys)."""
+
+    def __init__(self, offset):
+        super().__init__()
+        self.offset = torch.tensor(offset)
+
+    def forward(self, td):
+        x0 = td["x0"]
+        steps = torch.arange(HORIZON + 1, dtype=torch.float32).view(1, -1, 1)
+        td["plan"] = x0.unsqueeze(1) + steps * self.offset
+        td["plan_noise"] = torch.zeros(x0.shape[0], HORIZON, 2)
+        td["plan_log_prob"] = torch.full((x0.shape[0],), -1.5)
+        return td
+
+
+def zero_action_policy():
+    return TensorDictModule(lambda obs: torch.zeros(obs.shape[0], 2), in_keys=["observation"], out_keys=["action"])
+
+
+def test_subgoals_advance_one_per_step_and_a_finished_plan_scores_minus_its_steps(pool):
+    # Every subgoal equals x0: the robot stands on each one, so it advances exactly one per step.
+    collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([0.0, 0.0]), zero_action_policy(),
+                                    frames_per_batch=NUM_ENVS * 12, total_frames=NUM_ENVS * 12, subgoal_budget=3)
+    control, records = next(iter(collector))
+    collector.shutdown()
+    assert control.batch_size == torch.Size([NUM_ENVS, 12])
+    assert collector.frames == NUM_ENVS * 12
+    first_episode = control[:, :HORIZON]
+    assert (first_episode["subgoal_index"] == torch.arange(1, HORIZON + 1)).all()
+    assert first_episode["next", "done"][:, -1].all() and not first_episode["next", "done"][:, :-1].any()
+    assert first_episode["next", "terminated"][:, -1].all()
+    assert records is not None and records.batch_size[0] >= NUM_ENVS
+    assert records["success"].all() and not records["collision"].any()
+    assert (records["steps"] == HORIZON).all()
+    assert (records["reward_h"] == -HORIZON).all()
+    assert torch.equal(records["plan"][:, 0], records["x0"])
+    for key in ("plan", "plan_noise", "plan_log_prob", "robustness", ("map", "mask"), ("map", "sdf"), ("map", "extent")):
+        assert key in records.keys(True)
+    assert records["map", "mask"].shape == (records.batch_size[0], 112, 112)
+
+
+def test_a_stuck_subgoal_ends_the_episode_after_its_budget_with_a_penalty(pool):
+    budget = 7
+    # Subgoals 1 m apart: a robot that never moves is stuck on the first one.
+    collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([1.0, 0.0]), zero_action_policy(),
+                                    frames_per_batch=NUM_ENVS * budget, total_frames=NUM_ENVS * budget,
+                                    subgoal_budget=budget)
+    control, records = next(iter(collector))
+    collector.shutdown()
+    done = control["next", "done"].squeeze(-1)
+    assert done[:, budget - 1].all() and not done[:, : budget - 1].any()
+    assert control["next", "truncated"][:, budget - 1].all()
+    assert not control["next", "terminated"].any()
+    assert (~records["success"]).all()
+    # steps used + the whole budget for each of the HORIZON subgoals never reached
+    assert (records["reward_h"] == -(budget + budget * HORIZON)).all()
+    assert (records["subgoals_reached"] == 0).all()
+
+
+def test_the_env_is_fed_the_current_subgoal(pool):
+    transform = PlanFollowTransform(FixedOffsetPlanner([0.05, 0.0]), subgoal_budget=50)
+    env = TransformedEnv(make_env(pool), transform)
+    td = env.reset()
+    torch.testing.assert_close(td["goal"], td["position"] + torch.tensor([0.05, 0.0]))
+    torch.testing.assert_close(td["goal_obs"], env.base_env.relative_goal(td["goal"]))
+
+
+def test_budget_must_be_positive():
+    with pytest.raises(ValueError, match="subgoal_budget"):
+        PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), subgoal_budget=0)

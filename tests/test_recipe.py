@@ -1,0 +1,43 @@
+"""Two-iteration smoke runs of the co-learning recipe, the loss swap, and resuming."""
+
+import json
+
+import pytest
+import torch
+
+from dscrl.recipes.colearn import main, parse_config
+
+TINY = ("--task sequence --horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 "
+        "--resolution 64 --frames-per-batch 128 --minibatch-size 64 --ppo-epochs 1 --control-batches 1 "
+        "--planner-updates 1 --planner-batch 2 --subgoal-budget 5 --planner-pretrain-steps 2 "
+        "--planner-pretrain-batch 4 --control-pretrain-frames 128 --plot-episodes 2").split()
+
+
+@pytest.mark.parametrize("loss", ["stl", "rs", "rm"])
+def test_two_iterations_of_each_planner_loss(tmp_path, loss):
+    report = main(parse_config(TINY + ["--mode", "colearn", "--loss", loss, "--iterations", "2",
+                                       "--out-dir", str(tmp_path)]))
+    assert report["iteration"] == 2
+    assert report["frames"] > 0
+    aligned = report["results"]["aligned"]
+    assert aligned["episodes"] == 4 and 0.0 <= aligned["success_rate"] <= 1.0
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "episodes_aligned.png").exists()
+    assert (tmp_path / "logs" / "scalars" / "train" / "success_rate.csv").exists()
+    assert json.loads((tmp_path / "results.json").read_text())["config"]["loss"] == loss
+
+
+def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_path):
+    args = TINY + ["--mode", "colearn", "--out-dir", str(tmp_path)]
+    first = main(parse_config(args + ["--iterations", "1"]))
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert first["iteration"] == 1 and saved["counters"]["iteration"] == 1
+    # An interrupted run: the checkpoint says iteration 1 of 2 is done; --resume picks it up.
+    saved["counters"]["stage"] = "align"
+    torch.save(saved, tmp_path / "checkpoint.pt")
+    second = main(parse_config(args + ["--iterations", "2", "--resume"]))
+    assert second["resumed"]["iteration"] == 1
+    pid = {k.removeprefix("lagrangian."): v for k, v in saved["planner_loss"].items() if k.startswith("lagrangian.")}
+    for name, value in second["resumed"]["lagrangian"].items():
+        assert torch.allclose(torch.as_tensor(value, dtype=torch.float64), pid[name].double())
+    assert second["iteration"] == 2
+    assert second["frames"] > first["frames"]
