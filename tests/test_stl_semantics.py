@@ -106,12 +106,13 @@ def reference_satisfied(node, holds, t, horizon):
 
 
 # ----------------------------------------------------------------------------- strategies
-def intervals():
-    return st.integers(0, 4).flatmap(
-        lambda a: st.tuples(st.just(a), st.one_of(st.none(), st.integers(a, a + 6))))
+def intervals(bounded=False):
+    upper = (lambda a: st.integers(a, a + 6)) if bounded else (
+        lambda a: st.one_of(st.none(), st.integers(a, a + 6)))
+    return st.integers(0, 4).flatmap(lambda a: st.tuples(st.just(a), upper(a)))
 
 
-def formulas(atoms=("A", "B", "C", "D"), constants=True):
+def formulas(atoms=("A", "B", "C", "D"), constants=True, bounded=False):
     leaves = st.sampled_from([Atom(n) for n in atoms])
     if constants:
         leaves = st.one_of(leaves, st.sampled_from([TRUE, FALSE]))
@@ -123,9 +124,9 @@ def formulas(atoms=("A", "B", "C", "D"), constants=True):
             st.lists(children, min_size=2, max_size=3).map(lambda cs: Or(*cs)),
             st.tuples(children, children).map(lambda p: Implies(*p)),
             children.map(Next),
-            st.tuples(children, intervals()).map(lambda p: Eventually(p[0], *p[1])),
-            st.tuples(children, intervals()).map(lambda p: Always(p[0], *p[1])),
-            st.tuples(children, children, intervals()).map(lambda p: Until(p[0], p[1], *p[2])),
+            st.tuples(children, intervals(bounded)).map(lambda p: Eventually(p[0], *p[1])),
+            st.tuples(children, intervals(bounded)).map(lambda p: Always(p[0], *p[1])),
+            st.tuples(children, children, intervals(bounded)).map(lambda p: Until(p[0], p[1], *p[2])),
         )
 
     return st.recursive(leaves, extend, max_leaves=7)
@@ -239,8 +240,8 @@ def to_rtamt(node, horizon):
 
 
 def reach(node):
-    """Latest step the value at 0 reads, with unbounded windows counted by their lower bound:
-    a path this long never makes rtamt (which uses +-inf for empty windows) and us differ."""
+    """Latest step the value at 0 reads. On a path at least this long no window of a bounded
+    formula is empty, and there rtamt (which uses +-inf for empty windows) and we agree."""
     inner = max((reach(c) for c in node.children), default=0)
     if isinstance(node, Next):
         return 1 + inner
@@ -250,8 +251,8 @@ def reach(node):
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(phi=formulas(atoms=("A", "B", "C"), constants=False), seed=st.integers(0, 2**31 - 1),
-       extra=st.integers(0, 4))
+@given(phi=formulas(atoms=("A", "B", "C"), constants=False, bounded=True),
+       seed=st.integers(0, 2**31 - 1), extra=st.integers(0, 4))
 def test_exact_robustness_matches_rtamt_on_random_formulas(phi, seed, extra):
     rtamt = pytest.importorskip("rtamt")
     horizon = max(reach(phi), 1) + extra  # rtamt needs two samples at least

@@ -277,7 +277,12 @@ class Formula:
         if node[0] == "const":
             value = math.inf if node[1] else -math.inf
             return torch.full(path.shape[:2], value, dtype=path.dtype, device=path.device)
-        return _evaluate(node, chosen, predicate_trace, horizon if need is None else need, horizon)
+        need = horizon if need is None else need
+        if chosen.exact:
+            from dscrl.stl._exact import exact_selection
+
+            return exact_selection(node, predicate_trace, path, need, _evaluate, chosen)
+        return _evaluate(node, chosen, predicate_trace, need, horizon)
 
     def _predicate_table(self, predicates):
         table = dict(self.bound_predicates())
@@ -654,27 +659,36 @@ def _to_nnf(node: Formula, negated: bool):
     raise TypeError(f"unknown formula node {node!r}")
 
 
-def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int) -> torch.Tensor:
+def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int,
+              record: dict | None = None) -> torch.Tensor:
     """Trace of an NNF node on steps ``0..need`` (``[B, need + 1]``).
 
     Only the steps a parent reads are computed: ``robustness`` asks the root for step 0 alone,
     a window ``[a, b]`` asks its child for ``need + b`` steps. A child trace cut short this way
     is never read past its end (every window it serves ends before it), so the end-of-path
-    rules apply only to traces that reach the real final step ``horizon``.
+    rules apply only to traces that reach the real final step ``horizon``. ``record``, if given,
+    receives every node's trace by ``id(node)`` (exact backtracking reads them).
     """
+    out = _evaluate_node(node, sem, predicate_trace, need, horizon, record)
+    if record is not None:
+        record[id(node)] = out
+    return out
+
+
+def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
     kind = node[0]
     if kind == "pred":
         trace = predicate_trace(node[1])[..., :need + 1]
         return -trace if node[2] else trace
     if kind == "comb":
-        return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon) for c in node[2]], node[1])
+        return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon, record) for c in node[2]], node[1])
     if kind == "next":
-        child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon)
+        child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon, record)
         return sem.shift(child)[..., :need + 1]
     if kind == "win":
         _, op, a, b, child_node = node
         child_need = horizon if b is None else min(need + b, horizon)
-        child = _evaluate(child_node, sem, predicate_trace, child_need, horizon)
+        child = _evaluate(child_node, sem, predicate_trace, child_need, horizon, record)
         if need == 0:  # one window: a plain reduction (the final step alone if it starts past T)
             if a >= child.shape[-1]:
                 return child[..., -1:]
@@ -683,7 +697,7 @@ def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int) ->
     if kind == "until":
         _, release, a, b, left, right = node
         child_need = horizon if b is None else min(need + b, horizon)
-        return sem.until(_evaluate(left, sem, predicate_trace, child_need, horizon),
-                         _evaluate(right, sem, predicate_trace, child_need, horizon),
+        return sem.until(_evaluate(left, sem, predicate_trace, child_need, horizon, record),
+                         _evaluate(right, sem, predicate_trace, child_need, horizon, record),
                          a, b, release=release, out_len=need + 1)
     raise AssertionError(f"constant {node!r} below the root")  # folded away by _to_nnf

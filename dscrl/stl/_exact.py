@@ -1,0 +1,125 @@
+"""Exact (max/min) robustness as a *selection*, so that its gradient costs one gather.
+
+Every exact robustness value is one predicate value, possibly negated, at one step: max, min
+and negation only ever copy numbers. So the formula is evaluated once without autograd (the
+kernels of :class:`dscrl.stl.semantics.Semantics` with ``"exact"``), then a vectorised
+backtracking pass finds, for each output, the predicate sample it was copied from (the chain of
+arg-max / arg-min, found by exact equality with the copied value), and the result is gathered
+from the stacked predicate traces. That gather is differentiable and gives the usual
+(sub)gradient of exact robustness -- the gradient of the deciding predicate at the deciding
+step -- without a backward pass through every max and min of the tree.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["exact_selection"]
+
+
+def _first(match: torch.Tensor, dim: int) -> torch.Tensor:
+    """Index of the first True along ``dim`` (every row has one)."""
+    return match.to(torch.uint8).argmax(dim)
+
+
+def exact_selection(node, predicate_trace, path, need, evaluate, semantics):
+    """Exact robustness trace ``[B, need + 1]`` of the NNF ``node``, differentiable in ``path``.
+
+    ``evaluate`` is :func:`dscrl.stl.formula._evaluate` (passed in to avoid an import cycle).
+    """
+    batch, steps = path.shape[0], path.shape[1]
+    horizon = steps - 1
+    names: list[str] = []
+    traces: list[torch.Tensor] = []
+    grad_mode = torch.is_grad_enabled()
+
+    def leaf_trace(name):
+        if name not in names:
+            with torch.set_grad_enabled(grad_mode):  # predicates keep their graph
+                traces.append(predicate_trace(name))
+            names.append(name)
+        return traces[names.index(name)].detach()
+
+    record: dict[int, torch.Tensor] = {}
+    with torch.no_grad():
+        root = evaluate(node, semantics, leaf_trace, need, horizon, record)
+        if not grad_mode or not any(t.requires_grad for t in traces):
+            return root
+        device = path.device
+        sources = torch.empty(batch * (need + 1), dtype=torch.long, device=device)
+        b = torch.arange(batch, device=device).repeat_interleave(need + 1)
+        t = torch.arange(need + 1, device=device).repeat(batch)
+        _backtrack(node, record, b, t, torch.arange(batch * (need + 1), device=device), sources,
+                   names, batch, steps)
+    stacked = torch.stack([v for trace in traces for v in (trace, -trace)])
+    return stacked.flatten()[sources].view(batch, need + 1)
+
+
+def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
+    """Route queries ``(b, t)`` (output positions ``pos``) down to the predicate samples."""
+    if b.numel() == 0:
+        return
+    kind = node[0]
+    if kind == "pred":
+        j = names.index(node[1])
+        sources[pos] = ((2 * j + int(node[2])) * batch + b) * steps + t
+        return
+    value = record[id(node)][b, t]
+    if kind == "comb":
+        children = node[2]
+        candidates = torch.stack([record[id(c)][b, t] for c in children])
+        choice = _first(candidates == value, 0)
+        for i, child in enumerate(children):
+            chosen = (choice == i).nonzero(as_tuple=True)[0]
+            _backtrack(child, record, b[chosen], t[chosen], pos[chosen], sources, names, batch, steps)
+        return
+    if kind == "next":
+        child = node[1]
+        last = record[id(child)].shape[-1] - 1
+        _backtrack(child, record, b, (t + 1).clamp(max=last), pos, sources, names, batch, steps)
+        return
+    if kind == "win":
+        _, _, a, upper, child = node
+        trace = record[id(child)]
+        last = trace.shape[-1] - 1
+        start = (t + a).clamp(max=last)
+        end = torch.full_like(t, last) if upper is None else (t + upper).clamp(max=last)
+        width = (last + 1) if upper is None else min(upper - a + 1, last + 1)
+        index = torch.minimum(start[:, None] + torch.arange(width, device=t.device), end[:, None])
+        hit = _first(trace[b[:, None], index] == value[:, None], 1)
+        step = index.gather(1, hit[:, None]).squeeze(1)
+        _backtrack(child, record, b, step, pos, sources, names, batch, steps)
+        return
+    if kind == "until":
+        _, release, a, upper, left, right = node
+        left_trace, right_trace = record[id(left)], record[id(right)]
+        last = left_trace.shape[-1] - 1
+        upper = last if upper is None else min(upper, last)
+        width = max(upper, a) + 1
+        offsets = torch.arange(width, device=t.device)
+        index = (t[:, None] + offsets).clamp(max=last)
+        left_w, right_w = left_trace[b[:, None], index], right_trace[b[:, None], index]
+        inner_scan = torch.cummax if release else torch.cummin
+        neutral = -math.inf if release else math.inf
+        prefix = inner_scan(left_w, 1).values
+        prefix = torch.cat([torch.full_like(prefix[:, :1], neutral), prefix[:, :-1]], 1)
+        pick = torch.maximum if release else torch.minimum
+        terms = pick(right_w[:, a:], prefix[:, a:])
+        t_prime = t[:, None] + a + offsets[None, : width - a]
+        valid = (t_prime <= last) | ((t[:, None] + a > last) & (offsets[None, : width - a] == 0))
+        j = _first((terms == value[:, None]) & valid, 1)
+        k = a + j  # offset of the deciding t'
+        by_right = right_w.gather(1, k[:, None]).squeeze(1) == value
+        chosen = by_right.nonzero(as_tuple=True)[0]
+        step = index.gather(1, k[:, None]).squeeze(1)
+        _backtrack(right, record, b[chosen], step[chosen], pos[chosen], sources, names, batch, steps)
+        chosen = (~by_right).nonzero(as_tuple=True)[0]
+        if chosen.numel():
+            before = offsets[None, :] < k[chosen, None]
+            hit = _first((left_w[chosen] == value[chosen, None]) & before, 1)
+            step = index[chosen].gather(1, hit[:, None]).squeeze(1)
+            _backtrack(left, record, b[chosen], step, pos[chosen], sources, names, batch, steps)
+        return
+    raise AssertionError(f"constant {node!r} below the root")
