@@ -253,6 +253,9 @@ class PlannerLoss(LossModule):
         planner_input = TensorDict(
             {self._planner_keys[name]: value for name, value in entries.items()}, batch_size=[n]
         )
+        embedding = td.get(("map", "embedding"), None)
+        if embedding is not None:  # a frozen encoder's cached map embedding: skip the encoder
+            planner_input.set(("map", "embedding"), embedding)
         pre_tanh = td.get(self.tensor_keys.plan_pretanh, None)
         if pre_tanh is not None:  # lets the planner score the stored plan without an atanh
             planner_input.set("plan_pretanh", pre_tanh)
