@@ -219,9 +219,14 @@ def test_zero_one_integer_masks_are_accepted():
 # -- layouts and pools ---------------------------------------------------------------------------
 
 
+# Four task regions as dscrl.tasks makes them (region radius + robot radius) for each preset.
+TASK_LIKE_REGIONS = {"turtlebot3": (0.5, 0.305), "doggo": (0.62, 0.4)}
+
+
 @pytest.mark.parametrize("preset", ["turtlebot3", "doggo"])
 def test_generated_layouts_keep_start_and_regions_free_and_connected(preset):
-    keep_free = [((0.7, 0.7), 0.2), ((-0.7, 0.7), 0.2), ((0.0, -0.7), 0.25)]
+    offset, radius = TASK_LIKE_REGIONS[preset]
+    keep_free = [((sx * offset, sy * offset), radius) for sx in (-1, 1) for sy in (-1, 1)]
     gen = LayoutGenerator.from_preset(preset, keep_free=keep_free)
     p = PRESETS[preset]
     for seed in range(5):
@@ -230,6 +235,10 @@ def test_generated_layouts_keep_start_and_regions_free_and_connected(preset):
         assert layout.signed_distance(np.asarray(layout.start)) >= p.robot_radius
         for centre, radius in keep_free:
             assert layout.signed_distance(np.asarray(centre), include_wall=False) >= radius
+        # Obstacles never overlap and keep the robot's diameter between them.
+        for i, a in enumerate(layout.obstacles):
+            for b in layout.obstacles[i + 1:]:
+                assert b.signed_distance(a.outline(256)).min() >= gen.min_clearance - 0.01
         labels, shape = _free_components(layout, p.robot_radius, 128)
         ij = np.rint(world_to_pixel(np.array([layout.start] + [c for c, _ in keep_free]), layout.extent, shape)).astype(int)
         ids = labels[ij[:, 0], ij[:, 1]]

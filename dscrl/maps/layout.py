@@ -46,6 +46,22 @@ def box_interior_distance(points: np.ndarray, extent) -> np.ndarray:
     return np.where(inside >= 0, inside, -np.hypot(dx, dy))
 
 
+def _polyline(vertices: np.ndarray, count: int) -> np.ndarray:
+    """The vertices plus evenly spread points along the closed polygon's edges."""
+    a = vertices
+    b = np.roll(vertices, -1, axis=0)
+    per_edge = max(1, count // len(a))
+    t = np.arange(per_edge) / per_edge
+    return (a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 2)
+
+
+def _gap(a, outline_a: np.ndarray, b, outline_b: np.ndarray) -> float:
+    """Distance between two obstacles (negative when they overlap), from each one's outline
+    against the other's exact signed distance; exact at the vertices, within a fraction of a
+    percent of the radius along curved sides."""
+    return float(min(b.signed_distance(outline_a).min(), a.signed_distance(outline_b).min()))
+
+
 @dataclass(frozen=True)
 class Circle:
     """A disc obstacle of ``radius`` metres around ``center``."""
@@ -56,6 +72,11 @@ class Circle:
     @property
     def bounding_radius(self) -> float:
         return float(self.radius)
+
+    def outline(self, count: int = 32) -> np.ndarray:
+        """``[count, 2]`` points on the boundary."""
+        t = np.linspace(0, 2 * math.pi, count, endpoint=False)
+        return np.stack([self.center[0] + self.radius * np.cos(t), self.center[1] + self.radius * np.sin(t)], -1)
 
     def translated(self, offset) -> "Circle":
         return Circle((self.center[0] + float(offset[0]), self.center[1] + float(offset[1])), self.radius)
@@ -77,6 +98,9 @@ class RotatedRectangle:
     @property
     def bounding_radius(self) -> float:
         return float(math.hypot(*self.half_size))
+
+    def outline(self, count: int = 32) -> np.ndarray:
+        return _polyline(self.vertices(), count)
 
     def translated(self, offset) -> "RotatedRectangle":
         centre = (self.center[0] + float(offset[0]), self.center[1] + float(offset[1]))
@@ -116,6 +140,9 @@ class Polygon:
     def bounding_radius(self) -> float:
         v = np.asarray(self.vertices)
         return float(np.max(np.hypot(v[:, 0] - self.center[0], v[:, 1] - self.center[1])))
+
+    def outline(self, count: int = 32) -> np.ndarray:
+        return _polyline(np.asarray(self.vertices, dtype=np.float64), count)
 
     def translated(self, offset) -> "Polygon":
         return Polygon(tuple((x + float(offset[0]), y + float(offset[1])) for x, y in self.vertices))
@@ -365,56 +392,73 @@ class LayoutGenerator:
 
     def _place_obstacles(self, rng: np.random.Generator) -> list[Obstacle] | None:
         placed: list[Obstacle] = []
-        centres = np.zeros((0, 2))
-        radii = np.zeros(0)
+        outlines: list[np.ndarray] = []
         lo, hi = np.array(self.extent[:2]), np.array(self.extent[2:])
         keep_c = np.array([c for c, _ in self.keep_free]).reshape(-1, 2)
         keep_r = np.array([r for _, r in self.keep_free])
-        for _ in range(20 * max(1, self.num_obstacles)):
+        for _ in range(30 * max(1, self.num_obstacles)):
             if len(placed) == self.num_obstacles:
                 return placed
             shape = self._random_obstacle(rng, (0.0, 0.0))
-            r = shape.bounding_radius
-            margin = r + self.min_clearance
-            if np.any(hi - lo <= 2 * margin):
+            outline = shape.outline() - np.asarray(shape.center)
+            shape = shape.translated(-np.asarray(shape.center))  # centred on the origin
+            # Inside the arena (an obstacle may touch the wall; the reachability check decides).
+            low, high = lo - outline.min(0), hi - outline.max(0)
+            if np.any(high <= low):
                 continue
-            # A batch of candidate positions for this shape, all inside the wall clearance.
-            offsets = shape.center
-            cand = rng.uniform(lo + margin, hi - margin, size=(16, 2))
+            cand = rng.uniform(low, high, size=(32, 2))
             ok = np.ones(len(cand), dtype=bool)
-            if len(placed):
-                gap = np.linalg.norm(cand[:, None] - centres[None], axis=-1) - radii[None] - r
-                ok &= (gap >= self.min_clearance).all(axis=1)
             if len(keep_r):
-                gap = np.linalg.norm(cand[:, None] - keep_c[None], axis=-1) - keep_r[None] - r
-                ok &= (gap >= self.robot_radius).all(axis=1)
-            if not ok.any():
+                # The task regions stay free: the obstacle's distance to each disc centre >= its radius.
+                ok &= (shape.signed_distance(keep_c[None] - cand[:, None]) >= keep_r[None]).all(axis=1)
+            r = shape.bounding_radius
+            for index in np.flatnonzero(ok):
+                c = cand[index]
+                near = [j for j, o in enumerate(placed)
+                        if math.dist(c, o.center) < r + o.bounding_radius + self.min_clearance]
+                if not near:
+                    break
+                moved = shape.translated(c)
+                if all(_gap(moved, outline + c, placed[j], outlines[j]) >= self.min_clearance for j in near):
+                    break
+            else:
                 continue
-            position = cand[np.argmax(ok)] - np.asarray(offsets)
-            obstacle = shape.translated(position)
+            obstacle = shape.translated(c)
             placed.append(obstacle)
-            centres = np.vstack([centres, obstacle.center])
-            radii = np.append(radii, r)
+            outlines.append(outline + c)
         return placed if len(placed) == self.num_obstacles else None
 
-    def _sample_start(self, rng: np.random.Generator, layout: Layout) -> tuple[float, float] | None:
+    def _connected_start(self, rng: np.random.Generator, layout: Layout) -> tuple[float, float] | None:
+        """A start in free space, reachable from every ``keep_free`` centre, or None when there is none.
+
+        Reachability: the free space shrunk by the robot radius (where the robot's centre may be) is
+        labelled by ``cv2.connectedComponents``; the keep-free centres must share one component and
+        the start is drawn in it (the largest component when there are no regions).
+        """
+        labels, shape = _free_components(layout, self.robot_radius, self.check_resolution)
+        if self.keep_free:
+            centres = np.array([c for c, _ in self.keep_free], dtype=np.float64)
+            ij = np.clip(np.rint(world_to_pixel(centres, layout.extent, shape)).astype(int), 0, np.array(shape) - 1)
+            ids = labels[ij[:, 0], ij[:, 1]]
+            if ids[0] == 0 or np.any(ids != ids[0]):
+                return None
+            component = ids[0]
+        else:
+            counts = np.bincount(labels.ravel())
+            if len(counts) < 2:
+                return None
+            component = 1 + int(np.argmax(counts[1:]))
         xmin, ymin, xmax, ymax = self.extent
-        candidates = rng.uniform((xmin, ymin), (xmax, ymax), size=(256, 2))
+        candidates = rng.uniform((xmin, ymin), (xmax, ymax), size=(512, 2))
         ok = layout.signed_distance(candidates) >= self.start_clearance
         for kc, kr in self.keep_free:
             ok &= np.hypot(candidates[:, 0] - kc[0], candidates[:, 1] - kc[1]) > kr
+        ij = np.clip(np.rint(world_to_pixel(candidates, layout.extent, shape)).astype(int), 0, np.array(shape) - 1)
+        ok &= labels[ij[:, 0], ij[:, 1]] == component
         if not ok.any():
             return None
         x, y = candidates[np.argmax(ok)]
         return (float(x), float(y))
-
-    def _reachable(self, layout: Layout) -> bool:
-        labels, shape = _free_components(layout, self.robot_radius, self.check_resolution)
-        points = [layout.start] + [c for c, _ in self.keep_free]
-        ij = np.rint(world_to_pixel(np.asarray(points, dtype=np.float64), layout.extent, shape)).astype(int)
-        ij = np.clip(ij, 0, np.array(shape) - 1)
-        ids = labels[ij[:, 0], ij[:, 1]]
-        return bool(ids[0] != 0 and np.all(ids == ids[0]))
 
     def sample(self, rng: np.random.Generator | int | None = None) -> Layout:
         """One random :class:`Layout`; the same ``rng`` state gives the same layout."""
@@ -424,12 +468,9 @@ class LayoutGenerator:
             if obstacles is None:
                 continue
             layout = Layout(self.extent, tuple(obstacles), robot_radius=self.robot_radius)
-            start = self._sample_start(rng, layout)
-            if start is None:
-                continue
-            layout = layout.with_start(start)
-            if self._reachable(layout):
-                return layout
+            start = self._connected_start(rng, layout)
+            if start is not None:
+                return layout.with_start(start)
         raise RuntimeError(
             f"could not place {self.num_obstacles} obstacles of size {self.obstacle_size} with clearance "
             f"{self.min_clearance} in {self.extent} keeping {len(self.keep_free)} regions free after "
