@@ -133,6 +133,20 @@ def test_per_map_extents_are_respected():
     assert d[0, 0] < -0.3
 
 
+def test_few_and_many_query_paths_agree_inside_and_outside():
+    # Few queries skip the ringed copy of the field and add the wall term analytically; many
+    # queries sample the ringed copy. Both must give the same field everywhere.
+    layout = _analytic_layout(6)
+    few = SignedDistanceField(layout.rasterize(64), EXTENT, dtype=torch.float64)
+    many = SignedDistanceField(layout.rasterize(64), EXTENT, dtype=torch.float64)
+    many._ringed_field()
+    points = torch.rand(1, 300, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) * 6.0 - 3.0
+    edge = torch.tensor([[[1.21, 0.0], [1.2135, 0.3], [1.23, 1.23], [-1.2, -1.25]]], dtype=torch.float64)
+    points = torch.cat([points, edge], dim=1)
+    torch.testing.assert_close(few(points), many(points), atol=1e-6, rtol=0)
+    assert few._ringed is None
+
+
 def test_from_field_reproduces_queries():
     layout = _analytic_layout(4)
     sdf = SignedDistanceField(layout.rasterize(128), EXTENT)

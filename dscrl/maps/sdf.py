@@ -195,26 +195,40 @@ class SignedDistanceField:
             self._build_trees(masks, extents)
 
     def _set(self, field: torch.Tensor, extent: torch.Tensor) -> None:
-        """Store the field with its wall ring and the grid transform of the ringed extent."""
+        """Store the field, its extent and the grid transform; the wall ring is built lazily."""
         self.extent = extent
-        cell = ((extent[:, 2:] - extent[:, :2]) / torch.tensor(field.shape[-1:-3:-1], dtype=extent.dtype, device=extent.device))
-        # The ring pixel beyond each edge is wall: the edge value continued one pixel outward.
-        ringed = F.pad(field.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
-        step = cell.mean(-1)[:, None]
-        ringed[:, 0, 0, :] -= step
-        ringed[:, 0, -1, :] -= step
-        ringed[:, 0, :, 0] -= step
-        ringed[:, 0, :, -1] -= step
-        self._ringed = ringed.contiguous()
-        ringed_extent = torch.cat((extent[:, :2] - cell, extent[:, 2:] + cell), dim=-1)
-        self._scale, self._offset = grid_affine(ringed_extent)
-        # Metres per grid unit, to continue the field beyond the ring: [B, 1, 2].
-        self._half_size = (0.5 * (ringed_extent[:, 2:] - ringed_extent[:, :2])).unsqueeze(1)
+        self._field = field
+        height, width = field.shape[-2:]
+        size = extent[:, 2:] - extent[:, :2]
+        # Cell sizes (x, y) and pixels per grid unit, [B, 1, 2], for the wall continuation.
+        self._cells = (size / torch.tensor((width, height), dtype=extent.dtype, device=extent.device)).unsqueeze(1)
+        self._pixels_per_unit = torch.tensor((0.5 * width, 0.5 * height), dtype=extent.dtype, device=extent.device)
+        self._scale, self._offset = grid_affine(extent)
+        self._ringed = None
+
+    def _ringed_field(self) -> torch.Tensor:
+        """``[B, 1, H + 2, W + 2]``: the field with one ring of wall around it (the edge value
+        continued one cell outward), so one ``grid_sample`` covers the wall band too."""
+        if self._ringed is None:
+            field = self._field
+            ringed = F.pad(field.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
+            cell_x, cell_y = self._cells[:, 0, 0, None], self._cells[:, 0, 1, None]
+            ringed[:, 0, 0, :] -= cell_y
+            ringed[:, 0, -1, :] -= cell_y
+            ringed[:, 0, :, 0] -= cell_x
+            ringed[:, 0, :, -1] -= cell_x
+            cells = self._cells[:, 0]
+            ringed_extent = torch.cat((self.extent[:, :2] - cells, self.extent[:, 2:] + cells), dim=-1)
+            self._ringed_scale, self._ringed_offset = grid_affine(ringed_extent)
+            # Metres per grid unit of the ringed field, [B, 1, 2].
+            self._ringed_half_size = (0.5 * (ringed_extent[:, 2:] - ringed_extent[:, :2])).unsqueeze(1)
+            self._ringed = ringed.contiguous()
+        return self._ringed
 
     @property
     def field(self) -> torch.Tensor:
         """Signed distance at every pixel centre, metres, ``[B, H, W]``."""
-        return self._ringed[:, 0, 1:-1, 1:-1]
+        return self._field
 
     # -- construction ----------------------------------------------------------------------------
 
@@ -351,17 +365,41 @@ class SignedDistanceField:
         return dist.reshape(out_shape)
 
     def _grid(self, points: torch.Tensor) -> torch.Tensor:
-        points = points.to(device=self._ringed.device, dtype=self._ringed.dtype)
+        """Bilinear field with the wall continued outward by the distance past the outermost cell
+        centres: one cell of linear fall (the wall ring), flat for half a cell, then L1 distance.
+
+        Two equal ways to compute it: many queries sample a copy of the field with the ring built
+        in (one ``grid_sample`` and nothing else for points inside); few queries on many maps
+        (a loss over a batch of plans) skip that copy and add the ring term analytically.
+        """
+        points = points.to(device=self._field.device, dtype=self._field.dtype)
+        if self._ringed is not None or 4 * points.shape[0] * points.shape[1] >= self._field.numel():
+            return self._grid_ringed(points)
         grid = torch.addcmul(self._offset, points, self._scale)  # [B, N, 2] in grid_sample units
         sampled = F.grid_sample(
-            self._ringed, grid.unsqueeze(2), mode="bilinear", padding_mode="border", align_corners=False
+            self._field.unsqueeze(1), grid.unsqueeze(2), mode="bilinear", padding_mode="border", align_corners=False
         )[:, 0, :, 0]
-        # Beyond the wall ring the border value is continued by the L1 distance past it; one cheap
+        low, high = torch.aminmax(grid)
+        inner = 1.0 - 1.0 / max(self._field.shape[-2:])
+        if low < -inner or high > inner:
+            # Pixels beyond the outermost centre, per axis; the ring is one cell of slope 1.
+            beyond = (grid.abs() - 1.0) * self._pixels_per_unit + 0.5
+            fall = beyond.clamp(0.0, 1.0) + (beyond - 1.5).clamp_min(0.0)
+            sampled = sampled - (fall * self._cells).sum(-1)
+        return sampled
+
+    def _grid_ringed(self, points: torch.Tensor) -> torch.Tensor:
+        ringed = self._ringed_field()
+        grid = torch.addcmul(self._ringed_offset, points, self._ringed_scale)
+        sampled = F.grid_sample(ringed, grid.unsqueeze(2), mode="bilinear", padding_mode="border", align_corners=False)[
+            :, 0, :, 0
+        ]
+        # Beyond the ring the border value is continued by the L1 distance past it; one cheap
         # reduction tells whether any query is out there (usually none is).
         low, high = torch.aminmax(grid)
         if low < -1.0 or high > 1.0:
             beyond = grid.abs().sub_(1.0).clamp_(min=0.0)
-            sampled = sampled - (beyond * self._half_size).sum(-1)
+            sampled = sampled - (beyond * self._ringed_half_size).sum(-1)
         return sampled
 
     def _kdtree(self, points: torch.Tensor) -> torch.Tensor:
