@@ -155,9 +155,14 @@ def test_physics_is_stable_under_random_actions_for_1000_steps(pool):
     env = DoggoEnv(num_envs=4, map_pool=pool, seed=3, max_episode_steps=None)
     td = env.reset()
     generator = torch.Generator().manual_seed(1)
+    touched = torch.zeros(4, dtype=torch.bool)
     for _ in range(1000):
         td = env.step(td.set("action", _random_actions(generator, 4)))["next"]
         assert torch.isfinite(td["observation"]).all()
+        # Random actions alone never tip the robot over: a fall may only follow a collision, after
+        # which the robot (not reset here) keeps pushing into the obstacle.
+        assert not (td["fell"][:, 0] & ~touched).any(), "uniformly random actions tipped the robot over"
+        touched |= td["obstacle_contact"][:, 0]
     qvel = env._state[:, 1 + 19 : 1 + 19 + 18]
     assert np.isfinite(env._state).all() and np.abs(qvel).max() < 50.0
     xy = env._state[:, 1:3]
@@ -176,6 +181,22 @@ def test_zero_action_lets_the_robot_stand_for_five_seconds(one_circle_pool):
     assert heights.min() > env.fall_height + 0.05
     np.testing.assert_allclose(heights[-1], env.model_facts["standing_height"], atol=0.01)
     assert td["observation"][:, OBSERVATION_BLOCKS["joint_velocity"]].abs().max() < 0.05
+
+
+def test_a_trot_gait_walks_forward_without_falling(one_circle_pool):
+    env = DoggoEnv(num_envs=1, map_pool=one_circle_pool, seed=0, max_episode_steps=None)
+    env.reset()
+    td = env.place([0], [[-1.0, -0.8]], [0.0])
+    start = td["position"][0].clone()
+    legs_in_phase = torch.tensor([0.0, math.pi, math.pi, 0.0])  # fl + br, then fr + bl
+    swing_forward = torch.tensor([1.0, -1.0, 1.0, -1.0])  # the azimuth that moves each foot forward
+    for step in range(100):  # 10 s at 1 Hz
+        phase = 2 * math.pi * 0.1 * step + legs_in_phase
+        action = torch.cat([torch.sin(phase) * swing_forward, torch.cos(phase), torch.sin(phase)])
+        td = env.step(td.set("action", action.reshape(1, 12)))["next"]
+        assert not td["fell"].any()
+    travelled = td["position"][0] - start
+    assert travelled[0] > 0.4, f"the trot moved the torso by {travelled.tolist()} in 10 s"
 
 
 def test_walking_into_an_obstacle_is_flagged_as_a_collision(one_circle_pool):

@@ -371,13 +371,6 @@ class DoggoEnv(EnvBase):
             rows = reset.reshape(n).nonzero(as_tuple=True)[0].to(self.device)
         if rows.numel():
             self._reset_rows(rows, tensordict)
-        if rows.numel():
-            index = rows.cpu().numpy()
-            qpos = self._state[index, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
-            qvel = self._state[index, _QPOS_OFFSET + self._nq : _QPOS_OFFSET + self._nq + self._nv]
-            self._observation[index] = self._observe(index, qpos, qvel, self._last_sensors[index])
-            self._obstacle_contact[index] = False
-            self._fell[index] = False
         out = self._output(self._observation, self._obstacle_contact, self._fell)
         distance = torch.linalg.vector_norm(self._goal - self._position, dim=-1, keepdim=True)
         out.set("goal_reached", distance <= self.goal_radius)
@@ -420,21 +413,51 @@ class DoggoEnv(EnvBase):
         self._goal[rows] = goal.to(self.device, torch.float32)
         self._step_count[rows] = 0
         for k in range(count):
+            model, _ = self._map_model(int(map_index[k]))
+            self._robot_models[int(rows[k])] = model
+        self._stand(rows, start.double().numpy(), heading.numpy())
+
+    def _stand(self, rows: torch.Tensor, position: np.ndarray, heading: np.ndarray) -> None:
+        """Put robots ``rows`` at rest in the standing pose at ``position [n, 2]``, turned to ``heading [n]``."""
+        scratch = self._thread_data[0]
+        for k in range(rows.numel()):
             row = int(rows[k])
-            model, data = self._map_model(int(map_index[k]))
-            self._robot_models[row] = model
-            scratch = self._thread_data[0]
+            model = self._robot_models[row]
             mujoco.mj_resetData(model, scratch)
             qpos = self._standing_qpos.copy()
-            qpos[0:2] = start[k].double().numpy()
+            qpos[0:2] = position[k]
             yaw = float(heading[k])
             qpos[3:7] = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
             scratch.qpos[:] = qpos
             mujoco.mj_forward(model, scratch)
             mujoco.mj_getState(model, scratch, self._state[row], _FULL_STATE)
             self._last_sensors[row] = scratch.sensordata
-        state = self._state[rows.cpu().numpy()]
-        self._write_pose(rows, state[:, _QPOS_OFFSET : _QPOS_OFFSET + self._nq])
+        index = rows.cpu().numpy()
+        qpos = self._state[index, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
+        qvel = self._state[index, _QPOS_OFFSET + self._nq : _QPOS_OFFSET + self._nq + self._nv]
+        self._write_pose(rows, qpos)
+        self._observation[index] = self._observe(index, qpos, qvel, self._last_sensors[index])
+        self._obstacle_contact[index] = False
+        self._fell[index] = False
+
+    def place(self, env_ids, position, heading=None) -> TensorDict:
+        """Move robots ``env_ids [n]`` to ``position [n, 2]`` (world, metres) in the standing pose at
+        rest, turned to ``heading [n]`` (rad, default 0); map, goal and step count are kept.
+
+        Returns the env's current output (as a reset would), e.g. to evaluate from chosen starts.
+        """
+        env_ids = torch.as_tensor(env_ids, dtype=torch.int64).reshape(-1)
+        position = np.asarray(torch.as_tensor(position, dtype=torch.float64).cpu(), dtype=np.float64).reshape(-1, 2)
+        heading = np.zeros(len(env_ids)) if heading is None else np.asarray(heading, dtype=np.float64).reshape(-1)
+        if len(position) != len(env_ids) or len(heading) != len(env_ids):
+            raise ValueError(
+                f"place needs one position [2] and heading per robot: got {len(env_ids)} env_ids, "
+                f"{len(position)} positions, {len(heading)} headings"
+            )
+        if len(env_ids) and (int(env_ids.min()) < 0 or int(env_ids.max()) >= self.num_envs):
+            raise ValueError(f"env_ids must be in [0, {self.num_envs}), got {env_ids.tolist()}")
+        self._stand(env_ids.to(self.device), position, heading)
+        return self._reset(TensorDict({"_reset": torch.zeros(self.num_envs, 1, dtype=torch.bool)}, batch_size=self.batch_size))
 
     def _contact_and_fall(self, sensors: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per robot, over the physics steps of a period (``[N, steps, ...]``): did a non-foot robot

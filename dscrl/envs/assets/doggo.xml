@@ -3,8 +3,11 @@
 
   A box torso and four legs. Each leg has a hip azimuth hinge (about the torso's z axis), a hip
   elevation hinge and an ankle hinge, so 8 hip and 4 ankle joints. The 12 actuators are position
-  servos with control range [-1, 1]: a control u asks the joint for the angle scale * u, where the
-  angle 0 of every joint is the standing pose, so the zero action holds the robot up.
+  servos with control range [-1, 1]: a control u asks the joint for the angle scale * u (scale 0.4 rad
+  for the hip azimuths and elevations, 0.25 rad for the ankles; gain kp = 15 N m/rad, damping
+  kv = 0.4 N m s/rad, torque limit 3 N m), where the angle 0 of every joint is the standing pose, so
+  the zero action holds the robot up. The scales are small enough that uniformly random actions
+  (a new target every 0.1 s) do not tip the robot over, as for Safety Gym's Doggo.
 
   Sizes follow the published description of Safety Gym's Doggo only loosely (bilateral symmetry,
   two hip controls and one knee/ankle control per leg); the numbers here are ours. The env adds

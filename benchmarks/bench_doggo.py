@@ -1,0 +1,121 @@
+"""Benchmark: Doggo env steps per second (issue 5), with torchrl's own MuJoCo Ant as the reference.
+
+Run:  python benchmarks/bench_doggo.py [--steps 200] [--num-envs 1 16 64] [--threads 2]
+
+For each ``num_envs`` it prints, on the same machine and in the same run:
+
+* ``raw``: ``mujoco.rollout`` alone on the same compiled map models, frame skip 10, no LiDAR, no
+  torch: the ceiling the env can reach;
+* ``env``: ``DoggoEnv.step`` + ``step_mdp`` with random actions, LiDAR on, map entries on, no
+  resets (robots keep stepping after a termination);
+* ``env+resets``: ``env.step_and_maybe_reset`` (what torchrl's collectors call), so every robot
+  that terminates is reset onto a new map (collisions are frequent under random actions), map
+  entries on (224 x 224); ``no map``: the same with ``include_map=False``;
+* ``ant``: torchrl's ``AntEnv(backend="mujoco")`` rollout with random actions (frame skip 5), the
+  issue's reference (about 990 steps/s for one env on the quiet 2-core machine).
+
+An env step is one robot advanced by one control period (0.1 s = 10 physics steps for Doggo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+
+def doggo_figures(num_envs: int, steps: int, threads: int, pool) -> dict:
+    from torchrl.envs.utils import step_mdp
+
+    from dscrl.envs.doggo import DoggoEnv
+
+    out = {}
+    env = DoggoEnv(num_envs=num_envs, map_pool=pool, seed=0, max_episode_steps=None, num_threads=threads)
+    td = env.reset()
+    generator = torch.Generator().manual_seed(0)
+    actions = torch.rand(steps, num_envs, 12, generator=generator) * 2 - 1
+    for k in range(5):  # warm-up
+        td = step_mdp(env.step(td.set("action", actions[k])))
+    start = time.perf_counter()
+    for k in range(steps):
+        td = step_mdp(env.step(td.set("action", actions[k])))
+    out["env"] = steps * num_envs / (time.perf_counter() - start)
+
+    # Raw physics on the same models and states: the ceiling.
+    state = env._state.copy()
+    control = np.repeat(actions[0].double().numpy()[:, None, :], env.frame_skip, axis=1)
+    state_out, sensor_out = env._state_out, env._sensor_out
+    start = time.perf_counter()
+    for k in range(steps):
+        control[:] = actions[k].double().numpy()[:, None, :]
+        env._rollout.rollout(
+            env._robot_models, env._thread_data, state, control,
+            nstep=env.frame_skip, state=state_out, sensordata=sensor_out, skip_checks=True,
+        )
+        state[:] = state_out[:, -1]
+    out["raw"] = steps * num_envs / (time.perf_counter() - start)
+    env.close()
+
+    # With resets, as a collector steps: step_and_maybe_reset resets the robots that are done.
+    for include_map in (True, False):
+        env = DoggoEnv(num_envs=num_envs, map_pool=pool, seed=0, num_threads=threads, include_map=include_map)
+        td = env.reset()
+        resets = 0
+        for k in range(5):
+            _, td = env.step_and_maybe_reset(td.set("action", actions[k]))
+        start = time.perf_counter()
+        for k in range(steps):
+            transition, td = env.step_and_maybe_reset(td.set("action", actions[k]))
+            resets += int(transition["next", "done"].sum())
+        out["env+resets" if include_map else "env+resets, no map"] = steps * num_envs / (time.perf_counter() - start)
+        out["resets"] = resets
+        env.close()
+    return out
+
+
+def ant_figure(num_envs: int, steps: int) -> float | None:
+    try:
+        from torchrl.envs import AntEnv
+
+        env = AntEnv(num_envs=num_envs, backend="mujoco")
+        env.rollout(5, break_when_any_done=False)
+        start = time.perf_counter()
+        env.rollout(steps, break_when_any_done=False)
+        figure = steps * num_envs / (time.perf_counter() - start)
+        env.close()
+        return figure
+    except Exception as exc:  # the reference is optional: say why it is missing
+        print(f"  (torchrl AntEnv(backend='mujoco'), num_envs={num_envs}, unavailable: {exc!r:.200})")
+        return None
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=200, help="control steps timed per figure")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 16, 64])
+    parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="mujoco.rollout threads")
+    parser.add_argument("--maps", type=int, default=16, help="maps in the pool (one compiled model each)")
+    args = parser.parse_args(argv)
+
+    from dscrl.maps import LayoutGenerator, MapPool
+
+    torch.set_num_threads(1)
+    pool = MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=args.maps, resolution=224, seed=0)
+    print(f"Doggo env steps/s (one step = one robot, 0.1 s = 10 physics steps), {os.cpu_count()} cores, "
+          f"{args.threads} rollout threads, load average {os.getloadavg()[0]:.1f}")
+    print(f"{'num_envs':>8} {'raw':>9} {'env':>9} {'env+resets':>11} {'no map':>9} {'resets':>7} {'ant':>9} {'env/ant':>8}")
+    for num_envs in args.num_envs:
+        figures = doggo_figures(num_envs, args.steps, args.threads, pool)
+        ant = ant_figure(num_envs, args.steps)
+        ratio = f"{figures['env'] / ant:8.2f}" if ant else f"{'-':>8}"
+        ant_text = f"{ant:9.0f}" if ant else f"{'-':>9}"
+        print(f"{num_envs:>8} {figures['raw']:9.0f} {figures['env']:9.0f} {figures['env+resets']:11.0f} "
+              f"{figures['env+resets, no map']:9.0f} {figures['resets']:7d} {ant_text} {ratio}", flush=True)
+    print(f"load average after the run: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
