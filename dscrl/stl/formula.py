@@ -678,13 +678,15 @@ def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int,
 def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
     kind = node[0]
     if kind == "pred":
-        trace = predicate_trace(node[1])[..., :need + 1]
+        trace = predicate_trace(node[1])
+        if trace.shape[-1] > need + 1:
+            trace = trace[..., :need + 1]
         return -trace if node[2] else trace
     if kind == "comb":
         return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon, record) for c in node[2]], node[1])
     if kind == "next":
         child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon, record)
-        return sem.shift(child)[..., :need + 1]
+        return sem.window(child, 1, 1, "max", out_len=need + 1)
     if kind == "win":
         _, op, a, b, child_node = node
         child_need = horizon if b is None else min(need + b, horizon)
@@ -693,7 +695,7 @@ def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
             if a >= child.shape[-1]:
                 return child[..., -1:]
             return sem.reduce(child[..., a:None if b is None else b + 1], -1, op).unsqueeze(-1)
-        return sem.window(child, a, b, op)[..., :need + 1]
+        return sem.window(child, a, b, op, out_len=need + 1)
     if kind == "until":
         _, release, a, b, left, right = node
         child_need = horizon if b is None else min(need + b, horizon)

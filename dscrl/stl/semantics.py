@@ -135,14 +135,17 @@ class Semantics:
         return self.reduce(torch.stack(torch.broadcast_tensors(*traces), -1), -1, op)
 
     # ----- temporal windows.
-    def window(self, x: torch.Tensor, a: int, b: int | None, op: str) -> torch.Tensor:
+    def window(self, x: torch.Tensor, a: int, b: int | None, op: str,
+               out_len: int | None = None) -> torch.Tensor:
         """``y[t] = op_{s in [t+a, t+b], cut at T} x[s]`` (``y[t] = x[T]`` if ``t + a > T``).
 
         ``op`` is ``"max"`` (eventually) or ``"min"`` (always); ``b=None`` means unbounded.
+        ``out_len`` limits the output to the first steps (all ``T + 1`` by default).
         """
         horizon = x.shape[-1] - 1
+        out_len = horizon + 1 if out_len is None else min(out_len, horizon + 1)
         if a > horizon:
-            return x[..., -1:].expand_as(x)
+            return x[..., -1:].expand(*x.shape[:-1], out_len)
         inside = horizon + 1 - a  # steps t whose window starts inside the path
         if b is None or b >= horizon:
             # Every window reaches the end: a reversed cumulative op.
@@ -150,37 +153,40 @@ class Semantics:
         elif a == b:
             y = x[..., a:]
         else:
-            y = self.sliding(x[..., a:], b - a + 1, op)
-        if inside == horizon + 1:
-            return y
-        return torch.cat([y, x[..., -1:].expand(*x.shape[:-1], horizon + 1 - inside)], -1)
+            y = self.sliding(x[..., a:] if a else x, b - a + 1, op, min(out_len, inside))
+        if out_len <= inside:
+            return y if y.shape[-1] == out_len else y[..., :out_len]
+        return torch.cat([y, x[..., -1:].expand(*x.shape[:-1], out_len - inside)], -1)
 
-    def sliding(self, x: torch.Tensor, width: int, op: str) -> torch.Tensor:
-        """``y[s] = op(x[s .. s + width - 1])`` along the last dim, windows cut at the end.
+    def sliding(self, x: torch.Tensor, width: int, op: str, out_len: int | None = None) -> torch.Tensor:
+        """``y[s] = op(x[s .. s + width - 1])`` along the last dim for ``s < out_len``, windows
+        cut at the end.
 
         Windows up to ``_DOUBLING_WIDTH`` wide: doubling, ``op`` over ``[s, s + 2^k)`` from two
         halves for k = 1, 2, ..., then the binary digits of ``width`` (at most 2 log2(64)
         elementwise ops, no scan). Wider: van Herk / Gil-Werman, blocks of ``width`` in which a
         window is the suffix of one block and the prefix of the next, so one within-block prefix
         scan and one suffix scan give every window in ``O(L)`` whatever the width. Smooth windows
-        are exact sums of ``exp`` over the window (see ``_slide_sum``), not approximations.
+        are exact sums of ``exp`` over the window (see ``_window_sums``), not approximations.
         """
         length = x.shape[-1]
+        out_len = length if out_len is None else out_len
         if self.name == "exact":
             pad = -math.inf if op == "max" else math.inf
             pick = torch.maximum if op == "max" else torch.minimum
             if width <= _DOUBLING_WIDTH:
-                return _doubling(F.pad(x, (0, width - 1), value=pad), width, length, pick)
+                padded = F.pad(x, (0, max(0, out_len + width - 1 - length)), value=pad)
+                return _doubling(padded, width, out_len, pick)
             blocks, padded_length = _blocks(length, width)
             scan = torch.cummax if op == "max" else torch.cummin
             padded = F.pad(x, (0, padded_length - length), value=pad).unflatten(-1, (blocks, width))
             prefix = scan(padded, -1).values.flatten(-2)
             suffix = scan(padded.flip(-1), -1).values.flip(-1).flatten(-2)
-            return pick(suffix[..., :length], prefix[..., width - 1:width - 1 + length])
+            return pick(suffix[..., :out_len], prefix[..., width - 1:width - 1 + out_len])
         if self.name == "sound" and op == "max":
-            return _slide_weighted_mean(x, self.temperature, width)
+            return _slide_weighted_mean(x, self.temperature, width, out_len)
         sign = 1.0 if op == "max" else -1.0
-        return _slide_logsumexp(x * (sign * self.temperature), width) * (sign / self.temperature)
+        return _slide_logsumexp(x * (sign * self.temperature), width, out_len) * (sign / self.temperature)
 
     def shift(self, x: torch.Tensor, steps: int = 1) -> torch.Tensor:
         """Next: ``y[t] = x[min(t + steps, T)]``."""
@@ -349,38 +355,95 @@ def _blocks(length, width):
     return blocks, blocks * width
 
 
-def _slide_sum(weights: torch.Tensor, width: int, length: int) -> torch.Tensor:
-    """Sliding sums of non-negative ``weights`` over windows of ``width`` (van Herk / Gil-Werman
-    with sums: the suffix of one block plus the prefix of the next), or doubling when narrow."""
+def _window_sums(weights: torch.Tensor, width: int, out_len: int) -> torch.Tensor:
+    """``sum(weights[s .. s + width - 1])`` for ``s < out_len``, windows cut at the end (no autograd)."""
+    length = weights.shape[-1]
     if width <= _DOUBLING_WIDTH:
-        return _doubling(F.pad(weights, (0, width - 1)), width, length, torch.add)
+        padded = F.pad(weights, (0, max(0, out_len + width - 1 - length)))
+        return _doubling(padded, width, out_len, torch.add)
+    # van Herk / Gil-Werman with sums: the suffix of one block plus the prefix of the next.
+    length = max(length, out_len)
     blocks, padded_length = _blocks(length, width)
-    padded = F.pad(weights, (0, padded_length - length)).unflatten(-1, (blocks, width))
+    padded = F.pad(weights, (0, padded_length - weights.shape[-1])).unflatten(-1, (blocks, width))
     prefix = torch.cumsum(padded, -1).flatten(-2)
     suffix = torch.cumsum(padded.flip(-1), -1).flip(-1).flatten(-2)
-    aligned = (torch.arange(length, device=weights.device) % width) == 0
-    tail = prefix[..., width - 1:width - 1 + length].masked_fill(aligned, 0.0)
-    return suffix[..., :length] + tail
+    aligned = (torch.arange(out_len, device=weights.device) % width) == 0
+    tail = prefix[..., width - 1:width - 1 + out_len].masked_fill(aligned, 0.0)
+    return suffix[..., :out_len] + tail
 
 
-def _slide_logsumexp(z: torch.Tensor, width: int) -> torch.Tensor:
+class _SlidingLogSumExp(torch.autograd.Function):
+    """``log sum exp(z)`` over every window, fast path (row spread of ``z`` <= ``_SPREAD``).
+
+    Forward: ``top + log S_s`` with ``S_s = sum_{j in W(s)} w_j``, ``w = exp(z - top)``.
+    Backward: ``d out_s / d z_j = w_j / S_s``, so ``grad_z = w * (mirrored window sum of g / S)``.
+    """
+
+    @staticmethod
+    def forward(ctx, z, width, out_len):
+        top = z.amax(-1, keepdim=True)
+        weights = torch.exp(z - top)
+        sums = _window_sums(weights, width, out_len)
+        ctx.save_for_backward(weights, sums)
+        ctx.width = width
+        return top + torch.log(sums)
+
+    @staticmethod
+    def backward(ctx, grad):
+        weights, sums = ctx.saved_tensors
+        return weights * _mirrored_sums(grad / sums, ctx.width, weights.shape[-1]), None, None
+
+
+class _SlidingWeightedMean(torch.autograd.Function):
+    """Softmax-weighted mean ``sum_j w_j x_j / sum_j w_j`` over every window, ``w = exp(T x)``
+    (fast path). With ``S_s = sum w`` and ``m_s`` the mean over window ``s``:
+    ``d m_s / d x_j = (w_j / S_s) (1 + T (x_j - m_s))``, so the gradient is ``w`` times two
+    mirrored window sums (of ``g / S`` and ``g m / S``)."""
+
+    @staticmethod
+    def forward(ctx, x, temperature, width, out_len):
+        shift = x.amin(-1, keepdim=True) - 1.0  # y = x - shift >= 1: sums of positive terms
+        y = x - shift
+        z = y * temperature
+        weights = torch.exp(z - z.amax(-1, keepdim=True))
+        sums = _window_sums(torch.stack([weights * y, weights]), width, out_len)
+        mean = sums[0] / sums[1]
+        ctx.save_for_backward(weights, y, sums[1], mean)
+        ctx.width, ctx.temperature = width, temperature
+        return shift + mean
+
+    @staticmethod
+    def backward(ctx, grad):
+        weights, y, total, mean = ctx.saved_tensors
+        scaled = grad / total
+        mirrored = _mirrored_sums(torch.stack([scaled, scaled * mean]), ctx.width, y.shape[-1])
+        t = ctx.temperature
+        return weights * (mirrored[0] * (1.0 + t * y) - t * mirrored[1]), None, None, None
+
+
+def _mirrored_sums(grad, width, length):
+    """Adjoint of :func:`_window_sums`: ``out[j] = sum grad[j - width + 1 .. j]`` for ``j < length``."""
+    return _window_sums(F.pad(grad, (width - 1, max(0, length - grad.shape[-1]))), width, length)
+
+
+def _slide_logsumexp(z: torch.Tensor, width: int, out_len: int | None = None) -> torch.Tensor:
     """``log sum exp(z[s .. s + width - 1])`` along the last dim, windows cut at the end."""
     length = z.shape[-1]
+    out_len = length if out_len is None else out_len
     if _fast(z):
-        top = z.detach().amax(-1, keepdim=True)
-        return top + torch.log(_slide_sum(torch.exp(z - top), width, length))
-    return _slide_logcumsumexp(z, width, length)
+        return _SlidingLogSumExp.apply(z, width, out_len)
+    return _slide_logcumsumexp(z, width, length)[..., :out_len]
 
 
-def _slide_weighted_mean(x: torch.Tensor, temperature: float, width: int) -> torch.Tensor:
+def _slide_weighted_mean(x: torch.Tensor, temperature: float, width: int,
+                         out_len: int | None = None) -> torch.Tensor:
     """Softmax-weighted mean over every window of ``width`` along the last dim."""
     length = x.shape[-1]
+    out_len = length if out_len is None else out_len
     shift, y, z = _weighted_mean_parts(x, temperature)
     if _fast(z):
-        weights = torch.exp(z - z.detach().amax(-1, keepdim=True))
-        sums = _slide_sum(torch.stack([weights * y, weights]), width, length)
-        return shift + sums[0] / sums[1]
-    windowed = _slide_logcumsumexp(torch.stack([z + torch.log(y), z]), width, length)
+        return _SlidingWeightedMean.apply(x, temperature, width, out_len)
+    windowed = _slide_logcumsumexp(torch.stack([z + torch.log(y), z]), width, length)[..., :out_len]
     return shift + torch.exp(windowed[0] - windowed[1])
 
 
