@@ -294,3 +294,20 @@ def test_bad_arguments_raise_clear_errors(box_pool):
         TurtleBotEnv(num_envs=1, map_pool=box_pool, max_episode_steps=0)
     with pytest.raises(ValueError, match="map_pool"):
         TurtleBotEnv(num_envs=1, map_pool=object())
+
+
+def test_free_space_sampler_keeps_the_clearance_and_covers_the_free_space(box_pool):
+    from dscrl.envs.common import FreeSpaceSampler
+
+    sampler = FreeSpaceSampler(box_pool.sdf, box_pool.extent, clearance=0.15)
+    index = torch.zeros(4000, dtype=torch.long)
+    points = sampler.sample(index, torch.Generator().manual_seed(0))
+    p = points.numpy().astype(np.float64)
+    exact = np.minimum(box_disc_distance(p), np.minimum.reduce([p[:, 0] + 1.21, 1.21 - p[:, 0], p[:, 1] + 1.21, 1.21 - p[:, 1]]))
+    assert exact.min() >= 0.15 - 2.42 / 112  # the pool's SDF is exact to about a pixel
+    # Uniform: the four quadrants get shares close to their free areas.
+    quadrant = (points[:, 0] > 0).long() * 2 + (points[:, 1] > 0).long()
+    shares = torch.bincount(quadrant, minlength=4).float() / len(points)
+    assert shares.min() > 0.15 and shares.max() < 0.35
+    with pytest.raises(ValueError, match="no free cell"):
+        FreeSpaceSampler(box_pool.sdf, box_pool.extent, clearance=5.0)

@@ -11,11 +11,10 @@ What both robots have in common lives here, once:
   :func:`episode_flags`;
 * the per-robot map bookkeeping (which map of a ``MapPool`` each robot is on, and the
   ``("map", ...)`` entries written into the tensordict): :class:`RobotMaps`;
-* start and goal sampling in free space of a ``MapPool``: :func:`sample_start_and_goal`.
+* start and goal sampling in free space of a ``MapPool``: :class:`FreeSpaceSampler`, :func:`sample_start_and_goal`.
 
 A ``MapPool`` here is anything with ``mask [M, H, W]``, ``sdf [M, H, W]`` (metres, negative inside
-obstacles), ``extent [M, 4]`` and ``sample_free_points(indices, clearance, generator) -> [n, 2]``, as
-``dscrl.maps.MapPool`` provides.
+obstacles) and ``extent [M, 4]``, as ``dscrl.maps.MapPool`` provides.
 """
 
 from __future__ import annotations
@@ -32,6 +31,7 @@ __all__ = [
     "goal_conditioned_observation_spec",
     "goal_state_spec",
     "RobotMaps",
+    "FreeSpaceSampler",
     "sample_start_and_goal",
     "check_positive",
 ]
@@ -226,15 +226,61 @@ class RobotMaps:
             tensordict.set(("map", "extent"), self.robot_extent)
 
 
+class FreeSpaceSampler:
+    """Uniform points in free space of each map of a pool: ``SDF >= clearance``, drawn in O(1) each.
+
+    Built once per pool and clearance: the pool's cells whose SDF is at least ``clearance`` plus half
+    a cell diagonal (so that any point of such a cell keeps the clearance, the SDF being 1-Lipschitz),
+    listed per map. A draw picks one listed cell uniformly and a uniform point inside it, so points are
+    uniform over (a conservative inner approximation of) the free space. This is what resets use at
+    every step of a large batch; ``MapPool.sample_free_points`` does the same by rejection sampling.
+    """
+
+    def __init__(self, sdf: torch.Tensor, extent: torch.Tensor, clearance: float):
+        sdf = torch.as_tensor(sdf, dtype=torch.float32)
+        extent = torch.as_tensor(extent, dtype=torch.float32).to(sdf.device)
+        num_maps, height, width = sdf.shape
+        self.height, self.width = height, width
+        self.extent = extent
+        cell = torch.stack(((extent[:, 2] - extent[:, 0]) / width, (extent[:, 3] - extent[:, 1]) / height), -1)
+        self.cell = cell
+        half_diagonal = 0.5 * torch.linalg.vector_norm(cell, dim=-1)
+        free = sdf >= (clearance + half_diagonal)[:, None, None]
+        counts = free.reshape(num_maps, -1).sum(-1)
+        if bool((counts == 0).any()):
+            bad = (counts == 0).nonzero(as_tuple=True)[0].tolist()
+            raise ValueError(
+                f"maps {bad[:10]} have no free cell with clearance {clearance} m (plus half a cell): "
+                "lower the clearance or the robot radius"
+            )
+        self.counts = counts
+        self.offsets = torch.cumsum(counts, 0) - counts
+        self.cells = free.reshape(-1).nonzero(as_tuple=True)[0]  # flat (map, row, col) indices
+
+    def sample(self, map_index: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One point ``[n, 2]`` (world frame) per entry of ``map_index [n]``."""
+        device = self.cells.device
+        map_index = map_index.to(device)
+        n = map_index.numel()
+        u = torch.rand(n, 3, generator=generator).to(device)
+        pick = self.offsets[map_index] + (u[:, 0] * self.counts[map_index]).long()
+        pick = torch.minimum(pick, self.offsets[map_index] + self.counts[map_index] - 1)  # u may round to 1.0
+        flat = self.cells[pick] - map_index * (self.height * self.width)
+        row, col = flat // self.width, flat % self.width
+        ext, cell = self.extent[map_index], self.cell[map_index]
+        x = ext[:, 0] + (col.to(torch.float32) + u[:, 1]) * cell[:, 0]
+        y = ext[:, 3] - (row.to(torch.float32) + u[:, 2]) * cell[:, 1]
+        return torch.stack((x, y), -1)
+
+
 def sample_start_and_goal(
-    pool,
+    sampler: FreeSpaceSampler,
     map_index: torch.Tensor,
-    clearance: float,
     generator: torch.Generator | None,
     min_goal_distance: float = 0.0,
     max_tries: int = 16,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A start and a goal in free space (``clearance`` metres from any obstacle) on each map of ``map_index``.
+    """A start and a goal in free space on each map of ``map_index``, from a :class:`FreeSpaceSampler`.
 
     Goals closer than ``min_goal_distance`` to their start are redrawn, up to ``max_tries`` times (then
     the last draw is kept, so a cramped map cannot hang a reset).
@@ -242,14 +288,13 @@ def sample_start_and_goal(
     Returns:
         ``(start [n, 2], goal [n, 2])`` float32 world coordinates.
     """
-    start = torch.as_tensor(pool.sample_free_points(map_index, clearance, generator), dtype=torch.float32)
-    goal = torch.as_tensor(pool.sample_free_points(map_index, clearance, generator), dtype=torch.float32)
+    start = sampler.sample(map_index, generator)
+    goal = sampler.sample(map_index, generator)
     if min_goal_distance > 0:
         for _ in range(max_tries):
             too_close = torch.linalg.vector_norm(goal - start, dim=-1) < min_goal_distance
             if not bool(too_close.any()):
                 break
             redraw = too_close.nonzero(as_tuple=True)[0]
-            fresh = torch.as_tensor(pool.sample_free_points(map_index[redraw.to(map_index.device)], clearance, generator), dtype=torch.float32)
-            goal = goal.index_copy(0, redraw, fresh.to(goal.device))
+            goal = goal.index_copy(0, redraw, sampler.sample(map_index[redraw], generator))
     return start, goal

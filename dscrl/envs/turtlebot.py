@@ -29,6 +29,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from dscrl.envs.common import (
+    FreeSpaceSampler,
     RobotMaps,
     check_positive,
     control_reward,
@@ -197,12 +198,15 @@ class TurtleBotEnv(EnvBase):
         height, width = self.maps.map_shape
         self.lidar = lidar_table_for(map_pool, lidar_directions, self.num_beams, self.max_range, lidar_resolution or width, self.device)
         self._sdf_flat = self.maps.sdf.reshape(-1)
+        # Starts and goals keep 2 cm beyond the robot's radius from obstacles and walls.
+        self._free_space = FreeSpaceSampler(self.maps.sdf, self.maps.extent, self.robot_radius + 0.02)
 
         self._generator = torch.Generator()
         self._set_seed(seed)
         self.pose = torch.zeros(num_envs, 3, device=self.device)
         self.goal = torch.zeros(num_envs, 2, device=self.device)
         self.step_count = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._last_entries: dict | None = None
         self._make_specs(height, width)
 
     # -- specs -----------------------------------------------------------------------------------
@@ -269,9 +273,13 @@ class TurtleBotEnv(EnvBase):
         pose = self.pose if pose is None else pose
         return self.lidar.ranges(self.maps.map_index, pose[:, :2], pose[:, 2])
 
-    def _observe(self, tensordict: TensorDictBase) -> None:
-        pose = self.pose
-        ranges = self.lidar_ranges(pose)
+    def _observation_entries(self, env_ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``observation``, ``position``, ``goal``, ``goal_obs``, ``goal_reached``, ``collision`` of the robots ``env_ids`` (default all)."""
+        pose = self.pose if env_ids is None else self.pose[env_ids]
+        goal = self.goal if env_ids is None else self.goal[env_ids]
+        map_index = self.maps.map_index if env_ids is None else self.maps.map_index[env_ids]
+        position, theta_true = pose[:, :2], pose[:, 2]
+        ranges = self.lidar.ranges(map_index, position, theta_true)
         if self.range_noise > 0:
             ranges = (ranges + self.range_noise * self._randn(*ranges.shape)).clamp_(0.0, self.max_range)
         observed = pose
@@ -282,11 +290,16 @@ class TurtleBotEnv(EnvBase):
             (observed[:, :2], torch.sin(theta).unsqueeze(-1), torch.cos(theta).unsqueeze(-1), ranges * (1.0 / self.max_range)),
             dim=-1,
         )
-        tensordict.set("observation", observation)
-        tensordict.set("position", pose[:, :2].clone())
-        tensordict.set("goal", self.goal.clone())
-        tensordict.set("goal_obs", goal_in_robot_frame(self.goal, pose[:, :2], pose[:, 2]))
-        self.maps.write(tensordict)
+        distance = torch.linalg.vector_norm(goal - position, dim=-1)
+        collision = self.clearance(position, map_index) < self.robot_radius
+        return {
+            "observation": observation,
+            "position": position.clone(),
+            "goal": goal.clone(),
+            "goal_obs": goal_in_robot_frame(goal, position, theta_true),
+            "goal_reached": (distance <= self.goal_radius).unsqueeze(-1),
+            "collision": collision.unsqueeze(-1),
+        }
 
     def relative_goal(self, goal: torch.Tensor) -> torch.Tensor:
         """The world-frame ``goal [N, 2]`` in each robot's frame at its current pose: what ``"goal_obs"`` would be."""
@@ -306,9 +319,7 @@ class TurtleBotEnv(EnvBase):
         if env_ids.numel():
             map_index = self.maps.draw(env_ids.numel(), self._generator)
             self.maps.assign(env_ids, map_index)
-            start, goal = sample_start_and_goal(
-                self.map_pool, map_index.to(self.map_pool.sdf.device), self.robot_radius + 0.02, self._generator, self.min_goal_distance,
-            )
+            start, goal = sample_start_and_goal(self._free_space, map_index, self._generator, self.min_goal_distance)
             given_goal = tensordict.get("goal", None) if (tensordict is not None and set_state) else None
             if given_goal is not None:
                 goal = given_goal.to(self.device)[env_ids]
@@ -317,13 +328,17 @@ class TurtleBotEnv(EnvBase):
             self.pose = self.pose.index_copy(0, env_ids, pose)
             self.goal = self.goal.index_copy(0, env_ids, goal.to(self.device, torch.float32))
             self.step_count = self.step_count.index_fill(0, env_ids, 0)
-        out = TensorDict({}, batch_size=self.batch_size, device=self.device)
-        self._observe(out)
-        distance = torch.linalg.vector_norm(self.goal - self.pose[:, :2], dim=-1)
-        collision = self.clearance(self.pose[:, :2]) < self.robot_radius
-        flags = episode_flags(distance, self.goal_radius, collision, self.step_count, None, False)
-        out.set("goal_reached", flags["goal_reached"])
-        out.set("collision", flags["collision"])
+        if reset is None or self._last_entries is None:
+            entries = self._observation_entries()
+        else:
+            # Only the reset robots change: recompute their rows, keep the others' last outputs
+            # (torchrl keeps the non-reset rows of the input anyway). Out of place, so tensordicts
+            # returned earlier never change.
+            fresh = self._observation_entries(env_ids)
+            entries = {key: value.index_copy(0, env_ids, fresh[key]) for key, value in self._last_entries.items()}
+        self._last_entries = entries
+        out = TensorDict(entries, batch_size=self.batch_size, device=self.device)
+        self.maps.write(out)
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         out.set("done", false)
         out.set("terminated", false.clone())
@@ -334,7 +349,9 @@ class TurtleBotEnv(EnvBase):
         action = tensordict.get("action").clamp(-1.0, 1.0)
         goal = tensordict.get("goal", None)
         if goal is not None:
-            self.goal = goal
+            if goal.shape != (self.num_envs, 2):
+                raise ValueError(f"goal must be [{self.num_envs}, 2] world coordinates, got shape {tuple(goal.shape)}")
+            self.goal = goal.to(self.device, torch.float32)
         linear = action[:, 0] * self.model.max_linear_velocity
         angular = action[:, 1] * self.model.max_angular_velocity
         if self.actuation_noise > 0:
@@ -345,12 +362,15 @@ class TurtleBotEnv(EnvBase):
         self.pose = unicycle_step(self.pose, linear, angular, self.control_period)
         self.step_count = self.step_count + 1
         after = self.pose[:, :2]
-        out = TensorDict({}, batch_size=self.batch_size, device=self.device)
-        self._observe(out)
+        entries = self._observation_entries()
+        self._last_entries = entries
         reward = control_reward(self.goal, before, after)
-        distance = torch.linalg.vector_norm(self.goal - after, dim=-1)
-        collision = self.clearance(after) < self.robot_radius
-        flags = episode_flags(distance, self.goal_radius, collision, self.step_count, self.max_episode_steps, self.terminate_on_goal)
+        flags = episode_flags(
+            torch.linalg.vector_norm(self.goal - after, dim=-1), self.goal_radius, entries["collision"],
+            self.step_count, self.max_episode_steps, self.terminate_on_goal,
+        )
+        out = TensorDict(entries, batch_size=self.batch_size, device=self.device)
+        self.maps.write(out)
         out.set("reward", reward)
         for key, value in flags.items():
             out.set(key, value)
