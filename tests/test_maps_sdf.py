@@ -287,3 +287,18 @@ def test_map_pool_tensors_sampling_and_file_round_trip(tmp_path):
         assert torch.equal(getattr(loaded, key), getattr(pool, key))
     with pytest.raises(ValueError, match="clearance"):
         pool.sample_free_points(torch.tensor([0]), clearance=5.0, max_rounds=2)
+
+
+def test_pool_indexed_signed_distance_matches_sdf_at_without_copies():
+    pool = MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=3, resolution=48, seed=1, progress=False)
+    indices = torch.tensor([2, 0, 2, 1, 1])
+    points = (torch.rand(5, 7, 2, generator=torch.Generator().manual_seed(0)) * 4.0 - 2.0).requires_grad_(True)
+    direct = pool.signed_distance(points, indices)
+    reference = pool.sdf_at(indices)(points)
+    torch.testing.assert_close(direct, reference, atol=1e-5, rtol=0)
+    direct.sum().backward()
+    grad_direct = points.grad.clone()
+    points.grad = None
+    reference.sum().backward()
+    torch.testing.assert_close(grad_direct, points.grad, atol=1e-4, rtol=0)
+    assert pool.signed_distance(points[:, 0].detach(), indices).shape == (5,)

@@ -49,7 +49,7 @@ def box_interior_distance(points: np.ndarray, extent) -> np.ndarray:
 def _polyline(vertices: np.ndarray, count: int) -> np.ndarray:
     """The vertices plus evenly spread points along the closed polygon's edges."""
     a = vertices
-    b = np.roll(vertices, -1, axis=0)
+    b = np.concatenate((vertices[1:], vertices[:1]))
     per_edge = max(1, count // len(a))
     t = np.arange(per_edge) / per_edge
     return (a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 2)
@@ -150,7 +150,7 @@ class Polygon:
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64)[..., None, :]  # [..., 1, 2]
         a = np.asarray(self.vertices, dtype=np.float64)
-        b = np.roll(a, -1, axis=0)
+        b = np.concatenate((a[1:], a[:1]))
         edge = b - a  # [K, 2]
         rel = p - a  # [..., K, 2]
         t = np.clip((rel * edge).sum(-1) / (edge * edge).sum(-1), 0.0, 1.0)
@@ -162,7 +162,7 @@ class Polygon:
         """Even-odd crossing test: True where a point lies inside the polygon."""
         p = np.asarray(points, dtype=np.float64)[..., None, :]
         a = np.asarray(self.vertices, dtype=np.float64)
-        b = np.roll(a, -1, axis=0)
+        b = np.concatenate((a[1:], a[:1]))
         py = p[..., 1]
         dy = b[:, 1] - a[:, 1]
         crosses = ((a[:, 1] > py) != (b[:, 1] > py)) & (

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .layout import Layout, LayoutGenerator
-from .sdf import SignedDistanceField
+from .sdf import SignedDistanceField, indexed_signed_distance
 
 __all__ = ["MapPool"]
 
@@ -112,12 +112,20 @@ class MapPool:
         idx = self._index(indices)
         return {"mask": self.mask[idx], "sdf": self.sdf[idx], "extent": self.extent[idx]}
 
+    def signed_distance(self, points: torch.Tensor, indices) -> torch.Tensor:
+        """SDF of ``points [n, K, 2]`` (or ``[n, 2]``), row ``r`` on map ``indices[r]``, without copying
+        any field (the same values as ``sdf_at(indices)(points)``); differentiable in ``points``."""
+        idx = self._index(indices)
+        if points.shape[0] != idx.numel() or points.shape[-1] != 2:
+            raise ValueError(f"points must be [{idx.numel()}, K, 2] or [{idx.numel()}, 2], got {tuple(points.shape)}")
+        return indexed_signed_distance(self.sdf, self.extent, idx, points)
+
     def sample_free_points(
         self,
         indices,
         clearance: float = 0.0,
         generator: Optional[torch.Generator] = None,
-        candidates: int = 64,
+        candidates: int = 16,
         max_rounds: int = 50,
     ) -> torch.Tensor:
         """One uniformly random world point per map in ``indices`` with ``SDF >= clearance`` -> ``[B, 2]``.
@@ -137,7 +145,7 @@ class MapPool:
             draw_device = generator.device if generator is not None else device
             u = torch.rand(todo.numel(), candidates, 2, generator=generator, device=draw_device).to(device)
             points = ext[:, None, :2] + u * (ext[:, None, 2:] - ext[:, None, :2])
-            dist = SignedDistanceField.from_field(self.sdf[idx[todo]], ext, check_finite=False)(points)
+            dist = indexed_signed_distance(self.sdf, self.extent, idx[todo], points)
             ok = dist >= clearance
             hit = ok.any(dim=1)
             first = ok.float().argmax(dim=1)

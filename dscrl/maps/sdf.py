@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from .transforms import check_extent, check_square_cells, grid_affine, pixel_to_world, world_to_pixel
 
-__all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance"]
+__all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance", "indexed_signed_distance"]
 
 _METHODS = ("grid", "kdtree")
 
@@ -117,6 +117,49 @@ def box_signed_distance(points: torch.Tensor, extent: torch.Tensor) -> torch.Ten
     outside = torch.linalg.vector_norm(q.clamp_min(0.0), dim=-1)
     inside = q.amax(dim=-1).clamp_max(0.0)
     return -(outside + inside)
+
+
+def indexed_signed_distance(
+    field: torch.Tensor, extent: torch.Tensor, map_index: torch.Tensor, points: torch.Tensor
+) -> torch.Tensor:
+    """Signed distance of ``points [n, K, 2]`` (or ``[n, 2]``), row ``r`` on map ``map_index[r]`` of a
+    stack of fields ``[M, H, W]`` with extents ``[M, 4]``, without copying any field.
+
+    The same values as ``SignedDistanceField.from_field(field[map_index], extent[map_index])(points)``
+    (bilinear inside, the wall ring and its continuation outside), read with four gathers from the
+    flat field: the way to query a pool of maps with thousands of rows on few distinct maps.
+    """
+    squeeze = points.ndim == 2
+    if squeeze:
+        points = points.unsqueeze(1)
+    num_maps, height, width = field.shape
+    points = points.to(dtype=field.dtype, device=field.device)
+    map_index = map_index.to(device=field.device, dtype=torch.long)
+    ext = extent.to(dtype=field.dtype, device=field.device)[map_index].unsqueeze(1)  # [n, 1, 4]
+    # Continuous (row, col) of dscrl.maps.transforms.world_to_pixel, inlined for the gathers.
+    col = (points[..., 0] - ext[..., 0]) * (width / (ext[..., 2] - ext[..., 0])) - 0.5
+    row = (ext[..., 3] - points[..., 1]) * (height / (ext[..., 3] - ext[..., 1])) - 0.5
+    col_c = col.clamp(0, width - 1)
+    row_c = row.clamp(0, height - 1)
+    col0 = col_c.detach().floor().clamp_(max=max(width - 2, 0))
+    row0 = row_c.detach().floor().clamp_(max=max(height - 2, 0))
+    wc, wr = col_c - col0, row_c - row0
+    flat = field.reshape(-1)
+    base = (map_index[:, None] * height + row0.long()) * width + col0.long()
+    step_c = 1 if width > 1 else 0
+    step_r = width if height > 1 else 0
+    top = torch.lerp(flat[base], flat[base + step_c], wc)
+    bottom = torch.lerp(flat[base + step_r], flat[base + step_r + step_c], wc)
+    sampled = torch.lerp(top, bottom, wr)
+    # The wall ring: one cell of slope 1 past the outermost centres, flat for half a cell, then L1.
+    beyond_c = torch.maximum(-col, col - (width - 1))
+    beyond_r = torch.maximum(-row, row - (height - 1))
+    cell_x = (ext[..., 2] - ext[..., 0]) / width
+    cell_y = (ext[..., 3] - ext[..., 1]) / height
+    fall_c = beyond_c.clamp(0.0, 1.0) + (beyond_c - 1.5).clamp_min(0.0)
+    fall_r = beyond_r.clamp(0.0, 1.0) + (beyond_r - 1.5).clamp_min(0.0)
+    out = sampled - fall_c * cell_x - fall_r * cell_y
+    return out[:, 0] if squeeze else out
 
 
 def _outline_points(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,7 @@ torch tensors (differentiably), and broadcasts a single extent ``[4]`` or one ex
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence, Union
 
@@ -148,10 +149,17 @@ def world_to_grid(points: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
 
 
 def pixel_centres(extent, shape: Sequence[int]) -> np.ndarray:
-    """World coordinates of every pixel centre, ``[H, W, 2]`` float64 (x, y)."""
-    height, width = int(shape[-2]), int(shape[-1])
+    """World coordinates of every pixel centre, ``[H, W, 2]`` float64 (x, y); read-only, cached."""
+    return _pixel_centres(tuple(float(v) for v in extent), (int(shape[-2]), int(shape[-1])))
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_centres(extent: tuple, shape: tuple) -> np.ndarray:
+    height, width = shape
     ii, jj = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
-    return pixel_to_world(np.stack((ii, jj), axis=-1), np.asarray(extent, dtype=np.float64), (height, width))
+    centres = pixel_to_world(np.stack((ii, jj), axis=-1), np.asarray(extent, dtype=np.float64), (height, width))
+    centres.flags.writeable = False
+    return centres
 
 
 def cell_size(extent, shape: Sequence[int]) -> tuple[float, float]:
