@@ -34,6 +34,17 @@ from torchrl.envs import Compose, EnvBase, ExcludeTransform, Transform, Transfor
 MAP_KEYS = (("map", "mask"), ("map", "sdf"), ("map", "extent"))
 
 
+def encode_pool_maps(planner, masks: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+    """The frozen encoder's embedding of each of ``masks [M, H, W]``, ``[M, N, C]``, in chunks."""
+    out = []
+    with torch.no_grad():
+        for part in masks.split(chunk):
+            embedding = planner.encode_maps(part)
+            # encode_maps returns one row when every mask of the chunk is the same map
+            out.append(embedding.expand(part.shape[0], *embedding.shape[1:]))
+    return torch.cat(out)
+
+
 def _reset_rows(tensordict: TensorDictBase | None, batch_size: int, device) -> torch.Tensor:
     """Indices of the robots a (partial) reset touches."""
     reset = None if tensordict is None else tensordict.get("_reset", None)
@@ -97,8 +108,9 @@ class PlanFollowTransform(Transform):
         return {("map", "mask"): pool.mask[index], ("map", "sdf"): pool.sdf[index],
                 ("map", "extent"): pool.extent[index].float()}
 
-    def _embedding(self, tensordict: TensorDictBase, rows: torch.Tensor, mask: torch.Tensor):
-        """The frozen encoder's map embeddings, computed once per map of the pool and cached."""
+    def _embedding(self, tensordict: TensorDictBase, rows: torch.Tensor):
+        """The frozen encoder's map embeddings of robots ``rows``, computed once per map of the
+        pool and cached (None when the encoder is trainable or the env has no pool)."""
         encoder = getattr(self.planner, "encoder", None)
         pool = getattr(self.parent.base_env, "map_pool", None)
         if pool is None or encoder is None or not getattr(encoder, "frozen", False):
@@ -107,11 +119,8 @@ class PlanFollowTransform(Transform):
         if self._embedding_cache is None or self._embedding_cache_pool is not pool:
             self._embedding_cache, self._embedding_cache_pool = {}, pool
         missing = sorted({int(i) for i in index.tolist()} - self._embedding_cache.keys())
-        if missing:
-            with torch.no_grad():
-                fresh = self.planner.encode_maps(pool.mask[torch.tensor(missing)])
-            fresh = fresh.expand(len(missing), *fresh.shape[1:]) if fresh.shape[0] == 1 else fresh
-            self._embedding_cache.update(zip(missing, fresh))
+        for chunk in torch.tensor(missing, dtype=torch.int64).split(64):
+            self._embedding_cache.update(zip(chunk.tolist(), encode_pool_maps(self.planner, pool.mask[chunk])))
         return torch.stack([self._embedding_cache[int(i)] for i in index.tolist()])
 
     def _plan(self, tensordict_reset: TensorDictBase, rows: torch.Tensor) -> tuple[TensorDictBase, dict]:
@@ -119,7 +128,7 @@ class PlanFollowTransform(Transform):
         planner_input = TensorDict(
             {**maps, "x0": tensordict_reset.get("position")[rows]}, batch_size=[rows.numel()]
         )
-        embedding = self._embedding(tensordict_reset, rows, maps[("map", "mask")])
+        embedding = self._embedding(tensordict_reset, rows)
         if embedding is not None:
             planner_input.set(("map", "embedding"), embedding)
         with torch.no_grad():
@@ -235,6 +244,9 @@ class PlanFollowTransform(Transform):
             },
             batch_size=[rows.numel()],
         )
+        embedding = self._embedding(next_tensordict, rows)
+        if embedding is not None:  # lets a planner loss skip the frozen encoder
+            record.set(("map", "embedding"), embedding)
         self._records.append(record)
 
     def pop_records(self) -> TensorDict | None:

@@ -37,6 +37,7 @@ from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from dscrl.collectors import PlanFollowCollector
+from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, summarize
 from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
@@ -165,13 +166,15 @@ def planner_update(records: TensorDict, loss_module, optimizer) -> dict:
     return {key: float(value.detach().mean()) for key, value in out.items()}
 
 
-def sample_plan_inputs(pool: MapPool, count: int, generator, clearance: float) -> TensorDict:
-    """A batch of (map, start) pairs from ``pool`` for planner-only steps."""
+def sample_plan_inputs(pool: MapPool, embeddings: torch.Tensor, count: int, generator, clearance: float) -> TensorDict:
+    """A batch of (map, start) pairs from ``pool`` for planner-only steps, with the frozen
+    encoder's embedding of each map (computed once per pool, not once per step)."""
     index = torch.randint(len(pool), (count,), generator=generator)
     x0 = torch.as_tensor(pool.sample_free_points(index, clearance, generator), dtype=torch.float32)
     return TensorDict(
         {("map", "mask"): pool.mask[index], ("map", "sdf"): pool.sdf[index],
-         ("map", "extent"): pool.extent[index].float(), "x0": x0, "map_index": index},
+         ("map", "extent"): pool.extent[index].float(), ("map", "embedding"): embeddings[index],
+         "x0": x0, "map_index": index},
         batch_size=[count],
     )
 
@@ -264,8 +267,9 @@ def main(cfg: Config) -> dict:
 
     # ---- stage 1: pre-training (the unaligned pair) --------------------------------------
     if cfg.mode in ("two-stage", "unaligned") and counters["stage"] == "pretrain":
+        embeddings = encode_pool_maps(planner, train_pool.mask)
         for step in tqdm(range(cfg.planner_pretrain_steps), desc="planner on phi"):
-            batch = sample_plan_inputs(train_pool, cfg.planner_pretrain_batch, generator, clearance)
+            batch = sample_plan_inputs(train_pool, embeddings, cfg.planner_pretrain_batch, generator, clearance)
             with torch.no_grad():
                 planner(batch)
             batch["reward_h"] = torch.zeros(batch.batch_size)

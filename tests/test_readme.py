@@ -1,0 +1,19 @@
+import re
+from pathlib import Path
+
+
+def test_readme_python_example_runs():
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    namespace = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    assert tuple(namespace["rho"].shape) == (8,)
+
+
+def test_readme_quick_start_has_exactly_two_commands():
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    block = re.search(r"## Quick start.*?```bash\n(.*?)```", text, re.S).group(1)
+    commands = [line for line in block.splitlines() if line.strip() and not line.startswith("#")]
+    assert len(commands) == 2
+    assert "dscrl quickstart" in commands[0] and "pytest" in commands[1]
+    assert commands[1].split("&& ", 1)[1] in (Path(__file__).parents[1] / ".ci" / "run").read_text()
