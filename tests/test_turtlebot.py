@@ -229,7 +229,14 @@ def test_goal_given_at_reset_or_between_steps_is_used(box_pool):
     assert torch.allclose(rel, torch.tensor([[1.0, 0.0]]).expand(4, 2), atol=1e-5)
     with pytest.raises(ValueError, match="goal must be"):
         env.relative_goal(torch.zeros(3, 2))
-    assert not torch.equal(env.reset(TensorDict({"goal": goal}, [4]))["goal"], goal)  # a plain reset draws goals
+    # A plain reset uses a goal that changes the robot's current one, and draws a goal otherwise
+    # (torchrl carries the last goal into partial resets).
+    current = env.goal.clone()
+    mixed = current.clone()
+    mixed[0] = torch.tensor([0.9, -0.9])
+    out = env.reset(TensorDict({"goal": mixed}, [4]))
+    assert torch.equal(out["goal"][0], mixed[0])
+    assert not torch.equal(out["goal"][1:], current[1:])
 
 
 def test_seeded_runs_are_reproducible(box_pool):

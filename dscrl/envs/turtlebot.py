@@ -139,7 +139,8 @@ class TurtleBotEnv(EnvBase):
     """
 
     batch_locked = True
-    # ``reset(td, set_state=True)`` honours a ``"goal"`` in ``td`` (torchrl's deterministic-reset switch).
+    # ``reset(td, set_state=True)`` honours a ``"goal"`` in ``td`` (torchrl's deterministic-reset switch);
+    # a plain ``reset(td)`` honours it for the robots whose goal it changes.
     _supports_set_state = True
 
     def __init__(
@@ -320,9 +321,16 @@ class TurtleBotEnv(EnvBase):
             map_index = self.maps.draw(env_ids.numel(), self._generator)
             self.maps.assign(env_ids, map_index)
             start, goal = sample_start_and_goal(self._free_space, map_index, self._generator, self.min_goal_distance)
-            given_goal = tensordict.get("goal", None) if (tensordict is not None and set_state) else None
+            given_goal = tensordict.get("goal", None) if tensordict is not None else None
             if given_goal is not None:
-                goal = given_goal.to(self.device)[env_ids]
+                # A goal in the reset input is used with set_state=True, and otherwise where it
+                # differs from the robot's current goal: torchrl carries the last goal into a partial
+                # reset, and a robot put on a new map must not keep that one (same rule as DoggoEnv).
+                given_goal = torch.as_tensor(given_goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2)[env_ids]
+                use = torch.ones(env_ids.numel(), 1, dtype=torch.bool, device=self.device) if set_state else (
+                    (given_goal != self.goal[env_ids]).any(-1, keepdim=True)
+                )
+                goal = torch.where(use, given_goal, goal.to(self.device))
             heading = (torch.rand(env_ids.numel(), generator=self._generator) * 2.0 - 1.0) * math.pi
             pose = torch.cat((start.to(self.device), heading.to(self.device).unsqueeze(-1)), dim=-1)
             self.pose = self.pose.index_copy(0, env_ids, pose)
