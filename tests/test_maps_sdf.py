@@ -221,6 +221,18 @@ def test_nan_queries_raise_value_error(method):
     sdf = SignedDistanceField(np.zeros((8, 8), dtype=bool), EXTENT, method=method)
     with pytest.raises(ValueError, match="NaN"):
         sdf(torch.tensor([[0.0, float("nan")]]))
+    with pytest.raises(ValueError, match="inf"):
+        sdf(torch.tensor([[0.0, 0.0], [float("inf"), 0.0]]))
+    # Huge but finite coordinates are not mistaken for NaN (their sum overflows to inf).
+    assert sdf(torch.tensor([[3e38, 0.0], [3e38, 0.0]])).lt(0).all()
+
+
+def test_query_batch_must_match_the_maps():
+    sdf = SignedDistanceField(np.zeros((3, 8, 8), dtype=bool), EXTENT)
+    with pytest.raises(ValueError, match="3 maps"):
+        sdf(torch.zeros(2, 5, 2))
+    with pytest.raises(ValueError, match=r"\[\.\.\., 2\]"):
+        sdf(torch.zeros(3, 5, 3))
 
 
 def test_zero_one_integer_masks_are_accepted():
