@@ -423,3 +423,64 @@ def test_robustness_is_the_trace_at_step_zero(phi, seed, horizon, name):
     full = phi.trace(path, semantics=name, temperature=4.0, predicates=PREDICATES)[:, 0]
     torch.testing.assert_close(phi.robustness(path, semantics=name, temperature=4.0, predicates=PREDICATES),
                                full, atol=1e-9, rtol=1e-9)
+
+
+@SETTINGS
+@given(phi=formulas(constants=False), seed=st.integers(0, 2**31 - 1), horizon=st.integers(0, 12))
+def test_exact_gradient_by_selection_equals_autograd_through_the_max_min_kernels(phi, seed, horizon):
+    # The fast exact path differentiates by gathering the deciding predicate sample; autograd
+    # through the plain max/min kernels is the independent check (random data: no ties).
+    from dscrl.stl.formula import _evaluate
+
+    path = make_paths(seed, 3, horizon).requires_grad_(True)
+    rho = phi.robustness(path, predicates=PREDICATES)
+    (grad_fast,) = torch.autograd.grad(rho.sum(), path)
+    table = {k: v(path) for k, v in PREDICATES.items()}
+    slow = _evaluate(phi._nnf(), Semantics("exact"), table.__getitem__, 0, horizon)[:, 0]
+    (grad_slow,) = torch.autograd.grad(slow.sum(), path, allow_unused=True)
+    torch.testing.assert_close(rho, slow)
+    torch.testing.assert_close(grad_fast, torch.zeros_like(path) if grad_slow is None else grad_slow)
+
+
+@pytest.mark.parametrize("name", ["logsumexp", "sound"])
+def test_smooth_fast_path_matches_the_log_space_path(name):
+    # Rows whose spread T * (max - min) is small take the exp-sum path, others logcumsumexp;
+    # both must give the same windows and gradients.
+    import importlib
+
+    sem_module = importlib.import_module("dscrl.stl.semantics")  # dscrl.stl.semantics is also the context manager
+
+    phi = parse("G[0,6](F[1,5] A & F[0,9] D) & F B & (A U[0,4] C)", predicates=PREDICATES)
+    path = make_paths(5, 4, 20).requires_grad_(True)
+    fast = phi.trace(path, semantics=name, temperature=3.0)
+    (grad_fast,) = torch.autograd.grad(fast.sum(), path)
+    saved = dict(sem_module._SPREAD)
+    sem_module._SPREAD.clear()  # no dtype qualifies: every scan takes the log-space path
+    try:
+        slow = phi.trace(path, semantics=name, temperature=3.0)
+        (grad_slow,) = torch.autograd.grad(slow.sum(), path)
+    finally:
+        sem_module._SPREAD.update(saved)
+    torch.testing.assert_close(fast, slow)
+    torch.testing.assert_close(grad_fast, grad_slow)
+
+
+def test_sliding_window_functions_pass_gradcheck():
+    from dscrl.stl.semantics import _SlidingLogSumExp, _SlidingWeightedMean
+
+    x = torch.randn(2, 13, dtype=torch.float64, requires_grad=True)
+    for width, out_len in [(1, 13), (4, 13), (5, 7), (13, 2), (70, 13)]:
+        assert torch.autograd.gradcheck(lambda v: _SlidingLogSumExp.apply(v * 3.0, width, out_len), (x,))
+        assert torch.autograd.gradcheck(lambda v: _SlidingWeightedMean.apply(v, 3.0, width, out_len), (x,))
+
+
+def test_wide_windows_take_the_block_algorithm_and_agree_with_the_reference():
+    phi = parse("G[0,80](F[3,150] A) & F[0,100] D", predicates=PREDICATES)
+    path = make_paths(2, 2, 260)
+    values = predicate_values(path)
+    got = phi.trace(path)
+    for i in range(2):
+        want = reference_trace(phi, {k: v[i].tolist() for k, v in values.items()}, 260)
+        torch.testing.assert_close(got[i], torch.tensor(want, dtype=torch.float64))
+    assert (phi.trace(path, semantics="sound", temperature=50.0) <= got + 1e-9).all()
+    torch.testing.assert_close(phi.trace(path, semantics="logsumexp", temperature=1e5), got, atol=1e-3, rtol=0)
