@@ -64,6 +64,11 @@ from dscrl.envs.common import (
     sample_start_and_goal,
 )
 
+try:  # O(1) free-space draws for resets, where dscrl.envs.common provides them
+    from dscrl.envs.common import FreeSpaceSampler
+except ImportError:  # pragma: no cover - older common.py: rejection sampling by MapPool
+    FreeSpaceSampler = None
+
 __all__ = ["DoggoEnv", "DoggoGymEnv", "OBSERVATION_DIM", "ACTION_DIM", "OBSERVATION_BLOCKS"]
 
 ACTION_DIM = 12
@@ -189,6 +194,9 @@ class DoggoEnv(EnvBase):
             map_pool = _default_pool(int(num_maps), int(map_resolution), 0 if seed is None else int(seed))
         self.map_pool = map_pool
         self.maps = RobotMaps(map_pool, num_envs, self.device, include_map=self.include_map)
+        self._free_space = (
+            FreeSpaceSampler(self.maps.sdf, self.maps.extent, self.clearance) if FreeSpaceSampler is not None else None
+        )
 
         # Obstacle primitives of every map, so that all models get the same body and geom counts.
         self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
@@ -341,9 +349,16 @@ class DoggoEnv(EnvBase):
             raise ValueError(f"goal must be [{self.num_envs}, 2] world coordinates, got shape {tuple(goal.shape)}")
         return goal_in_robot_frame(goal, self._position, self._heading)
 
-    def _write_pose(self, rows: torch.Tensor, qpos: np.ndarray) -> None:
-        self._position[rows] = torch.as_tensor(qpos[:, 0:2], dtype=torch.float32, device=self.device)
-        self._heading[rows] = torch.as_tensor(_quaternion_yaw(qpos[:, 3:7]), dtype=torch.float32, device=self.device)
+    def _write_pose(self, rows: Optional[torch.Tensor], qpos: np.ndarray) -> None:
+        """Store position and heading of robots ``rows`` (``None``: all, in order) from their ``qpos``."""
+        pose = np.concatenate([qpos[:, 0:2], _quaternion_yaw(qpos[:, 3:7])[:, None]], axis=1)
+        pose = torch.from_numpy(pose).to(self.device, torch.float32)
+        if rows is None:
+            self._position.copy_(pose[:, 0:2])
+            self._heading.copy_(pose[:, 2])
+        else:
+            self._position[rows] = pose[:, 0:2]
+            self._heading[rows] = pose[:, 2]
 
     def _output(self, observation: np.ndarray, obstacle_contact, fell) -> TensorDict:
         out = TensorDict(
@@ -400,9 +415,14 @@ class DoggoEnv(EnvBase):
         count = rows.numel()
         map_index = self.maps.draw(count, self._generator)
         self.maps.assign(rows, map_index)
-        start, goal = sample_start_and_goal(
-            self.map_pool, map_index, self.clearance, self._generator, min_goal_distance=self.min_goal_distance
-        )
+        if self._free_space is not None:
+            start, goal = sample_start_and_goal(
+                self._free_space, map_index, self._generator, min_goal_distance=self.min_goal_distance
+            )
+        else:
+            start, goal = sample_start_and_goal(
+                self.map_pool, map_index, self.clearance, self._generator, min_goal_distance=self.min_goal_distance
+            )
         goal = goal.to(self.device, torch.float32)
         given_goal = None if given is None else given.get("goal", None)
         if given_goal is not None:
@@ -473,7 +493,7 @@ class DoggoEnv(EnvBase):
             raise ValueError(f"action must be [{self.num_envs}, {ACTION_DIM}], got shape {tuple(action.shape)}")
         goal = tensordict.get("goal", None)
         if goal is not None:
-            self._goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2).clone()
+            self._goal.copy_(torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2))
         control = action.detach().to("cpu", torch.float64).clamp(-1.0, 1.0).numpy()
         if not np.isfinite(control).all():
             raise ValueError("action contains NaN or infinite values")
@@ -486,12 +506,14 @@ class DoggoEnv(EnvBase):
         self._state[:] = self._state_out[:, -1]
         self._last_sensors[:] = self._sensor_out[:, -1]
         qpos = self._state[:, _QPOS_OFFSET : _QPOS_OFFSET + self._nq]
-        rows = torch.arange(self.num_envs, device=self.device)
-        self._write_pose(rows, qpos)
+        self._write_pose(None, qpos)
         self._step_count += 1
-        observation = self._observation = self._observe_all()
+        observation = self._observe_all()
         contact, fell = self._contact_and_fall(self._sensor_out, self._state_out)
-        self._obstacle_contact, self._fell = contact, fell
+        # In place: attribute assignment on an EnvBase goes through nn.Module.__setattr__ (slow).
+        self._observation[:] = observation
+        self._obstacle_contact[:] = contact
+        self._fell[:] = fell
         reward = control_reward(self._goal, position_before, self._position)
         if self.upright_weight:
             up_z = 1.0 - 2.0 * (qpos[:, 4] ** 2 + qpos[:, 5] ** 2)  # torso z axis, world z component
