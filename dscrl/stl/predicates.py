@@ -58,6 +58,29 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(v, dim=-1)
 
 
+class _PlanarDistance(torch.autograd.Function):
+    """``||(path[..., i], path[..., j]) - (cx, cy)||`` with a hand-written backward: about twice
+    as fast as ``vector_norm`` over a last dim of size 2, and a zero (not NaN) gradient at the
+    centre."""
+
+    @staticmethod
+    def forward(ctx, path, cx, cy, i, j):
+        dx, dy = path[..., i] - cx, path[..., j] - cy
+        distance = torch.sqrt(dx * dx + dy * dy)
+        ctx.save_for_backward(dx, dy, distance)
+        ctx.shape, ctx.dims = path.shape, (i, j)
+        return distance
+
+    @staticmethod
+    def backward(ctx, grad):
+        dx, dy, distance = ctx.saved_tensors
+        scale = torch.nan_to_num(grad / distance, nan=0.0, posinf=0.0, neginf=0.0)
+        out = grad.new_zeros(ctx.shape)
+        out[..., ctx.dims[0]] = scale * dx
+        out[..., ctx.dims[1]] = scale * dy
+        return out, None, None, None, None
+
+
 class Predicate:
     """Base class: a callable ``path [B, T+1, d] -> [B, T+1]`` reading state dims ``dims``.
 
@@ -153,6 +176,9 @@ class CirclePredicate(Predicate):
         self.radius = float(radius)
 
     def evaluate(self, path):
+        if len(self.dims) == 2:
+            cx, cy = self.center.tolist()
+            return self.radius - _PlanarDistance.apply(path, cx, cy, *self.dims)
         return self.radius - _norm(self._states(path) - self._param(self.center, path))
 
     def __repr__(self):
