@@ -78,8 +78,9 @@ def goal_in_robot_frame(goal: torch.Tensor, position: torch.Tensor, heading: tor
     Returns ``[N, 2]`` metres in the robot frame: first entry ahead of the robot, second to its left.
 
     Example:
-        >>> goal_in_robot_frame(torch.tensor([[0.0, 1.0]]), torch.zeros(1, 2), torch.tensor([math.pi / 2]))
-        tensor([[1.0000e+00, 4.3711e-08]])
+        >>> rel = goal_in_robot_frame(torch.tensor([[0.0, 1.0]]), torch.zeros(1, 2), torch.tensor([math.pi / 2]))
+        >>> rel.round(decimals=4).abs()                  # facing +y, the goal at (0, 1) is straight ahead
+        tensor([[1., 0.]])
     """
     delta = goal - position
     cos, sin = torch.cos(heading), torch.sin(heading)

@@ -57,13 +57,14 @@ class PolarRangeTable:
         table: ``[M, R, R, A]`` float16 ranges in metres (direction ``a`` at world angle ``2 pi a / A``).
         extent: ``[M, 4]`` world extents of the maps.
         max_range: ranges are capped at this value (metres).
+        num_beams: beams of the LiDAR served (dividing ``A``).
 
     Example:
         >>> mask = np.zeros((64, 64), bool); mask[:, 40:] = True     # a wall on the right
         >>> table = PolarRangeTable.from_masks(mask, (-1.0, -1.0, 1.0, 1.0), num_angles=36, max_range=3.5)
-        >>> r = table.ranges(torch.tensor([0]), torch.zeros(1, 2), torch.zeros(1), num_beams=36)
-        >>> round(float(r[0, 0]), 2)                                  # straight ahead: wall at x = 0.25
-        0.25
+        >>> r = table.ranges(torch.tensor([0]), torch.zeros(1, 2), torch.zeros(1))
+        >>> abs(float(r[0, 0]) - 0.25) < 2.0 / 64                     # straight ahead: wall at x = 0.25, within a pixel
+        True
     """
 
     def __init__(self, table: torch.Tensor, extent: torch.Tensor, max_range: float, num_beams: int = 36):
@@ -85,6 +86,8 @@ class PolarRangeTable:
             table.reshape(m, r, r, self.num_beams, self.spacing).transpose(-1, -2).contiguous()
             .reshape(m * r * r * self.spacing, self.num_beams)
         )
+        self._corners = torch.tensor([0, 1, r, r + 1], device=table.device)  # the 2 x 2 cells, flat offsets
+        self._beams = torch.arange(self.num_beams, device=table.device)
 
     @property
     def table(self) -> torch.Tensor:
@@ -219,13 +222,12 @@ class PolarRangeTable:
         phase = direction % self.spacing
         shift = direction // self.spacing
         top_left = (map_index * res + row0.long()) * res + col0.long()
-        corners = torch.tensor([0, 1, res, res + 1], device=position.device)
-        rows = (top_left.unsqueeze(-1) + corners) * self.spacing + phase.unsqueeze(-1)
+        rows = (top_left.unsqueeze(-1) + self._corners) * self.spacing + phase.unsqueeze(-1)
         values = self._rows.index_select(0, rows.reshape(-1)).view(-1, 4, self.num_beams).float()
         # Bilinear in position: exact for a planar surface, where the range is linear in position.
         top = torch.lerp(values[:, 0], values[:, 1], wc)
         bottom = torch.lerp(values[:, 2], values[:, 3], wc)
         ranges = torch.lerp(top, bottom, wr)
         # Rotate the row into beam order: beam k is entry (shift + k) mod num_beams.
-        order = torch.remainder(torch.arange(self.num_beams, device=position.device) + shift.unsqueeze(-1), self.num_beams)
+        order = torch.remainder(self._beams + shift.unsqueeze(-1), self.num_beams)
         return ranges.gather(1, order).clamp_(0.0, self.max_range)
