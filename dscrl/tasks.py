@@ -7,9 +7,9 @@ constraint ``& G[0,T] avoid`` appended (eq. 8, the atom ``avoid`` left unbound),
 signed distance field of each plan's map (eq. 7) minus the robot radius.
 
 Region layout and default horizons (the *why*): every region is a disc of radius 0.2 m
-(TurtleBot3, arena 2.42 m) or 0.25 m (Doggo, arena 3 m) whose centre lies at most 0.62 m /
-0.77 m from the arena centre, so a region is never within 0.39 m of a wall and is never cut by
-the free-space margin. The default horizons (60 steps TurtleBot3, 80 Doggo) are chosen so that a
+(TurtleBot3, arena 2.42 m) or 0.25 m (Doggo, arena 3 m) whose centre coordinates are within
++-0.6 m / +-0.75 m, so a region is at least 0.41 m from every wall and the robot always fits
+around it; discs never overlap. The default horizons (60 steps TurtleBot3, 80 Doggo) are chosen so that a
 plan whose consecutive subgoals are only 0.15 m apart (75% of the planner's default
 ``delta_g = 0.2`` per coordinate) satisfies every task from any start in the arena with room to
 spare for detours around obstacles; ``tests/test_tasks.py`` builds such plans from a grid of starts
