@@ -87,7 +87,10 @@ class PolarRangeTable:
             .reshape(m * r * r * self.spacing, self.num_beams)
         )
         self._corners = torch.tensor([0, 1, r, r + 1], device=table.device)  # the 2 x 2 cells, flat offsets
-        self._beams = torch.arange(self.num_beams, device=table.device)
+        beams = torch.arange(self.num_beams, device=table.device)
+        # Row s: entries (s + k) mod num_beams, the beam order of a row rotated by s (an integer
+        # remainder per beam per step would cost more than the whole gather).
+        self._beam_order = torch.remainder(beams + beams.unsqueeze(-1), self.num_beams)
 
     @property
     def table(self) -> torch.Tensor:
@@ -229,5 +232,5 @@ class PolarRangeTable:
         bottom = torch.lerp(values[:, 2], values[:, 3], wc)
         ranges = torch.lerp(top, bottom, wr)
         # Rotate the row into beam order: beam k is entry (shift + k) mod num_beams.
-        order = torch.remainder(self._beams + shift.unsqueeze(-1), self.num_beams)
+        order = self._beam_order[shift]
         return ranges.gather(1, order).clamp_(0.0, self.max_range)
