@@ -60,16 +60,16 @@ def test_rasterized_mask_matches_pixel_convention():
 
 
 def _analytic_layout(seed):
-    gen = LayoutGenerator(EXTENT, num_obstacles=8, shapes=("circle", "rectangle"), obstacle_size=(0.08, 0.2))
+    gen = LayoutGenerator(EXTENT, num_obstacles=10, shapes=("circle", "rectangle"), obstacle_size=(0.08, 0.2))
     return gen.sample(np.random.default_rng(seed))
 
 
 @pytest.mark.parametrize("method", ["grid", "kdtree"])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_sdf_matches_analytic_circles_and_rectangles(method, seed):
+@pytest.mark.parametrize("seed, resolution", [(0, 224), (1, 224), (2, 96)])
+def test_sdf_matches_analytic_circles_and_rectangles(method, seed, resolution):
     layout = _analytic_layout(seed)
-    mask = layout.rasterize(224)
-    cell = (EXTENT[2] - EXTENT[0]) / 224
+    mask = layout.rasterize(resolution)
+    cell = (EXTENT[2] - EXTENT[0]) / resolution
     points = np.random.default_rng(100 + seed).uniform(EXTENT[0], EXTENT[2], size=(20000, 2))
     true = layout.signed_distance(points)
     sdf = SignedDistanceField(mask, EXTENT, method=method, dtype=torch.float64)

@@ -311,6 +311,9 @@ class LayoutGenerator:
         min_clearance: minimal gap between two obstacles and between an obstacle and the wall, in
             metres (default: the robot's diameter, so the robot fits through every gap).
         start_clearance: minimal distance of the start to any obstacle or the wall (default: 1.5 robot radii).
+        wall_clearance: minimal gap between an obstacle and the wall (default: half a robot radius, so
+            no sliver of free space thinner than a few pixels opens along the wall; such pockets are
+            not reachable and the connectivity check keeps the start and regions out of them).
         check_resolution: pixels per side of the connectivity check.
         max_tries: rejection-sampling budget before a ``RuntimeError``.
 
@@ -331,6 +334,7 @@ class LayoutGenerator:
         keep_free: Sequence = (),
         min_clearance: float | None = None,
         start_clearance: float | None = None,
+        wall_clearance: float | None = None,
         check_resolution: int = 128,
         max_tries: int = 200,
     ):
@@ -355,6 +359,7 @@ class LayoutGenerator:
                 raise ValueError(f"keep_free region {center}, radius {radius} is not inside the extent {self.extent}")
         self.min_clearance = 2.0 * self.robot_radius if min_clearance is None else float(min_clearance)
         self.start_clearance = 1.5 * self.robot_radius if start_clearance is None else float(start_clearance)
+        self.wall_clearance = 0.5 * self.robot_radius if wall_clearance is None else float(wall_clearance)
         self.check_resolution = int(check_resolution)
         self.max_tries = int(max_tries)
 
@@ -402,8 +407,10 @@ class LayoutGenerator:
             shape = self._random_obstacle(rng, (0.0, 0.0))
             outline = shape.outline() - np.asarray(shape.center)
             shape = shape.translated(-np.asarray(shape.center))  # centred on the origin
-            # Inside the arena (an obstacle may touch the wall; the reachability check decides).
-            low, high = lo - outline.min(0), hi - outline.max(0)
+            # Inside the arena, at least wall_clearance from the wall: narrower gaps would be slivers
+            # of free space thinner than a pixel, and closed gaps are fine (reachability decides).
+            low = lo + self.wall_clearance - outline.min(0)
+            high = hi - self.wall_clearance - outline.max(0)
             if np.any(high <= low):
                 continue
             cand = rng.uniform(low, high, size=(32, 2))
