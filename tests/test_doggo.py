@@ -89,6 +89,20 @@ def test_polygon_and_mask_obstacles_become_solid_geoms_covering_the_mask():
         assert dist == pytest.approx(0.9, abs=2 * 3 / 128)
 
 
+def test_a_pool_without_layouts_gets_obstacles_traced_from_its_masks(one_circle_pool):
+    masks_only = MapPool(one_circle_pool.mask, one_circle_pool.sdf, one_circle_pool.extent, one_circle_pool.starts)
+    assert masks_only.layouts is None
+    env = DoggoEnv(num_envs=1, map_pool=masks_only, seed=0)
+    env.reset()
+    td = env.place([0], [[0.0, 0.0]], [0.0])
+    lidar = td["observation"][0, OBSERVATION_BLOCKS["lidar"]].double().numpy() * env.lidar_max_range
+    # The disc of radius 0.2 at (1, 0), traced from a 64-pixel mask (cells of 4.7 cm).
+    assert lidar[0] == pytest.approx(0.8, abs=0.05)
+    env.place([0], [[0.85, 0.0]], [0.0])  # inside the traced obstacle
+    td = env.step(env._reset(TensorDict({"_reset": torch.zeros(1, 1, dtype=torch.bool)}, [1])).set("action", torch.zeros(1, 12)))
+    assert td["next", "obstacle_contact"].all()
+
+
 def test_observation_is_74_d_and_each_block_matches_the_mujoco_state(pool):
     env = DoggoEnv(num_envs=3, map_pool=pool, seed=1, max_episode_steps=None)
     td = env.reset()

@@ -135,7 +135,8 @@ class DoggoEnv(EnvBase):
         clearance: minimal distance of starts and goals to any obstacle (default: the preset's
             robot radius, 0.2 m, plus 0.05 m).
         min_goal_distance: goals closer than this to the start are redrawn (metres).
-        seed: seed of the env's generator (starts, goals, headings, maps).
+        seed: seed of the env's generator (starts, goals, headings, maps) and of the default pool;
+            ``None`` draws one.
 
     Example:
         >>> env = DoggoEnv(num_envs=4, num_maps=2, map_resolution=64, seed=0)
@@ -167,7 +168,7 @@ class DoggoEnv(EnvBase):
         include_map: bool = True,
         clearance: Optional[float] = None,
         min_goal_distance: float = 0.5,
-        seed: Optional[int] = None,
+        seed: Optional[int] = 0,
         device="cpu",
     ):
         if int(num_envs) != num_envs or int(num_envs) < 1:
