@@ -167,6 +167,18 @@ def test_grid_sdf_passes_gradcheck_float64():
     assert torch.autograd.gradcheck(sdf, (points,), eps=1e-6, atol=1e-5)
 
 
+@pytest.mark.parametrize("ringed", [False, True])
+def test_grid_sdf_gradcheck_across_the_wall_and_outside(ringed):
+    layout = _analytic_layout(7)
+    sdf = SignedDistanceField(layout.rasterize(48), EXTENT, dtype=torch.float64)
+    if ringed:
+        sdf._ringed_field()
+    # Points in the wall band and beyond it, on both paths (few queries skip the ringed copy).
+    points = torch.rand(1, 20, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 3.4 - 1.7
+    points.requires_grad_(True)
+    assert torch.autograd.gradcheck(sdf, (points,), eps=1e-7, atol=1e-5)
+
+
 def test_kdtree_gradient_points_away_from_nearest_outline():
     layout = Layout(EXTENT, (Circle((0.0, 0.0), 0.3), RotatedRectangle((0.6, -0.6), (0.2, 0.1), 0.4)))
     mask = layout.rasterize(224)
@@ -297,6 +309,7 @@ def test_map_pool_tensors_sampling_and_file_round_trip(tmp_path):
     loaded = MapPool.load(tmp_path / "pool.pt")
     for key in ("mask", "sdf", "extent", "starts"):
         assert torch.equal(getattr(loaded, key), getattr(pool, key))
+    assert loaded.layouts == pool.layouts  # the exact shapes survive (the Doggo env builds geoms from them)
     with pytest.raises(ValueError, match="clearance"):
         pool.sample_free_points(torch.tensor([0]), clearance=5.0, max_rounds=2)
 

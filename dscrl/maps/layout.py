@@ -267,6 +267,34 @@ class Layout:
     def with_start(self, start) -> "Layout":
         return replace(self, start=(float(start[0]), float(start[1])))
 
+    def to_dict(self) -> dict:
+        """Plain lists and numbers (safe for ``torch.load(weights_only=True)``, JSON and YAML)."""
+        obstacles = []
+        for o in self.obstacles:
+            if isinstance(o, Circle):
+                obstacles.append({"kind": "circle", "center": list(o.center), "radius": o.radius})
+            elif isinstance(o, RotatedRectangle):
+                obstacles.append({"kind": "rectangle", "center": list(o.center), "half_size": list(o.half_size), "angle": o.angle})
+            else:
+                obstacles.append({"kind": "polygon", "vertices": [list(v) for v in o.vertices]})
+        return {"extent": list(self.extent), "obstacles": obstacles, "start": list(self.start), "robot_radius": self.robot_radius}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Layout":
+        """Inverse of :meth:`to_dict`."""
+        obstacles = []
+        for o in data["obstacles"]:
+            kind = o.get("kind")
+            if kind == "circle":
+                obstacles.append(Circle(tuple(o["center"]), float(o["radius"])))
+            elif kind == "rectangle":
+                obstacles.append(RotatedRectangle(tuple(o["center"]), tuple(o["half_size"]), float(o["angle"])))
+            elif kind == "polygon":
+                obstacles.append(Polygon(tuple(tuple(v) for v in o["vertices"])))
+            else:
+                raise ValueError(f"unknown obstacle kind {kind!r}: expected circle, rectangle or polygon")
+        return cls(tuple(data["extent"]), tuple(obstacles), tuple(data["start"]), float(data.get("robot_radius", 0.105)))
+
 
 @dataclass(frozen=True)
 class Preset:

@@ -161,11 +161,11 @@ class MapPool:
     # -- files -----------------------------------------------------------------------------------
 
     def save(self, path: Union[str, os.PathLike]) -> None:
-        """Write the tensors to one ``.pt`` file (loadable with ``weights_only=True``)."""
-        torch.save(
-            {"mask": self.mask.cpu(), "sdf": self.sdf.cpu(), "extent": self.extent.cpu(), "starts": self.starts.cpu()},
-            os.fspath(path),
-        )
+        """Write the tensors (and the layouts as plain lists) to one ``.pt`` file, loadable with ``weights_only=True``."""
+        data = {"mask": self.mask.cpu(), "sdf": self.sdf.cpu(), "extent": self.extent.cpu(), "starts": self.starts.cpu()}
+        if self.layouts is not None:
+            data["layouts"] = [layout.to_dict() for layout in self.layouts]
+        torch.save(data, os.fspath(path))
 
     @classmethod
     def load(cls, path: Union[str, os.PathLike], map_location=None) -> "MapPool":
@@ -173,7 +173,8 @@ class MapPool:
         missing = {"mask", "sdf", "extent", "starts"} - set(data)
         if missing:
             raise ValueError(f"{path} is not a MapPool file: missing {sorted(missing)}")
-        return cls(data["mask"], data["sdf"], data["extent"], data["starts"])
+        layouts = [Layout.from_dict(d) for d in data["layouts"]] if "layouts" in data else None
+        return cls(data["mask"], data["sdf"], data["extent"], data["starts"], layouts=layouts)
 
     def __repr__(self) -> str:
         return f"MapPool(num_maps={len(self)}, shape={self.shape}, device={self.device})"
