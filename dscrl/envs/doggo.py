@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Optional
 
 import gymnasium
@@ -230,9 +231,8 @@ class DoggoEnv(EnvBase):
         self._position = torch.zeros(n, 2, dtype=torch.float32, device=self.device)
         self._heading = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._step_count = torch.zeros(n, dtype=torch.int64, device=self.device)
-        self._ray_dirs = np.zeros(3 * LIDAR_BEAMS)
-        self._ray_geomid = np.zeros(LIDAR_BEAMS, dtype=np.int32)
-        self._ray_dist = np.zeros(LIDAR_BEAMS)
+        self._robot_ray_data: list[mujoco.MjData] = [self._models[0][1]] * n
+        self._ray_pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
         self._ray_group = np.zeros(6, dtype=np.uint8)
         self._ray_group[doggo_model.OBSTACLE_GROUP] = 1
         self._beam_angles = 2.0 * math.pi * np.arange(LIDAR_BEAMS) / LIDAR_BEAMS
@@ -326,22 +326,32 @@ class DoggoEnv(EnvBase):
 
     def _lidar(self, rows: np.ndarray, qpos: np.ndarray) -> np.ndarray:
         """16 horizontal rays from the torso centre against walls and obstacles (geom group 3)."""
-        out = np.empty((len(rows), LIDAR_BEAMS))
-        yaw = _quaternion_yaw(qpos[:, 3:7])
-        dirs = self._ray_dirs.reshape(LIDAR_BEAMS, 3)
-        for k, row in enumerate(rows):
-            model = self._robot_models[row]
-            data = self._models[int(self.maps.map_index[row])][1]
-            angles = yaw[k] + self._beam_angles
-            dirs[:, 0] = np.cos(angles)
-            dirs[:, 1] = np.sin(angles)
-            mujoco.mj_multiRay(
-                model, data, qpos[k, 0:3], self._ray_dirs, self._ray_group, 1, -1,
-                self._ray_geomid, self._ray_dist, None, LIDAR_BEAMS, self.lidar_max_range,
-            )
-            out[k] = self._ray_dist
-        hit = out >= 0.0
-        return np.where(hit, np.minimum(out, self.lidar_max_range) / self.lidar_max_range, 1.0)
+        count = len(rows)
+        out = np.empty((count, LIDAR_BEAMS))
+        angles = _quaternion_yaw(qpos[:, 3:7])[:, None] + self._beam_angles
+        dirs = np.zeros((count, LIDAR_BEAMS, 3))
+        dirs[..., 0] = np.cos(angles)
+        dirs[..., 1] = np.sin(angles)
+        origins = np.ascontiguousarray(qpos[:, 0:3])
+
+        def cast(start: int, stop: int) -> None:
+            geomid = np.empty(LIDAR_BEAMS, dtype=np.int32)
+            for k in range(start, stop):
+                row = rows[k]
+                mujoco.mj_multiRay(
+                    self._robot_models[row], self._robot_ray_data[row], origins[k], dirs[k].reshape(-1),
+                    self._ray_group, 1, -1, geomid, out[k], None, LIDAR_BEAMS, self.lidar_max_range,
+                )
+
+        if self._ray_pool is not None and count >= 8:
+            # mj_multiRay releases the interpreter lock: cast half of the robots on a second thread.
+            half = count // 2
+            pending = self._ray_pool.submit(cast, half, count)
+            cast(0, half)
+            pending.result()
+        else:
+            cast(0, count)
+        return np.where(out >= 0.0, np.minimum(out, self.lidar_max_range) / self.lidar_max_range, 1.0)
 
     def relative_goal(self, goal: torch.Tensor) -> torch.Tensor:
         """World-frame ``goal [N, 2]`` relative to each robot's current pose, in the robot frame (metres)."""
@@ -434,8 +444,9 @@ class DoggoEnv(EnvBase):
         self._goal[rows] = goal.to(self.device, torch.float32)
         self._step_count[rows] = 0
         for k in range(count):
-            model, _ = self._map_model(int(map_index[k]))
+            model, ray_data = self._map_model(int(map_index[k]))
             self._robot_models[int(rows[k])] = model
+            self._robot_ray_data[int(rows[k])] = ray_data
         self._stand(rows, start.double().numpy(), heading.numpy())
 
     def _stand(self, rows: torch.Tensor, position: np.ndarray, heading: np.ndarray) -> None:
@@ -584,6 +595,10 @@ class DoggoEnv(EnvBase):
         if rollout is not None:
             rollout.close()
             self._rollout = None
+        ray_pool = getattr(self, "_ray_pool", None)
+        if ray_pool is not None:
+            ray_pool.shutdown()
+            self._ray_pool = None
         return super().close(raise_if_closed=raise_if_closed)
 
 
