@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dscrl.maps import AvoidObstacles, Circle, Layout, SignedDistanceField
-from dscrl.stl import G, Predicate, parse
+from dscrl.stl import Predicate, parse
 
 EXTENT = (-1.0, -1.0, 1.0, 1.0)
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 import yaml
 
-from dscrl.maps import Circle, Layout, LayoutGenerator, SignedDistanceField, load_ros_map, save_ros_map
+from dscrl.maps import LayoutGenerator, load_ros_map, save_ros_map
 
 DATA = Path(__file__).parent / "data"
 

@@ -13,20 +13,20 @@ with two methods:
   (``cv2.distanceTransform`` inside and outside the obstacles) with bilinear interpolation
   (one ``torch.nn.functional.grid_sample`` call for the whole batch).
 
-Outline pixel centres lie half a pixel beyond the rasterised boundary, so both methods subtract
-half a pixel from the pixel-centre distance; the zero level set then lies on the pixel edges
-between obstacle and free cells.
+Outline pixel centres lie half a pixel beyond the rasterised boundary, so both methods take about
+half a pixel off the pixel-centre distance (see :func:`signed_distance_grid`); the zero level set
+then lies on the cell edges between obstacle and free cells.
 
-Outside the arena: the grid method keeps the field with a one-pixel ring of wall around it (so the
-zero crossing lies exactly on the arena's edge) and continues it beyond with the L1 distance past
-the ring, so every point outside is negative and still has a gradient pointing back in. This
-costs a few element-wise operations on top of the single ``grid_sample``; nothing else runs per
-query.
+Outside the arena: the grid field is continued past its outermost cells by one cell of wall (so
+the zero crossing lies on the arena's edge) and beyond that by the L1 distance, so every point
+outside is negative and still has a gradient pointing back in. Many queries sample a copy of the
+field with that ring built in; few queries on many maps add it analytically (same values, no
+copy); :func:`indexed_signed_distance` does the same for rows on maps of a pool, by gathers.
 """
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Union
+from typing import Union
 
 import cv2
 import numpy as np
