@@ -55,7 +55,7 @@ def _eval(argv):
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
-    env = make_env(cfg, pool, args.episodes, plan_following=True, seed=args.seed)
+    env = make_env(cfg, pool, args.episodes, seed=args.seed)
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained())
     actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
     with torch.no_grad():

@@ -53,6 +53,49 @@ def _reset_rows(tensordict: TensorDictBase | None, batch_size: int, device) -> t
     return reset.reshape(batch_size, -1).any(-1).nonzero().squeeze(-1)
 
 
+class RandomSubgoals(torch.nn.Module):
+    """Random goals for the control policy: a random walk of subgoals through free space.
+
+    Each step draws ``candidates`` deviations ``tanh(u) * delta_g`` (``u ~ N(0, 1)`` per
+    coordinate: the shape of the planning policy's eq. 6 before any training) and keeps the first
+    whose subgoal has at least ``clearance`` metres to the nearest obstacle on the robot's map (the
+    one farthest from obstacles when none has). It writes a planning policy's keys, so
+    :class:`PlanFollowTransform` feeds these subgoals exactly as it feeds a plan: this is the
+    paper's "control policy trained on random goals", with goals at the spacing a planner uses.
+    """
+
+    def __init__(self, horizon: int, delta_g: float = 0.2, clearance: float = 0.15, candidates: int = 8,
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        if horizon < 1 or delta_g <= 0 or candidates < 1:
+            raise ValueError(f"need horizon >= 1, delta_g > 0 and candidates >= 1, got "
+                             f"horizon={horizon}, delta_g={delta_g}, candidates={candidates}")
+        self.horizon, self.delta_g, self.clearance = int(horizon), float(delta_g), float(clearance)
+        self.candidates, self.generator = int(candidates), generator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from dscrl.maps import SignedDistanceField
+
+        x0 = tensordict.get("x0")
+        sdf = SignedDistanceField.from_field(tensordict.get(("map", "sdf")), tensordict.get(("map", "extent")))
+        batch = x0.shape[0]
+        rows = torch.arange(batch)
+        plan = [x0]
+        for _ in range(self.horizon):
+            noise = torch.randn(batch, self.candidates, 2, generator=self.generator).to(x0)
+            candidates = plan[-1].unsqueeze(1) + torch.tanh(noise) * self.delta_g
+            clearance = sdf(candidates)
+            free = clearance >= self.clearance
+            # first free candidate, else the one with the most clearance
+            pick = torch.where(free.any(1), free.float().argmax(1), clearance.argmax(1))
+            plan.append(candidates[rows, pick])
+        plan = torch.stack(plan, 1)
+        tensordict.set("plan", plan)
+        tensordict.set("plan_noise", torch.zeros(batch, self.horizon, 2).to(x0))
+        tensordict.set("plan_log_prob", torch.zeros(batch).to(x0))
+        return tensordict
+
+
 class PlanFollowTransform(Transform):
     """Feeds a planner's subgoals to a goal-conditioned env and records each plan's outcome.
 

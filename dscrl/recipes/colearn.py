@@ -30,13 +30,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from dscrl.collectors import PlanFollowCollector
+from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, summarize
 from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
@@ -74,6 +73,7 @@ class Config:
     planner_pretrain_batch: int = 256
     control_pretrain_frames: int = 1_500_000
     control_checkpoint: str = ""  # reuse a random-goal controller (it does not depend on the task)
+    planner_checkpoint: str = ""  # start from a phi-only planner (examples/train_planner_stl.py's planner_best.pt)
     # alignment
     iterations: int = 10
     control_batches: int = 4  # PPO batches per control phase
@@ -122,17 +122,15 @@ def parse_config(argv=None) -> Config:
 
 
 # ----------------------------------------------------------------------------- the parts
-def make_env(cfg: Config, pool: MapPool, num_envs: int, plan_following: bool, seed: int):
+def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
+    """The batched robot env for plan following: the plan-following transform ends episodes
+    (last subgoal, stuck subgoal, collision), and the maps stay in the pool (read by "map_index")."""
     if cfg.robot == "turtlebot3":
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
-    # Plan following ends episodes itself (last subgoal, stuck subgoal, collision); random-goal
-    # episodes end at the goal or after the env's own step limit.
-    limit = None if plan_following else 300
-    # The maps stay in the pool: plan following reads them by "map_index".
-    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=not plan_following,
-               max_episode_steps=limit, include_map=False, seed=seed, device=cfg.device)
+    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+               include_map=False, seed=seed, device=cfg.device)
 
 
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
@@ -198,7 +196,7 @@ def main(cfg: Config) -> dict:
 
         return task.robustness(plan, SignedDistanceField.from_field(sdf_field, extent), semantics="exact")
 
-    env = make_env(cfg, train_pool, cfg.num_envs, plan_following=True, seed=cfg.seed)
+    env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     observation_dim = env.observation_spec["observation"].shape[-1]
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained())
     actor, critic = make_control_modules(observation_dim, env.action_spec)
@@ -251,7 +249,7 @@ def main(cfg: Config) -> dict:
         print(f"resumed from {checkpoint_path} at iteration {counters['iteration']} ({counters['stage']})")
 
     def evaluate_pair(label: str) -> dict:
-        eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, plan_following=True, seed=10_000 + cfg.seed)
+        eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, seed=10_000 + cfg.seed)
         records, paths = run_episodes(eval_env, planner, actor, cfg.subgoal_budget, robustness_fn,
                                       trajectories=cfg.plot_episodes, progress=True)
         summary = summarize(records, eval_env.control_period)
@@ -268,7 +266,9 @@ def main(cfg: Config) -> dict:
     # ---- stage 1: pre-training (the unaligned pair) --------------------------------------
     if cfg.mode in ("two-stage", "unaligned") and counters["stage"] == "pretrain":
         embeddings = encode_pool_maps(planner, train_pool.mask)
-        for step in tqdm(range(cfg.planner_pretrain_steps), desc="planner on phi"):
+        if cfg.planner_checkpoint:
+            planner.load_state_dict(torch.load(cfg.planner_checkpoint, weights_only=False))
+        for step in tqdm(range(0 if cfg.planner_checkpoint else cfg.planner_pretrain_steps), desc="planner on phi"):
             batch = sample_plan_inputs(train_pool, embeddings, cfg.planner_pretrain_batch, generator, clearance)
             with torch.no_grad():
                 planner(batch)
@@ -284,16 +284,18 @@ def main(cfg: Config) -> dict:
             actor.load_state_dict(state["actor"])
             critic.load_state_dict(state["critic"])
         else:
-            goal_env = make_env(cfg, train_pool, cfg.num_envs, plan_following=False, seed=cfg.seed + 1)
-            collector = Collector(goal_env, actor, frames_per_batch=cfg.frames_per_batch,
-                                  total_frames=cfg.control_pretrain_frames, auto_register_policy_transforms=False)
-            for batch in tqdm(collector, desc="control on random goals",
-                              total=cfg.control_pretrain_frames // cfg.frames_per_batch):
+            # Random goals at the spacing of a plan: random walks of subgoals from each start.
+            collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g), actor,
+                                            frames_per_batch=cfg.frames_per_batch,
+                                            total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget)
+            for batch, records in tqdm(collector, desc="control on random goals",
+                                       total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
                 counters["frames"] += batch.numel()
-                reached = batch["next", "goal_reached"][batch["next", "done"]].float().mean().item()
-                logger.log_scalar("pretrain/control_goal_rate", reached, step=counters["frames"])
                 logger.log_scalar("pretrain/control_loss_objective", stats["loss_objective"], step=counters["frames"])
+                if records is not None:
+                    logger.log_scalar("pretrain/control_follow_rate", records["success"].float().mean().item(),
+                                      step=counters["frames"])
             collector.shutdown()
             torch.save({"actor": actor.state_dict(), "critic": critic.state_dict()}, out_dir / "control_random_goals.pt")
         results["unaligned"] = evaluate_pair("unaligned")
