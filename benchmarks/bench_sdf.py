@@ -94,6 +94,24 @@ def main() -> None:
         print(f"{method:6s} error vs analytic: mean {err.mean():.3f} px, max {err.max():.3f} px, "
               f"p99 {np.quantile(err, 0.99):.3f} px")
 
+    # Env-style queries: 4096 robots, one point each, on a pool of 64 maps (rows pick their map).
+    from dscrl.maps import MapPool
+
+    pool = MapPool.generate(gen, num_maps=64, resolution=args.resolution, seed=0, progress=False).to(args.device)
+    robots = 4096
+    index = torch.randint(64, (robots,), generator=torch.Generator().manual_seed(0)).to(args.device)
+    where = pool.sample_free_points(index, 0.0, torch.Generator().manual_seed(1))
+    sync = torch.cuda.synchronize if where.is_cuda else (lambda: None)
+    t_indexed = best_time(lambda: (pool.signed_distance(where, index), sync()), args.repeats)
+    t_view = best_time(lambda: (pool.sdf_at(index)(where[:, None]), sync()), args.repeats)
+    t_copy = best_time(
+        lambda: (SignedDistanceField.from_field(pool.sdf[index], pool.extent[index])(where[:, None]), sync()),
+        max(1, args.repeats - 1),
+    )
+    print(f"pool of 64 maps, {robots} robots, one point each: pool.signed_distance {t_indexed * 1e3:.2f} ms, "
+          f"pool.sdf_at(index)(points) {t_view * 1e3:.2f} ms, from_field(pool.sdf[index]) (copies {robots} fields) "
+          f"{t_copy * 1e3:.0f} ms")
+
     kd, grid = results["kdtree"], results["grid"]
     print(f"grid / kdtree throughput: forward {kd[0] / grid[0]:.0f}x, forward + backward {kd[1] / grid[1]:.0f}x")
     print(f"grid / sklearn KDTree.query alone: forward {t_peer / grid[0]:.0f}x")

@@ -100,12 +100,14 @@ class MapPool:
         idx = torch.as_tensor(indices, device=self.sdf.device, dtype=torch.long).reshape(-1)
         if idx.numel() and (int(idx.min()) < -len(self) or int(idx.max()) >= len(self)):
             raise ValueError(f"map indices must be in [0, {len(self)}), got min {int(idx.min())}, max {int(idx.max())}")
-        return idx
+        return idx % len(self)
 
     def sdf_at(self, indices) -> SignedDistanceField:
-        """A grid :class:`SignedDistanceField` over the maps ``indices`` (``[B]``): query it with ``[B, N, 2]``."""
+        """A grid :class:`SignedDistanceField` over the maps ``indices`` (``[B]``): query it with ``[B, N, 2]``.
+
+        It reads the pool's fields in place (no ``[B, H, W]`` copy unless its ``.field`` is asked for)."""
         idx = self._index(indices)
-        return SignedDistanceField.from_field(self.sdf[idx], self.extent[idx])
+        return SignedDistanceField.from_pool(self.sdf, self.extent, idx)
 
     def maps(self, indices) -> dict[str, torch.Tensor]:
         """``{"mask", "sdf", "extent"}`` of the maps ``indices`` (the env's ``("map", ...)`` entries)."""

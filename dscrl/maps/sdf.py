@@ -248,6 +248,7 @@ class SignedDistanceField:
         self._pixels_per_unit = torch.tensor((0.5 * width, 0.5 * height), dtype=extent.dtype, device=extent.device)
         self._scale, self._offset = grid_affine(extent)
         self._ringed = None
+        self._map_index = None
 
     def _ringed_field(self) -> torch.Tensor:
         """``[B, 1, H + 2, W + 2]``: the field with one ring of wall around it (the edge value
@@ -271,6 +272,8 @@ class SignedDistanceField:
     @property
     def field(self) -> torch.Tensor:
         """Signed distance at every pixel centre, metres, ``[B, H, W]``."""
+        if self._field is None:  # a view into a pool (from_pool): materialised on first use only
+            self._field = self._pool_field[self._map_index]
         return self._field
 
     # -- construction ----------------------------------------------------------------------------
@@ -302,6 +305,26 @@ class SignedDistanceField:
         self._trees = None
         return self
 
+    @classmethod
+    def from_pool(cls, field: torch.Tensor, extent: torch.Tensor, map_index, check_finite: bool = True) -> "SignedDistanceField":
+        """Grid-method field over maps ``map_index [B]`` of a stack ``field [M, H, W]``, ``extent [M, 4]``
+        (a :class:`~dscrl.maps.MapPool`'s), without copying any field: queries read the stack with
+        :func:`indexed_signed_distance` (the same values as :meth:`from_field` on ``field[map_index]``);
+        :attr:`field` is gathered only if someone asks for it."""
+        map_index = torch.as_tensor(map_index, dtype=torch.long, device=field.device).reshape(-1)
+        self = cls.__new__(cls)
+        self.method = "grid"
+        self.check_finite = check_finite
+        self._mask = None
+        self._trees = None
+        self._ringed = None
+        self._field = None
+        self._pool_field = field
+        self._pool_extent = extent
+        self._map_index = map_index
+        self.extent = extent[map_index]
+        return self
+
     def _build_trees(self, masks: np.ndarray, extents: np.ndarray) -> None:
         from sklearn.neighbors import KDTree
 
@@ -320,11 +343,11 @@ class SignedDistanceField:
 
     @property
     def batch_size(self) -> int:
-        return self.field.shape[0]
+        return self._map_index.numel() if self._map_index is not None else self._field.shape[0]
 
     @property
     def shape(self) -> tuple[int, int]:
-        return tuple(self.field.shape[-2:])
+        return tuple((self._pool_field if self._map_index is not None else self._field).shape[-2:])
 
     @property
     def mask(self) -> torch.Tensor:
@@ -334,12 +357,17 @@ class SignedDistanceField:
     @property
     def cell_size(self) -> torch.Tensor:
         """Side of a pixel in metres, ``[B]``."""
-        return (self.extent[:, 2] - self.extent[:, 0]) / self.field.shape[-1]
+        return (self.extent[:, 2] - self.extent[:, 0]) / self.shape[-1]
 
     def to(self, *args, **kwargs) -> "SignedDistanceField":
         """A copy with :attr:`field` and :attr:`extent` moved/cast like ``torch.Tensor.to``."""
         other = self.__class__.__new__(self.__class__)
         other.__dict__.update(self.__dict__)
+        if self._map_index is not None:
+            pool_field = self._pool_field.to(*args, **kwargs)
+            return SignedDistanceField.from_pool(
+                pool_field, self._pool_extent.to(*args, **kwargs), self._map_index.to(pool_field.device), self.check_finite
+            )
         other._set(self.field.to(*args, **kwargs), self.extent.to(*args, **kwargs))
         if self._mask is not None:
             other._mask = self._mask.to(device=other.field.device)
@@ -349,6 +377,8 @@ class SignedDistanceField:
         """The fields of the maps selected by ``index`` (an int, slice, or index tensor)."""
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
+        if self._map_index is not None:
+            return SignedDistanceField.from_pool(self._pool_field, self._pool_extent, self._map_index[index], self.check_finite)
         other = self.__class__.__new__(self.__class__)
         other.__dict__.update(self.__dict__)
         other._set(self.field[index], self.extent[index])
@@ -365,7 +395,7 @@ class SignedDistanceField:
     def __repr__(self) -> str:
         return (
             f"SignedDistanceField(method={self.method!r}, batch={self.batch_size}, shape={self.shape}, "
-            f"dtype={self.field.dtype}, device={self.field.device})"
+            f"dtype={self.extent.dtype}, device={self.extent.device})"
         )
 
     # -- queries ---------------------------------------------------------------------------------
@@ -390,7 +420,7 @@ class SignedDistanceField:
         """Signed distance in metres at world ``points``; differentiable in ``points``."""
         points = torch.as_tensor(points)
         if not points.is_floating_point():
-            points = points.to(self.field.dtype)
+            points = points.to(self.extent.dtype)
         # One reduction, no full-size temporary: a NaN or inf anywhere makes the sum non-finite.
         if self.check_finite and not torch.isfinite(points.sum()):
             bad = ~torch.isfinite(points).all(-1)
@@ -401,7 +431,9 @@ class SignedDistanceField:
                     f"{tuple(int(v) for v in bad.nonzero()[0])}): expected finite world coordinates"
                 )
         flat, out_shape = self._batched(points)
-        if self.method == "grid":
+        if self._map_index is not None:
+            dist = indexed_signed_distance(self._pool_field, self._pool_extent, self._map_index, flat)
+        elif self.method == "grid":
             dist = self._grid(flat)
         else:
             dist = self._kdtree(flat)
