@@ -55,6 +55,7 @@ from torchrl.envs import EnvBase
 
 from dscrl.envs import doggo_model
 from dscrl.envs.common import (
+    FreeSpaceSampler,
     RobotMaps,
     check_positive,
     control_reward,
@@ -64,11 +65,6 @@ from dscrl.envs.common import (
     goal_state_spec,
     sample_start_and_goal,
 )
-
-try:  # O(1) free-space draws for resets, where dscrl.envs.common provides them
-    from dscrl.envs.common import FreeSpaceSampler
-except ImportError:  # pragma: no cover - older common.py: rejection sampling by MapPool
-    FreeSpaceSampler = None
 
 __all__ = ["DoggoEnv", "DoggoGymEnv", "OBSERVATION_DIM", "ACTION_DIM", "OBSERVATION_BLOCKS"]
 
@@ -196,9 +192,7 @@ class DoggoEnv(EnvBase):
             map_pool = _default_pool(int(num_maps), int(map_resolution), 0 if seed is None else int(seed))
         self.map_pool = map_pool
         self.maps = RobotMaps(map_pool, num_envs, self.device, include_map=self.include_map)
-        self._free_space = (
-            FreeSpaceSampler(self.maps.sdf, self.maps.extent, self.clearance) if FreeSpaceSampler is not None else None
-        )
+        self._free_space = FreeSpaceSampler(self.maps.sdf, self.maps.extent, self.clearance)
 
         # Obstacle primitives of every map, so that all models get the same body and geom counts.
         self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
@@ -426,14 +420,9 @@ class DoggoEnv(EnvBase):
         count = rows.numel()
         map_index = self.maps.draw(count, self._generator)
         self.maps.assign(rows, map_index)
-        if self._free_space is not None:
-            start, goal = sample_start_and_goal(
-                self._free_space, map_index, self._generator, min_goal_distance=self.min_goal_distance
-            )
-        else:
-            start, goal = sample_start_and_goal(
-                self.map_pool, map_index, self.clearance, self._generator, min_goal_distance=self.min_goal_distance
-            )
+        start, goal = sample_start_and_goal(
+            self._free_space, map_index, self._generator, min_goal_distance=self.min_goal_distance
+        )
         goal = goal.to(self.device, torch.float32)
         given_goal = None if given is None else given.get("goal", None)
         if given_goal is not None:
