@@ -19,11 +19,9 @@ No peer simulator of this robot is installed, so that sketch is the comparison f
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict
 
 
@@ -36,25 +34,6 @@ def timed(fn, steps: int, warmup: int = 3) -> float:
     return (time.perf_counter() - start) / steps
 
 
-def sphere_tracing_grid_sample(sdf: torch.Tensor, extent: torch.Tensor, map_index, position, heading, num_beams=36,
-                               iterations=12, max_range=3.5):
-    """The reference sketch: sphere tracing with bilinear ``grid_sample`` on each robot's SDF."""
-    n = position.shape[0]
-    angles = heading[:, None] + torch.arange(num_beams) * (2 * math.pi / num_beams)
-    direction = torch.stack((torch.cos(angles), torch.sin(angles)), -1)
-    t = torch.zeros(n, num_beams)
-    ext = extent[map_index]
-    lo, hi = ext[:, None, :2], ext[:, None, 2:]
-    field = sdf[map_index].unsqueeze(1)
-    for _ in range(iterations):
-        p = position[:, None, :] + t[..., None] * direction
-        grid = (p - lo) / (hi - lo) * 2 - 1
-        grid = torch.stack((grid[..., 0], -grid[..., 1]), -1).unsqueeze(1)  # row 0 is ymax
-        d = F.grid_sample(field, grid, align_corners=False, padding_mode="border").view(n, num_beams)
-        t = (t + d.clamp(min=0)).clamp(max=max_range)
-    return t
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 64, 1024, 4096])
@@ -63,6 +42,7 @@ def main() -> None:
     parser.add_argument("--num-maps", type=int, default=64)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    from dscrl.envs.lidar import sphere_trace_ranges
     from dscrl.envs.turtlebot import TurtleBotEnv, default_map_pool
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.num_maps} maps, LiDAR 36 beams")
@@ -94,7 +74,7 @@ def main() -> None:
 
         pose = env.pose
         table = timed(lambda: env.lidar_ranges(), args.steps)
-        trace = timed(lambda: sphere_tracing_grid_sample(env.maps.sdf, env.maps.extent, env.maps.map_index, pose[:, :2], pose[:, 2]),
+        trace = timed(lambda: sphere_trace_ranges(env.maps.sdf, env.maps.extent, env.maps.map_index, pose[:, :2], pose[:, 2], iterations=12),
                       max(args.steps // 5, 5))
         print(f"{n:>8} | {n / raw:>12,.0f} | {n / public:>24,.0f} | {n / rollout:>12,.0f} | {n / table:>12,.0f} | {n / trace:>22,.0f} | {trace / table:5.1f}x")
         if n == 1:

@@ -143,3 +143,18 @@ def test_bad_table_arguments_raise():
         PolarRangeTable.from_masks(mask, (1.0, 1.0, 0.0, 2.0))
     with pytest.raises(ValueError, match="masks"):
         PolarRangeTable.from_masks(np.zeros((2, 3, 4, 5)), EXTENT)
+
+
+def test_table_agrees_with_sphere_tracing_on_generated_maps():
+    from dscrl.envs.lidar import sphere_trace_ranges
+    from dscrl.envs.turtlebot import TurtleBotEnv, default_map_pool
+
+    env = TurtleBotEnv(num_envs=256, map_pool=default_map_pool(num_maps=2), include_map=False, seed=0)
+    env.reset()
+    snapped = torch.round(env.pose[:, 2] / (2 * math.pi / 72)) * (2 * math.pi / 72)
+    table = env.lidar_ranges()
+    traced = sphere_trace_ranges(env.maps.sdf, env.maps.extent, env.maps.map_index, env.pose[:, :2], snapped, iterations=64)
+    close = (table - traced).abs() < 2.42 / 224
+    # The two casts differ by construction only at obstacle edges and in the SDF's own bilinear error.
+    assert close.float().mean() > 0.85
+    assert (table - traced).abs().median() < 0.25 * 2.42 / 224

@@ -30,8 +30,9 @@ import math
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-__all__ = ["PolarRangeTable"]
+__all__ = ["PolarRangeTable", "sphere_trace_ranges"]
 
 
 def _check_masks_extents(masks, extents) -> tuple[np.ndarray, np.ndarray]:
@@ -234,3 +235,36 @@ class PolarRangeTable:
         # Rotate the row into beam order: beam k is entry (shift + k) mod num_beams.
         order = self._beam_order[shift]
         return ranges.gather(1, order).clamp_(0.0, self.max_range)
+
+
+def sphere_trace_ranges(sdf: torch.Tensor, extent: torch.Tensor, map_index: torch.Tensor, position: torch.Tensor,
+                        heading: torch.Tensor, num_beams: int = 36, iterations: int = 64, max_range: float = 3.5) -> torch.Tensor:
+    """Reference LiDAR cast: sphere tracing on the signed distance fields ``sdf [M, H, W]`` (metres).
+
+    Each iteration steps every ray by the SDF (bilinear ``grid_sample``; the arena box bounds it), so
+    a ray never crosses an obstacle and converges on the first surface; ``iterations`` bounds the
+    work (12 leaves grazing and long rays short, 64 converges on the preset maps). The fields are
+    stacked into one tall image ``[1, 1, M * H, W]`` so robots on different maps share one call.
+    Slower than :class:`PolarRangeTable` (which the env uses); kept as its cross-check and as the
+    benchmark's baseline. Returns ``[N, num_beams]`` ranges, beam ``k`` at ``heading + 2 pi k / num_beams``.
+    """
+    n = position.shape[0]
+    num_maps, height, width = sdf.shape
+    tall = sdf.reshape(1, 1, num_maps * height, width)
+    angles = heading[:, None] + torch.arange(num_beams, device=position.device) * (2 * math.pi / num_beams)
+    direction = torch.stack((torch.cos(angles), torch.sin(angles)), -1)
+    t = torch.zeros(n, num_beams, device=position.device)
+    ext = extent[map_index]
+    lo, hi = ext[:, None, :2], ext[:, None, 2:]
+    row_offset = (map_index.to(torch.float32) * height)[:, None]
+    for _ in range(iterations):
+        p = position[:, None, :] + t[..., None] * direction
+        unit = ((p - lo) / (hi - lo)).clamp(0, 1)
+        gx = unit[..., 0] * 2 - 1
+        gy = (row_offset + (1 - unit[..., 1]) * height) / (num_maps * height) * 2 - 1  # row 0 is ymax
+        grid = torch.stack((gx, gy), -1).unsqueeze(0)
+        d = F.grid_sample(tall, grid, align_corners=False, padding_mode="border").view(n, num_beams)
+        wall = torch.minimum((p - lo).amin(-1), (hi - p).amin(-1))  # the arena box, negative outside
+        d = torch.minimum(d, wall)
+        t = (t + d.clamp(min=0)).clamp(max=max_range)
+    return t
