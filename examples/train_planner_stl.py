@@ -49,16 +49,18 @@ class Config:
     delta_g: float = 0.2                 # max deviation per coordinate between subgoals (eq. 6)
     d_model: int = 64
     num_layers: int = 2
+    init_scale: float = 0.1              # initial std of the pre-tanh deviations
     train_maps: int = 1024
     val_maps: int = 256                  # early stopping looks at these, never at the test maps
     test_maps: int = 1000
     maps_per_batch: int = 32             # each step: this many train maps ...
     starts_per_map: int = 8              # ... times this many random starts on each
-    lr: float = 2e-3
+    lr: float = 3e-3
     max_steps: int = 4000
     time_budget_s: float = 840.0         # training wall time (the issue allows 15 minutes per task)
-    temperature_start: float = 20.0      # sound-semantics temperature, geometric curriculum ...
-    temperature_end: float = 200.0       # ... up to here (robustness is in metres)
+    temperature_start: float = 100.0     # sound-semantics temperature, geometric ramp (a soft-min over
+                                         # n steps sits up to log(n)/T below the exact min: 0.04 m here) ...
+    temperature_end: float = 400.0       # ... up to here (robustness is in metres)
     margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
     eval_every: int = 100
     stop_at: float = 0.998               # stop when this fraction of validation plans satisfy phi
@@ -162,7 +164,7 @@ def main(cfg: Config) -> dict:
     # --- planner: frozen pre-trained encoder, so each map's embedding is computed once
     encoder = MapEncoder.pretrained(on_missing="pretrain")
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
-                             d_model=cfg.d_model, num_layers=cfg.num_layers)
+                             d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale)
     embed = {name: torch.cat([planner.encode_maps(p.mask[i:i + 256]) for i in range(0, len(p.mask), 256)])
              for name, p in (("train", train_pool), ("val", val_pool), ("test", test_pool))}
     bank = 64

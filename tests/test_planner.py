@@ -294,3 +294,15 @@ def test_grouped_embedding_matches_per_row_encoding(encoder):
     torch.testing.assert_close(via_td["plan_loc"], per_row["plan_loc"], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="does not divide"):
         planner.sample(maps[idx], td["map", "extent"][idx], x0, embedding=torch.cat([emb, emb[:1]]))
+
+
+def test_refinement_probe_reads_clearance_from_the_pretrained_encoder():
+    planner = PlanningPolicy(horizon=4, encoder=MapEncoder.pretrained(on_missing="error"), d_model=32, nhead=4)
+    mask = torch.zeros(1, 224, 224, dtype=torch.bool)
+    mask[0, 80:144, 80:144] = True                       # a 0.7 m square in the middle of the map
+    emb = planner.encode_maps(mask)
+    points = torch.tensor([[[0.0, 0.0], [0.9, 0.9], [-0.9, -0.9], [0.0, 0.35]]])
+    probe = planner._probe(emb, points, EXTENT[None, :2], EXTENT[None, 2:])
+    clearance = probe[0, :, planner.encoder.feature_dim]
+    assert clearance[0] < 0 < min(clearance[1], clearance[2])
+    assert clearance[3] < clearance[1]                   # near the edge: less clear than the corner

@@ -121,6 +121,10 @@ class PlanningPolicy(TensorDictModuleBase):
         encoder: the map encoder; default ``MapEncoder.pretrained(on_missing="random")`` (the cached
             pre-trained weights, else a random frozen encoder with a warning).
         d_model, nhead, num_layers, dim_feedforward: decoder sizes.
+        refine: add a refinement pass (default on): the decoder's first plan is probed on the map
+            (frozen features and the encoder's predicted clearance and slope at each subgoal),
+            and a second stack of decoder layers corrects the deviations - how the decoder sees
+            the obstacles its first guess runs into.
         steps_per_query: consecutive steps decoded from one learned query (its head emits their
             ``loc``/``scale``); default ``ceil(T / max_queries)``, so a query per step up to
             ``T = max_queries`` and a fixed number of queries beyond - the cost stays flat in T.
@@ -154,7 +158,8 @@ class PlanningPolicy(TensorDictModuleBase):
     def __init__(self, horizon: int, delta_g: float = 0.2, encoder: MapEncoder | None = None,
                  d_model: int = 64, nhead: int = 4, num_layers: int = 2, dim_feedforward: int = 128,
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
-                 same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 16):
+                 same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 16,
+                 refine: bool = True):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -195,6 +200,19 @@ class PlanningPolicy(TensorDictModuleBase):
         self.layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward) for _ in range(num_layers))
         self.norm_out = nn.LayerNorm(d_model)
         self.head = nn.Linear(d_model, 4 * self.steps_per_query)
+        self.refine = bool(refine)
+        self.hparams["refine"] = self.refine
+        if self.refine:
+            # Refinement pass: each query probes the map at the subgoals of the first pass (frozen
+            # features + the encoder's predicted clearance and its gradient) and corrects its steps.
+            probe_dim = self.steps_per_query * (encoder.feature_dim + 3)
+            self.probe_embed = nn.Sequential(nn.Linear(probe_dim, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+            self.refine_layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward)
+                                               for _ in range(num_layers))
+            self.refine_norm = nn.LayerNorm(d_model)
+            self.refine_head = nn.Linear(d_model, 4 * self.steps_per_query)
+            nn.init.zeros_(self.refine_head.weight)  # starts as the identity on the first pass
+            nn.init.zeros_(self.refine_head.bias)
         # Start near "stay put, explore a lot": loc ~ 0, scale ~ init_scale.
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
@@ -249,10 +267,41 @@ class PlanningPolicy(TensorDictModuleBase):
         x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
         for layer in self.layers:
             x = layer(x, memory)
-        b = x.shape[0]
-        out = self.head(self.norm_out(x)).view(b, self.num_queries * self.steps_per_query, 4)[:, : self.horizon]
+        b, steps = x.shape[0], self.num_queries * self.steps_per_query
+        out = self.head(self.norm_out(x)).view(b, steps, 4)[:, : self.horizon]
+        if self.refine:
+            first_plan = self.plan_from_pretanh(x0, out[..., :2]).detach()
+            probe = self._probe(embedding, first_plan[:, 1:], lo, hi)          # [B, T, C + 3]
+            probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
+            x = x + self.probe_embed(probe)
+            for layer in self.refine_layers:
+                x = layer(x, memory)
+            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
         loc, raw_scale = out.split(2, dim=-1)
         return loc, F.softplus(raw_scale) + self.min_scale
+
+    def _probe(self, embedding: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+        """Frozen map features and predicted clearance (value, x- and y-slope) at ``points`` [B, T, 2]."""
+        m, n, c = embedding.shape
+        g = self.encoder.token_grid
+        fmap = embedding.transpose(1, 2).reshape(m, c, g, g)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.encoder.frozen):
+            clearance = F.pixel_shuffle(self.encoder.sdf_head(fmap), 4) / 0.2      # ~[-1, 1]
+        b, t, _ = points.shape
+        # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
+        u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
+        v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
+        grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
+        step = 2.0 / clearance.shape[-1]
+        offsets = torch.tensor([[0.0, 0.0], [step, 0.0], [-step, 0.0], [0.0, -step], [0.0, step]])
+        grids = (grid.unsqueeze(2) + offsets.view(1, 1, 5, 2)).reshape(m, -1, 5, 2)
+        sampled = F.grid_sample(clearance, grids, align_corners=False, padding_mode="border")  # [M,1,KT,5]
+        sampled = sampled.reshape(b, t, 5)
+        slope_x = (sampled[..., 1] - sampled[..., 2]) / (2 * step)
+        slope_y = (sampled[..., 3] - sampled[..., 4]) / (2 * step)  # offset -v is up, +y in the world
+        features = F.grid_sample(fmap, grid, align_corners=False, padding_mode="border")     # [M,C,KT,1]
+        features = features.squeeze(-1).transpose(1, 2).reshape(b, t, c)
+        return torch.cat([features, sampled[..., :1], 0.1 * slope_x.unsqueeze(-1), 0.1 * slope_y.unsqueeze(-1)], -1)
 
     def _check_inputs(self, mask, extent, x0):
         b = x0.shape[0]
