@@ -131,6 +131,12 @@ class TurtleBotEnv(EnvBase):
         lidar_directions, lidar_resolution: size of the LiDAR's per-map range table.
         num_maps, seed, device: default-pool size, seed of every random draw, torch device.
 
+    Attributes:
+        pose: ``[N, 3]`` true (x, y, theta) of every robot (assign a new tensor to place robots).
+        goal: ``[N, 2]`` current world-frame goals. step_count: ``[N]`` steps since each reset.
+        maps: the :class:`~dscrl.envs.common.RobotMaps` (``maps.map_index`` = map of each robot).
+        lidar: the :class:`~dscrl.envs.lidar.PolarRangeTable` of the pool.
+
     Example:
         >>> env = TurtleBotEnv(num_envs=8, num_maps=4, seed=0)
         >>> td = env.rollout(5)
