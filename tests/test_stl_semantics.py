@@ -484,3 +484,22 @@ def test_wide_windows_take_the_block_algorithm_and_agree_with_the_reference():
         torch.testing.assert_close(got[i], torch.tensor(want, dtype=torch.float64))
     assert (phi.trace(path, semantics="sound", temperature=50.0) <= got + 1e-9).all()
     torch.testing.assert_close(phi.trace(path, semantics="logsumexp", temperature=1e5), got, atol=1e-3, rtol=0)
+
+
+def test_full_exact_trace_of_long_windows_takes_the_autograd_path_with_the_same_values():
+    import importlib
+
+    exact_module = importlib.import_module("dscrl.stl._exact")
+    phi = parse("G A & F[2,40] D", predicates=PREDICATES)
+    path = make_paths(4, 3, 50).requires_grad_(True)
+    fast = phi.trace(path)
+    (grad_fast,) = torch.autograd.grad(fast.sum(), path)
+    saved = exact_module._MAX_BACKTRACK
+    exact_module._MAX_BACKTRACK = 0
+    try:
+        slow = phi.trace(path)
+        (grad_slow,) = torch.autograd.grad(slow.sum(), path)
+    finally:
+        exact_module._MAX_BACKTRACK = saved
+    torch.testing.assert_close(fast, slow)
+    torch.testing.assert_close(grad_fast, grad_slow)

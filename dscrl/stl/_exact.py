@@ -19,6 +19,26 @@ import torch
 __all__ = ["exact_selection"]
 
 
+_MAX_BACKTRACK = 2 ** 25  # gathered elements, about 256 MB of float64
+
+
+def _widest_window(node, horizon) -> int:
+    kind = node[0]
+    if kind == "pred":
+        return 1
+    if kind == "comb":
+        return max(_widest_window(c, horizon) for c in node[2])
+    if kind == "next":
+        return _widest_window(node[1], horizon)
+    if kind == "win":
+        _, _, a, b, child = node
+        width = horizon + 1 if b is None else min(b - a + 1, horizon + 1)
+        return max(width, _widest_window(child, horizon))
+    _, _, a, b, left, right = node
+    width = horizon + 1 if b is None else min(b, horizon) + 1
+    return max(width, _widest_window(left, horizon), _widest_window(right, horizon))
+
+
 def _first(match: torch.Tensor, dim: int) -> torch.Tensor:
     """Index of the first True along ``dim`` (every row has one)."""
     return match.to(torch.uint8).argmax(dim)
@@ -42,6 +62,10 @@ def exact_selection(node, predicate_trace, path, need, evaluate, semantics):
             names.append(name)
         return traces[names.index(name)].detach()
 
+    if need > 0 and batch * (need + 1) * _widest_window(node, horizon) > _MAX_BACKTRACK:
+        # A full trace of a formula with long windows: backtracking every step would gather
+        # B (T+1) x width values; autograd through the exact kernels is cheaper here.
+        return evaluate(node, semantics, predicate_trace, need, horizon)
     record: dict[int, torch.Tensor] = {}
     with torch.no_grad():
         root = evaluate(node, semantics, leaf_trace, need, horizon, record)
