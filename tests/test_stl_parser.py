@@ -161,3 +161,13 @@ def test_formulas_are_immutable_and_hashable():
     assert len({phi, parse("F[0,3] A & B"), parse("F[0,4] A & B")}) == 2
     assert parse("F[0,3] A") != parse("G[0,3] A")
     assert repr(phi) == "parse('F[0,3] A & B')"
+
+
+@settings(max_examples=50, deadline=None)
+@given(phi=formulas())
+def test_formulas_survive_pickle_and_deepcopy(phi):
+    import copy
+    import pickle
+
+    assert pickle.loads(pickle.dumps(phi)) == phi
+    assert copy.deepcopy(phi) == phi

@@ -131,6 +131,13 @@ class Formula:
         for name, value in fields.items():
             object.__setattr__(self, name, value)
 
+    def _args(self) -> tuple:
+        return self.children
+
+    def __reduce__(self):
+        # Immutable slotted objects: pickle and deepcopy rebuild through the constructor.
+        return type(self), self._args()
+
     _precedence = _PREC_ATOM
 
     def __str__(self):
@@ -370,6 +377,9 @@ class Atom(Formula):
     def _fields(self):
         return (self.name,)
 
+    def _args(self):
+        return (self.name, self.predicate)
+
     def _text(self):
         return self.name
 
@@ -386,6 +396,9 @@ class Constant(Formula):
         self._set(value=bool(value))
 
     def _fields(self):
+        return (self.value,)
+
+    def _args(self):
         return (self.value,)
 
     def _text(self):
@@ -509,6 +522,9 @@ class _Temporal(Formula):
     def _fields(self):
         return (self.a, self.b)
 
+    def _args(self):
+        return (self.child, self.a, self.b)
+
     def _text(self):
         interval = _interval_text(self.a, self.b)
         body = self._wrap(self.child, _PREC_UNARY - 1)
@@ -554,6 +570,9 @@ class Until(Formula):
 
     def _fields(self):
         return (self.a, self.b)
+
+    def _args(self):
+        return (*self.children, self.a, self.b)
 
     def _text(self):
         left, right = self.children
