@@ -503,3 +503,15 @@ def test_full_exact_trace_of_long_windows_takes_the_autograd_path_with_the_same_
         exact_module._MAX_BACKTRACK = saved
     torch.testing.assert_close(fast, slow)
     torch.testing.assert_close(grad_fast, grad_slow)
+
+
+@SETTINGS
+@given(phi=formulas(), seed=st.integers(0, 2**31 - 1), horizon=st.integers(0, 8))
+def test_explain_ends_at_a_predicate_or_constant_with_the_robustness_value(phi, seed, horizon):
+    path = make_paths(seed, 1, horizon)
+    text = phi.explain(path, predicates=PREDICATES)
+    rho = phi.robustness(path, predicates=PREDICATES).item()
+    lines = text.splitlines()
+    assert lines[0].startswith(f"robustness {rho:+.4f}")
+    assert lines[-1].rstrip().endswith(("predicate", "constant")) or "max_depth" in lines[-1]
+    assert f"= {rho:+.4f}" in lines[-1] or f"= {-rho:+.4f}" in lines[-1]  # through negations
