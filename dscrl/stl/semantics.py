@@ -21,13 +21,18 @@ decides *how* it is computed. Three are provided:
     * soft-max ``M_T(x) = sum_i w_i x_i`` with ``w = softmax(T x)``: a convex combination of the
       ``x_i``, hence ``M_T(x) <= max x``; it tends to ``max x`` as ``T -> inf``.
 
-    The formula tree evaluates in negation normal form (negations pushed to the predicates,
-    ``~(a U b)`` rewritten to the release ``~a R ~b``), so every operator above a predicate is
-    monotone non-decreasing in its arguments. By induction on the tree, if each child value is
-    ``<=`` its exact value, a monotone operator that is itself ``<=`` its exact counterpart
-    returns a value ``<=`` the exact value of the parent. Hence the sound robustness of the whole
-    formula is ``<=`` the exact robustness, and **sound robustness > 0 proves the path satisfies
-    the formula**.
+    Proof that the whole formula is a lower bound. The tree is evaluated in negation normal form
+    (negations pushed to the predicates, ``~(a U b)`` rewritten to the release ``~a R ~b``), so
+    every *exact* operator above a predicate -- max, min, and their compositions in windows,
+    Until and Release -- is monotone non-decreasing in its arguments. Induction on the tree:
+    at a predicate the sound and exact values are equal. At an operator with smooth version
+    ``S`` and exact version ``E``, let ``c`` be the children's sound values and ``e`` their
+    exact values, ``c <= e`` by induction. Then ``S(c) <= E(c)`` (the bounds above, applied to
+    each max/min inside the operator, composed through the monotone ``E``) and
+    ``E(c) <= E(e)`` (``E`` monotone), so the sound value ``S(c)`` is ``<=`` the exact value
+    ``E(e)``. (``S`` itself need not be monotone: the weighted mean is not.) Hence the sound
+    robustness is ``<=`` the exact robustness, and **sound robustness > 0 proves the path
+    satisfies the formula**. Negation is why NNF is needed: ``-x`` reverses the inequality.
 
 Discrete-time convention (one place for it, see also ``docs/stl.md``): time is integer path
 steps ``0..T``; an interval ``[a, b]`` is inclusive at both ends; a window that runs past the end
