@@ -47,6 +47,11 @@ def test_default_pipeline_reaches_iou_095_on_seeded_images():
     assert np.quantile(scores, 0.05) >= 0.93
 
 
+def test_adaptive_threshold_option_also_handles_uneven_light():
+    scores = extraction_iou(num_images=8, seed=5, extractor=OpenCVMaskExtractor(threshold="adaptive"))
+    assert scores.mean() >= 0.95
+
+
 def test_extraction_handles_greyscale_float_and_bright_obstacles():
     layout = Layout((-1, -1, 1, 1), (Circle((0.3, 0.2), 0.3), Circle((-0.5, -0.4), 0.2)))
     truth = layout.rasterize(128)

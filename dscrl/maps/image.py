@@ -164,8 +164,8 @@ class OpenCVMaskExtractor:
     background_kernel: Optional[int] = None
     denoise: int = 3
     threshold: str = "otsu"
-    block_size: int = 51
-    offset: float = 10.0
+    block_size: int = 75
+    offset: float = 25.0
     morphology: int = 3
     min_area: Optional[int] = None
     refine: int = 1
