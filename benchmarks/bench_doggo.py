@@ -98,6 +98,7 @@ def main(argv=None):
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 16, 64])
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="mujoco.rollout threads")
     parser.add_argument("--maps", type=int, default=16, help="maps in the pool (one compiled model each)")
+    parser.add_argument("--plot", default=None, help="write a matplotlib plot of the figures to this PNG")
     args = parser.parse_args(argv)
 
     from dscrl.maps import LayoutGenerator, MapPool
@@ -107,14 +108,42 @@ def main(argv=None):
     print(f"Doggo env steps/s (one step = one robot, 0.1 s = 10 physics steps), {os.cpu_count()} cores, "
           f"{args.threads} rollout threads, load average {os.getloadavg()[0]:.1f}")
     print(f"{'num_envs':>8} {'raw':>9} {'env':>9} {'env+resets':>11} {'no map':>9} {'resets':>7} {'ant':>9} {'env/ant':>8}")
+    table = []
     for num_envs in args.num_envs:
         figures = doggo_figures(num_envs, args.steps, args.threads, pool)
         ant = ant_figure(num_envs, args.steps)
+        table.append((num_envs, figures, ant))
         ratio = f"{figures['env'] / ant:8.2f}" if ant else f"{'-':>8}"
         ant_text = f"{ant:9.0f}" if ant else f"{'-':>9}"
         print(f"{num_envs:>8} {figures['raw']:9.0f} {figures['env']:9.0f} {figures['env+resets']:11.0f} "
               f"{figures['env+resets, no map']:9.0f} {figures['resets']:7d} {ant_text} {ratio}", flush=True)
     print(f"load average after the run: {os.getloadavg()[0]:.1f}")
+    if args.plot:
+        plot(table, args.plot)
+
+
+def plot(table, path: str) -> None:
+    """Steps per second against ``num_envs``, one line per column of the printed table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    num_envs = [row[0] for row in table]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, style in (("raw", "k--"), ("env", "o-"), ("env+resets", "s-"), ("env+resets, no map", "^-")):
+        ax.plot(num_envs, [row[1][key] for row in table], style, label=f"Doggo {key}")
+    if all(row[2] for row in table):
+        ax.plot(num_envs, [row[2] for row in table], "x:", label="torchrl AntEnv (mujoco)")
+    ax.axhline(3000, color="grey", lw=0.8, label="issue target (3,000)")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("num_envs")
+    ax.set_ylabel("env steps / s")
+    ax.set_title(f"Doggo env throughput, load average {os.getloadavg()[0]:.1f}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"plot written to {path}")
 
 
 if __name__ == "__main__":
