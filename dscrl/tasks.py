@@ -19,8 +19,6 @@ and checks they satisfy each task. The tightest constraint is the first window o
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -179,25 +177,25 @@ def make_task(name: str, preset: str = "turtlebot3", horizon: int | None = None,
     ]
     names = [r.name for r in regions]
     if name == "sequence":
-        body = templates.sequence(names, T)
+        body = templates.sequence(names, T, avoid="avoid")
         order = names
     elif name == "cover":
-        body = templates.cover(names, T)
+        body = templates.cover(names, T, avoid="avoid")
         order = names
     elif name == "branch":
-        body = templates.branch([("A", "C"), ("B", "D")], T)
+        body = templates.branch([("A", "C"), ("B", "D")], T, avoid="avoid")
         order = ["A", "C"]
     elif name == "loop":
-        body = templates.loop(names, T, M)
+        body = templates.loop(names, T, M, avoid="avoid")
         order = names * (M + 1)
     else:  # signal: loop among A, B, C until C has been visited twice, and visit Y.
         loop_regions = ["A", "B", "C"]
         gap = max(1, T // (2 * M))
         visited_c_twice = F(Atom("C") & F("C", gap, T), 0, T)
-        body = templates.signal(loop_regions, visited_c_twice, "Y", T, M)
+        body = templates.signal(loop_regions, visited_c_twice, "Y", T, M, avoid="avoid")
         order = loop_regions * M + ["Y"] + loop_regions
     predicates = {r.name: r.predicate() for r in regions}
-    formula = templates._with_avoid(body, "avoid", T).bind(predicates)
+    formula = body.bind(predicates)
     keep_free = [(r.center, r.radius + layout.robot_radius) for r in regions]
     return Task(name=name, preset=preset, horizon=T, formula=formula, regions=regions,
                 keep_free=keep_free, ordered_regions=list(order), robot_radius=layout.robot_radius,

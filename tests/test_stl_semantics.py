@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from dscrl.stl import (
     FALSE, TRUE, Always, And, Atom, CirclePredicate, Constant, Eventually, F, G, Implies,
-    LinearPredicate, Next, Not, Or, U, UnboundPredicateError, Until, X, parse, semantics,
+    LinearPredicate, Next, Not, Or, UnboundPredicateError, Until, parse, semantics,
 )
 from dscrl.stl.semantics import Semantics, get_semantics
 
