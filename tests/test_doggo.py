@@ -322,6 +322,14 @@ def test_a_goal_given_to_reset_is_used(pool):
     goal = torch.tensor([[0.3, -0.2], [0.0, 0.0]])
     td = env.reset(TensorDict({"goal": goal}, [2]))
     torch.testing.assert_close(td["goal"], goal)
+    # A plain reset keeps a given goal only where it changes the robot's goal; set_state=True always.
+    mixed = td["goal"].clone()
+    mixed[0] = torch.tensor([-0.4, 0.6])
+    out = env.reset(TensorDict({"goal": mixed}, [2]))
+    torch.testing.assert_close(out["goal"][0], mixed[0])
+    assert not torch.equal(out["goal"][1], mixed[1])
+    same = out["goal"].clone()  # unchanged goals: a plain reset would redraw both
+    torch.testing.assert_close(env.reset(TensorDict({"goal": same}, [2]), set_state=True)["goal"], same)
 
 
 def test_check_env_specs(pool):

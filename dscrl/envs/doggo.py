@@ -146,6 +146,9 @@ class DoggoEnv(EnvBase):
     # The control period is ``frame_skip`` physics steps inside one ``mujoco.rollout`` call, so
     # torchrl must not wrap the env in its own FrameSkipTransform.
     _has_frame_skip = True
+    # ``reset(td, set_state=True)`` uses a ``"goal"`` in ``td`` for every reset robot (torchrl's switch
+    # for a reset to a given state); a plain ``reset(td)`` uses it for the robots whose goal it changes.
+    _supports_set_state = True
 
     def __init__(
         self,
@@ -382,7 +385,7 @@ class DoggoEnv(EnvBase):
         return out
 
     # ------------------------------------------------------------------ reset and step
-    def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: Optional[TensorDictBase] = None, set_state: bool = False, **kwargs) -> TensorDictBase:
         n = self.num_envs
         reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is None:
@@ -390,7 +393,7 @@ class DoggoEnv(EnvBase):
         else:
             rows = reset.reshape(n).nonzero(as_tuple=True)[0].to(self.device)
         if rows.numel():
-            self._reset_rows(rows, tensordict)
+            self._reset_rows(rows, tensordict, set_state)
         out = self._output(self._observation, self._obstacle_contact, self._fell)
         distance = torch.linalg.vector_norm(self._goal - self._position, dim=-1, keepdim=True)
         out.set("goal_reached", distance <= self.goal_radius)
@@ -410,12 +413,12 @@ class DoggoEnv(EnvBase):
         qvel = self._state[:, _QPOS_OFFSET + self._nq : _QPOS_OFFSET + self._nq + self._nv]
         return self._observe(np.arange(self.num_envs), qpos, qvel, self._last_sensors)
 
-    def _reset_rows(self, rows: torch.Tensor, given: Optional[TensorDictBase]) -> None:
+    def _reset_rows(self, rows: torch.Tensor, given: Optional[TensorDictBase], set_state: bool = False) -> None:
         """New map, start, heading and goal for ``rows``.
 
-        A ``"goal"`` in the reset input is used for the robots whose goal it changes; a robot whose
-        input goal equals its current one (torchrl carries the last goal into a partial reset) gets a
-        freshly sampled goal on its new map.
+        A ``"goal"`` in the reset input is used for every reset robot with ``set_state``, else for the
+        robots whose goal it changes; a robot whose input goal equals its current one (torchrl carries
+        the last goal into a partial reset) gets a freshly sampled goal on its new map.
         """
         count = rows.numel()
         map_index = self.maps.draw(count, self._generator)
@@ -427,8 +430,11 @@ class DoggoEnv(EnvBase):
         given_goal = None if given is None else given.get("goal", None)
         if given_goal is not None:
             given_goal = torch.as_tensor(given_goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 2)[rows]
-            changed = (given_goal != self._goal[rows]).any(-1, keepdim=True)
-            goal = torch.where(changed, given_goal, goal)
+            if set_state:
+                goal = given_goal
+            else:
+                changed = (given_goal != self._goal[rows]).any(-1, keepdim=True)
+                goal = torch.where(changed, given_goal, goal)
         heading = torch.rand(count, generator=self._generator, dtype=torch.float64) * 2.0 * math.pi - math.pi
         self._goal[rows] = goal.to(self.device, torch.float32)
         self._step_count[rows] = 0
@@ -436,7 +442,7 @@ class DoggoEnv(EnvBase):
             model, ray_data = self._map_model(int(map_index[k]))
             self._robot_models[int(rows[k])] = model
             self._robot_ray_data[int(rows[k])] = ray_data
-        self._stand(rows, start.double().numpy(), heading.numpy())
+        self._stand(rows, start.double().cpu().numpy(), heading.cpu().numpy())
 
     def _stand(self, rows: torch.Tensor, position: np.ndarray, heading: np.ndarray) -> None:
         """Put robots ``rows`` at rest in the standing pose at ``position [n, 2]``, turned to ``heading [n]``."""
@@ -648,7 +654,7 @@ class DoggoGymEnv(gymnasium.Env):
         if options and "goal" in options:
             goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
             td_in = TensorDict({"goal": goal}, batch_size=[1])
-        self._td = self.env.reset(td_in)
+        self._td = self.env.reset(td_in, set_state=td_in is not None)
         self._path = [self._td["position"][0].cpu().numpy()]
         return self._obs(self._td), self._info(self._td)
 
