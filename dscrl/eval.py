@@ -136,6 +136,27 @@ def evaluate(
     return summarize(records, period)
 
 
+def samples_to_converge(samples, scores, tolerance: float = 0.05, final_window: int = 3) -> float:
+    """Samples until a training curve converges (the paper's Table III criterion).
+
+    The final score is the mean of the last ``final_window`` points; the curve has converged at the
+    first sample count from which every later score stays within ``tolerance`` (relative) of it.
+    Returns ``nan`` for an empty curve.
+    """
+    samples = torch.as_tensor(samples, dtype=torch.float64)
+    scores = torch.as_tensor(scores, dtype=torch.float64)
+    if samples.shape != scores.shape:
+        raise ValueError(f"samples and scores must have the same shape, got {tuple(samples.shape)} and {tuple(scores.shape)}")
+    if scores.numel() == 0:
+        return math.nan
+    final = scores[-final_window:].mean()
+    within = (scores - final).abs() <= tolerance * final.abs().clamp_min(1e-12)
+    # index of the first point after the last point outside the band
+    outside = (~within).nonzero()
+    first = 0 if outside.numel() == 0 else int(outside[-1]) + 1
+    return float(samples[min(first, samples.numel() - 1)])
+
+
 def format_table(results: dict[str, dict[str, EvalResult]], robot: str = "TurtleBot3") -> str:
     """The paper's Table I layout as Markdown.
 

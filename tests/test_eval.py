@@ -51,3 +51,13 @@ def test_table_has_the_paper_layout():
     assert lines[0].startswith("| TurtleBot3 | SR w.o. | SR w. | TtR w.o. (s) | TtR w. (s)")
     assert lines[2] == "| sequence | - | 98.1% | - | 92.7 | 1000 |"
     assert lines[3] == "| loop | - | - | - | - | 0 |"
+
+
+def test_samples_to_converge_is_the_first_point_that_stays_within_the_band():
+    from dscrl.eval import samples_to_converge
+
+    samples = [10, 20, 30, 40, 50, 60, 70]
+    scores = [0.1, 0.5, 0.97, 0.80, 0.96, 0.98, 0.97]  # dips out of the 5% band at 40, back in from 50
+    assert samples_to_converge(samples, scores) == 50
+    assert samples_to_converge([1, 2], [0.9, 0.9]) == 1
+    assert math.isnan(samples_to_converge([], []))

@@ -37,11 +37,11 @@ from tqdm.auto import tqdm
 
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
-from dscrl.eval import format_table, run_episodes, summarize
+from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
-from dscrl.plots import plot_training_curves, save_episodes
+from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
 
 PLANNER_LOSSES = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
@@ -357,7 +357,14 @@ def main(cfg: Config) -> dict:
     (out_dir / "results.json").write_text(json.dumps(report, indent=2, default=float))
     (out_dir / "table.md").write_text(table + "\n")
     if (log_dir / "scalars" / "train" / "success_rate.csv").exists():
-        plot_training_curves({cfg.loss: log_dir}, "train/success_rate", out_dir / "training_curve.png")
+        samples, scores = read_scalar(log_dir, "train/success_rate")
+        report["samples_to_converge"] = samples_to_converge(samples, scores)
+        bounds = {}
+        if "unaligned" in results and "aligned" in results:
+            low, high = results["unaligned"]["success_rate"], results["aligned"]["success_rate"]
+            bounds = {"low": low, "high": high} if high != low else {}
+        plot_training_curves({cfg.loss: log_dir}, "train/success_rate", out_dir / "training_curve.png", **bounds)
+    (out_dir / "results.json").write_text(json.dumps(report, indent=2, default=float))
     print(table)
     print(f"frames: {counters['frames']:,}  wall clock: {report['wall_clock_s']:.0f} s  outputs: {out_dir}")
     return report

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Table I on the TurtleBot3 (paper section 5-B), all five tasks, in three steps per task:
+#   1. the phi-only planner (the unaligned planner):   examples/train_planner_stl.py
+#   2. the random-goal controller (task independent, trained once): dscrl train --mode unaligned
+#   3. two-stage alignment from that pair, evaluated before (w.o.) and after (w.) on 1,000 held-out episodes.
+# Usage: bash examples/reproduce_table1.sh [out_dir]   (results in <out_dir>/<task>/results.json and table.md)
+set -euo pipefail
+OUT=${1:-runs/table1}
+TASKS=${TASKS:-"sequence cover branch loop signal"}
+mkdir -p "$OUT"
+
+if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
+  dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
+    --control-pretrain-frames "${CONTROL_FRAMES:-1500000}" --out-dir "$OUT/controller"
+fi
+
+for task in $TASKS; do
+  if [ ! -f "$OUT/planner_$task/planner_best.pt" ]; then
+    python examples/train_planner_stl.py --task "$task" --out-dir "$OUT/planner_$task"
+  fi
+  dscrl train --task "$task" --mode two-stage --loss stl \
+    --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
+    --control-checkpoint "$OUT/controller/control_random_goals.pt" \
+    --iterations "${ITERATIONS:-6}" --out-dir "$OUT/$task"
+done
+
+python - "$OUT" $TASKS <<'PY'
+import json, sys
+from pathlib import Path
+from dscrl.eval import EvalResult, format_table
+out, tasks = Path(sys.argv[1]), sys.argv[2:]
+rows = {}
+for task in tasks:
+    report = json.loads((out / task / "results.json").read_text())
+    rows[task] = {k: EvalResult(**v) for k, v in report["results"].items()}
+    print(f"{task}: {report['frames']:,} frames, {report['wall_clock_s']:.0f} s")
+print(format_table(rows))
+PY
