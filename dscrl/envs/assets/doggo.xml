@@ -29,7 +29,7 @@
   </visual>
 
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.85 0.85 0.85" rgb2="0.75 0.75 0.75" width="256" height="256"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.45 0.5 0.55" rgb2="0.35 0.4 0.45" width="256" height="256"/>
     <material name="floor" texture="grid" texrepeat="12 12"/>
     <material name="body" rgba="0.95 0.55 0.15 1"/>
     <material name="leg" rgba="0.25 0.25 0.3 1"/>
@@ -73,7 +73,7 @@
 
     <body name="torso" pos="0 0 0.2" childclass="robot">
       <freejoint name="root"/>
-      <camera name="track" mode="track" pos="0 -1.2 1.0" xyaxes="1 0 0 0 0.64 0.77"/>
+      <camera name="track" mode="track" pos="0 -1.0 0.8" xyaxes="1 0 0 0 0.62 0.78"/>
       <geom name="torso" type="box" size="0.11 0.075 0.03" material="body" mass="2.0"/>
       <site name="imu" pos="0 0 0" size="0.01" rgba="0 0 0 0"/>
 
