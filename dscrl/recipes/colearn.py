@@ -91,7 +91,7 @@ class Config:
     # planner
     lr_planner: float = 1e-3
     semantics: str = "sound"
-    temperature: float = 20.0
+    temperature: float = 100.0  # sound semantics sit ~log(n)/T below exact: 0.02-0.04 m here
     pid_kp: float = 1.0
     pid_ki: float = 0.1
     pid_kd: float = 0.0
