@@ -318,3 +318,21 @@ def test_free_space_sampler_keeps_the_clearance_and_covers_the_free_space(box_po
     assert shares.min() > 0.15 and shares.max() < 0.35
     with pytest.raises(ValueError, match="no free cell"):
         FreeSpaceSampler(box_pool.sdf, box_pool.extent, clearance=5.0)
+
+
+def test_torchrl_collector_drives_the_env_with_partial_resets(box_pool):
+    from torchrl.collectors import Collector
+
+    env = small_env(box_pool, 8, include_map=False, max_episode_steps=12)
+    collector = Collector(env, None, frames_per_batch=8 * 30, total_frames=8 * 30)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == (8, 30)
+    assert batch["next", "truncated"].sum() >= 8  # every robot timed out at least once
+    # eq. 10 holds on every transition, across the partial resets the collector triggered
+    decrease = (batch["goal"] - batch["position"]).norm(dim=-1) - (batch["goal"] - batch["next", "position"]).norm(dim=-1)
+    assert torch.allclose(batch["next", "reward"].squeeze(-1), decrease, atol=1e-5)
+    # after a done, the next row starts a fresh episode on a freshly drawn start
+    done = batch["next", "done"].squeeze(-1)[:, :-1]
+    moved = (batch["position"][:, 1:] - batch["next", "position"][:, :-1]).norm(dim=-1)
+    assert (moved[done] > 0).all() and torch.allclose(moved[~done], torch.zeros(()), atol=1e-6)
