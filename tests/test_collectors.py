@@ -95,3 +95,18 @@ def test_the_env_is_fed_the_current_subgoal(pool):
 def test_budget_must_be_positive():
     with pytest.raises(ValueError, match="subgoal_budget"):
         PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), subgoal_budget=0)
+
+
+def test_the_same_collector_drives_the_doggo():
+    from dscrl.envs.doggo import DoggoEnv
+
+    pool = MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=2, resolution=64, seed=0)
+    env = DoggoEnv(num_envs=2, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+                   include_map=False, seed=0)
+    policy = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], 12), in_keys=["observation"], out_keys=["action"])
+    collector = PlanFollowCollector(env, FixedOffsetPlanner([0.0, 0.0]), policy,
+                                    frames_per_batch=2 * HORIZON, total_frames=2 * HORIZON, subgoal_budget=3)
+    control, records = next(iter(collector))
+    collector.shutdown()
+    assert control["observation"].shape == (2, HORIZON, 74)
+    assert records["success"].all() and (records["steps"] == HORIZON).all()
