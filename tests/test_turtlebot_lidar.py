@@ -156,5 +156,17 @@ def test_table_agrees_with_sphere_tracing_on_generated_maps():
     traced = sphere_trace_ranges(env.maps.sdf, env.maps.extent, env.maps.map_index, env.pose[:, :2], snapped, iterations=64)
     close = (table - traced).abs() < 2.42 / 224
     # The two casts differ by construction only at obstacle edges and in the SDF's own bilinear error.
-    assert close.float().mean() > 0.85
+    assert close.float().mean() > 0.9
+    assert ((table - traced).abs() > 0.05).float().mean() < 0.04  # measured 2.3 % on 8 maps
     assert (table - traced).abs().median() < 0.25 * 2.42 / 224
+
+
+def test_beam_angles_are_the_cast_directions(table):
+    heading = torch.tensor([0.03, 1.0, -2.0])
+    angles = table.beam_angles(heading)
+    assert angles.shape == (3, 36)
+    assert (torch.remainder(angles[:, 0] - heading + math.pi, 2 * math.pi) - math.pi).abs().max() <= math.pi / 72 + 1e-6
+    point = torch.tensor([[-0.9, -0.9]]).expand(3, 2)
+    # Casting at the snapped heading gives the same scan as at the raw heading.
+    assert torch.equal(table.ranges(torch.zeros(3, dtype=torch.long), point, angles[:, 0]),
+                       table.ranges(torch.zeros(3, dtype=torch.long), point, heading))

@@ -14,13 +14,14 @@ To be fast at thousands of robots, the cast is split in two:
   a table ``[M, resolution, resolution, num_angles]`` (float16, metres) of the range seen from each
   cell centre in each direction.
 * **Look-up, every step** (:meth:`PolarRangeTable.ranges`): a robot's beams are the table's
-  directions rotated by its heading, so a cast is an integer gather at the robot's cell, a linear
-  interpolation between the two table directions around each beam, and a first-order correction
-  ``- (p - q) . u`` for the offset of the robot ``p`` from the cell centre ``q`` along the beam ``u``.
+  directions rotated by its heading, so a cast is an integer gather of whole table rows, with the
+  heading snapped to the nearest table direction, and a bilinear blend of the four cells around
+  the robot (exact for a planar surface), except at shadow edges, where the nearest cell's range
+  is taken (a blend of a near and a far surface would be a range to nowhere).
 
 Accuracy: within about one mask pixel of the exact range, except for beams that graze an
 obstacle's edge, where any sampled cast flips between hit and miss (tests pin this against
-analytic ray-circle and ray-box distances).
+analytic ray-circle and ray-box distances, and against sphere tracing on generated maps).
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ class PolarRangeTable:
         )
         self._corners = torch.tensor([0, 1, r, r + 1], device=table.device)  # the 2 x 2 cells, flat offsets
         beams = torch.arange(self.num_beams, device=table.device)
+        self._beams = beams
         # Row s: entries (s + k) mod num_beams, the beam order of a row rotated by s (an integer
         # remainder per beam per step would cost more than the whole gather).
         self._beam_order = torch.remainder(beams + beams.unsqueeze(-1), self.num_beams)
@@ -204,6 +206,15 @@ class PolarRangeTable:
             table[:, :, a + half_turn] = np.clip((k_f - behind[rows, k_behind] - 0.5) * step, 0.0, max_range)
         return table.astype(np.float16)
 
+    def beam_angles(self, heading: torch.Tensor) -> torch.Tensor:
+        """World angles ``[N, num_beams]`` (rad) the beams of robots with ``heading [N]`` are cast along.
+
+        The heading snapped to the nearest table direction, plus ``2 pi k / num_beams`` for beam ``k``.
+        """
+        step = 2.0 * math.pi / self.num_angles
+        snapped = torch.round(heading / step) * step
+        return snapped.unsqueeze(-1) + self._beams.to(heading.dtype) * (2.0 * math.pi / self.num_beams)
+
     def ranges(self, map_index: torch.Tensor, position: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
         """Ranges ``[N, num_beams]`` (metres, capped at ``max_range``) of robots on maps ``map_index [N]``.
 
@@ -232,6 +243,16 @@ class PolarRangeTable:
         top = torch.lerp(values[:, 0], values[:, 1], wc)
         bottom = torch.lerp(values[:, 2], values[:, 3], wc)
         ranges = torch.lerp(top, bottom, wr)
+        # At a shadow edge the four cells see different surfaces and the blend is a range to
+        # nowhere: where they disagree by more than 0.2 m and half the nearest range (far beyond a
+        # planar surface's slope over one cell), take the nearest cell's range instead.
+        v00, v01, v10, v11 = values.unbind(1)
+        low = torch.minimum(torch.minimum(v00, v01), torch.minimum(v10, v11))
+        high = torch.maximum(torch.maximum(v00, v01), torch.maximum(v10, v11))
+        edge = (high - low) > (0.5 * low).clamp_(min=0.2)
+        corner = ((wr > 0.5).long() * 2 + (wc > 0.5).long()).unsqueeze(-1).expand(-1, 1, self.num_beams)
+        nearest = values.gather(1, corner).squeeze(1)
+        ranges = torch.where(edge, nearest, ranges)
         # Rotate the row into beam order: beam k is entry (shift + k) mod num_beams.
         order = self._beam_order[shift]
         return ranges.gather(1, order).clamp_(0.0, self.max_range)

@@ -399,7 +399,8 @@ class TurtleBotEnv(EnvBase):
         m = int(self.maps.map_index[index])
         pose = self.pose[index].cpu().numpy()
         ranges = self.lidar_ranges()[index].cpu().numpy()
-        angles = pose[2] + np.arange(self.num_beams) * 2.0 * np.pi / self.num_beams
+        # Rays drawn along the directions they were cast (the heading snapped to the table's).
+        angles = self.lidar.beam_angles(self.pose[index : index + 1, 2])[0].cpu().numpy()
         return render_top_down(
             self.maps.mask[m].cpu().numpy(), self.maps.extent[m].cpu().numpy(), position=pose[:2], heading=float(pose[2]),
             radius=self.robot_radius, goal=self.goal[index].cpu().numpy(), goal_radius=self.goal_radius,
