@@ -13,10 +13,13 @@ TINY = ("--task sequence --horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 
         "--planner-pretrain-batch 4 --control-pretrain-frames 128 --plot-episodes 2").split()
 
 
-@pytest.mark.parametrize("loss", ["stl", "rs", "rm"])
-def test_two_iterations_of_each_planner_loss(tmp_path, loss):
-    report = main(parse_config(TINY + ["--mode", "colearn", "--loss", loss, "--iterations", "2",
+@pytest.mark.parametrize("loss,mode", [("stl", "two-stage"), ("rs", "colearn"), ("rm", "colearn")])
+def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
+    report = main(parse_config(TINY + ["--mode", mode, "--loss", loss, "--iterations", "2",
                                        "--out-dir", str(tmp_path)]))
+    if mode == "two-stage":  # the unaligned pair is evaluated before alignment
+        assert report["results"]["unaligned"]["episodes"] == 4
+        assert (tmp_path / "planner_phi.pt").exists() and (tmp_path / "control_random_goals.pt").exists()
     assert report["iteration"] == 2
     assert report["frames"] > 0
     aligned = report["results"]["aligned"]

@@ -89,13 +89,15 @@ class Config:
     clip_epsilon: float = 0.2
     entropy_coeff: float = 1e-3
     # planner
-    lr_planner: float = 1e-3
+    lr_planner: float = 1e-3  # phi-only pre-training
+    lr_align: float = 1e-4  # planner during alignment
     semantics: str = "sound"
     temperature: float = 100.0  # sound semantics sit ~log(n)/T below exact: 0.02-0.04 m here
     pid_kp: float = 1.0
     pid_ki: float = 0.1
     pid_kd: float = 0.0
     lambda_init: float = 1.0
+    phi_margin: float = 0.03  # phi-only pre-training pushes every plan to phi >= this (metres)
     # evaluation
     eval_episodes: int = 1000
     plot_episodes: int = 8
@@ -164,19 +166,6 @@ def planner_update(records: TensorDict, loss_module, optimizer) -> dict:
     return {key: float(value.detach().mean()) for key, value in out.items()}
 
 
-def sample_plan_inputs(pool: MapPool, embeddings: torch.Tensor, count: int, generator, clearance: float) -> TensorDict:
-    """A batch of (map, start) pairs from ``pool`` for planner-only steps, with the frozen
-    encoder's embedding of each map (computed once per pool, not once per step)."""
-    index = torch.randint(len(pool), (count,), generator=generator)
-    x0 = torch.as_tensor(pool.sample_free_points(index, clearance, generator), dtype=torch.float32)
-    return TensorDict(
-        {("map", "mask"): pool.mask[index], ("map", "sdf"): pool.sdf[index],
-         ("map", "extent"): pool.extent[index].float(), ("map", "embedding"): embeddings[index],
-         "x0": x0, "map_index": index},
-        batch_size=[count],
-    )
-
-
 # ----------------------------------------------------------------------------- the recipe
 def main(cfg: Config) -> dict:
     out_dir = Path(cfg.out_dir)
@@ -213,8 +202,6 @@ def main(cfg: Config) -> dict:
     planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
                                             temperature=cfg.temperature)
     planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
-    phi_only = STLConstrainedPGLoss(planner, task, lagrangian=1.0, semantics=cfg.semantics,
-                                    temperature=cfg.temperature, baseline="none")
 
     logger = get_logger(cfg.logger, logger_name=str(out_dir), experiment_name="logs")
     log_dir = out_dir / "logs"
@@ -268,17 +255,23 @@ def main(cfg: Config) -> dict:
         embeddings = encode_pool_maps(planner, train_pool.mask)
         if cfg.planner_checkpoint:
             planner.load_state_dict(torch.load(cfg.planner_checkpoint, weights_only=False))
+        starts_per_map = 8
         for step in tqdm(range(0 if cfg.planner_checkpoint else cfg.planner_pretrain_steps), desc="planner on phi"):
-            batch = sample_plan_inputs(train_pool, embeddings, cfg.planner_pretrain_batch, generator, clearance)
-            with torch.no_grad():
-                planner(batch)
-            batch["reward_h"] = torch.zeros(batch.batch_size)
-            out = phi_only(batch)
+            # the lambda * phi term of eq. 4 alone, as a hinge: push every plan past a small margin
+            maps = torch.randint(len(train_pool), (max(1, cfg.planner_pretrain_batch // starts_per_map),), generator=generator)
+            index = maps.repeat_interleave(starts_per_map)
+            x0 = torch.as_tensor(train_pool.sample_free_points(index, clearance, generator), dtype=torch.float32)
+            plans = planner.sample(train_pool.mask[index], train_pool.extent[index].float(), x0, embedding=embeddings[maps])
+            rho = task.robustness(plans["plan"], train_pool.sdf_at(index), semantics=cfg.semantics,
+                                  temperature=cfg.temperature)
+            loss = torch.relu(cfg.phi_margin - rho).mean()
             planner_optim.zero_grad()
-            out["loss_stl"].backward()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), 1.0)
             planner_optim.step()
             if step % 50 == 0:
-                logger.log_scalar("pretrain/planner_satisfaction", float(out["satisfaction"]), step=step)
+                logger.log_scalar("pretrain/planner_satisfaction", (rho > 0).float().mean().item(), step=step)
+        torch.save(planner.state_dict(), out_dir / "planner_phi.pt")
         if cfg.control_checkpoint:
             state = torch.load(cfg.control_checkpoint, weights_only=False)
             actor.load_state_dict(state["actor"])
@@ -306,9 +299,13 @@ def main(cfg: Config) -> dict:
 
     # ---- stage 2: alignment -------------------------------------------------------------
     if cfg.mode != "unaligned" and counters["stage"] == "align":
+        if cfg.mode == "two-stage":  # fine-tuning a pre-trained planner: smaller steps
+            for group in planner_optim.param_groups:
+                group["lr"] = cfg.lr_align
         collector = PlanFollowCollector(env, planner, actor, frames_per_batch=cfg.frames_per_batch,
                                         subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn)
         batches = iter(collector)
+        reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
         for iteration in progress:
             # control phase: the planner is frozen, PPO on goals drawn from its plans
@@ -331,6 +328,9 @@ def main(cfg: Config) -> dict:
                         pending.append(records)
                 records = torch.cat(pending, 0)
                 plan_stats.append(records.select("success", "robustness", "reward_h"))
+                # r_h in units of the worst case, [-1, 0]: keeps the policy-gradient term on the
+                # scale of lambda * phi (metres) whatever the horizon and budget.
+                records["reward_h"] = records["reward_h"] / reward_scale
                 loss_stats = planner_update(records, planner_loss, planner_optim)
             seen = torch.cat(plan_stats, 0)
             success = (seen["success"] & (seen["robustness"] > 0)).float().mean().item()
