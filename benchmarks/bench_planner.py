@@ -29,13 +29,16 @@ from dscrl.planner import MapEncoder, PlanningPolicy
 
 
 def timed(fn, repeats):
+    """Median (wall, CPU) seconds per call. On a loaded machine the CPU time of this process is
+    the better estimate of the quiet wall time (divide by the threads used for a lower bound)."""
     fn()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main():
@@ -57,20 +60,24 @@ def main():
     extent_one = pool.extent[:1].float().expand(1024, 4)
     print(f"CPU threads {args.threads}, load average (1 min) {os.getloadavg()[0]:.2f}, "
           f"torch {torch.__version__}")
-    print(f"{'T':>4} | {'batch 1 latency':>16} | {'1024 starts, one map':>22} | {'1024 different maps':>20}")
+    print("wall = measured wall time; cpu = this process's CPU time (a load-robust estimate, see timed())")
+    print(f"{'T':>4} | {'batch 1: wall, cpu (ms)':>24} | {'1024 starts, one map: wall, cpu (plans/s)':>42} | "
+          f"{'1024 different maps: wall, cpu (plans/s)':>41}")
     rows = []
     for T in args.horizons:
         planner = PlanningPolicy(horizon=T, encoder=encoder).eval()
         with torch.inference_mode():
             lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats)
             reps = max(3, args.repeats // 5)
-            one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), reps)
-            diff = 1024 / timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))
+            one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps)]
+            diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))]
         rows.append((T, lat, one, diff))
-        print(f"{T:>4} | {lat * 1e3:>13.2f} ms | {one:>16,.0f} plans/s | {diff:>14,.0f} plans/s")
-    lats = [r[1] for r in rows]
-    print(f"batch-1 latency max {max(lats) * 1e3:.2f} ms (target <= 5 ms), max/min over T {max(lats) / min(lats):.2f}; "
-          f"one-map throughput min {min(r[2] for r in rows):,.0f} plans/s (target >= 10,000)")
+        print(f"{T:>4} | {lat[0] * 1e3:>10.2f}, {lat[1] * 1e3:>10.2f} | {one[0]:>19,.0f}, {one[1]:>19,.0f} | "
+              f"{diff[0]:>19,.0f}, {diff[1]:>19,.0f}")
+    lats = [r[1][0] for r in rows]
+    print(f"batch-1 wall latency max {max(lats) * 1e3:.2f} ms (target <= 5 ms), max/min over T "
+          f"{max(lats) / min(lats):.2f}; one-map wall throughput min {min(r[2][0] for r in rows):,.0f} plans/s "
+          f"(target >= 10,000); load average now {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

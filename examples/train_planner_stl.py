@@ -135,6 +135,27 @@ def plot_plans(path, task, pool, plans, rho, n=8):
     plt.close(fig)
 
 
+def plot_learning_curve(out: Path, title: str):
+    """Validation satisfaction and training loss against steps, from the CSV log."""
+    def read(name):
+        f = out / "train" / "scalars" / f"{name}.csv"
+        rows = [line.split(",") for line in f.read_text().split()] if f.exists() else []
+        return [int(float(r[0])) for r in rows], [float(r[1]) for r in rows]
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(*read("val_satisfaction"), "o-", ms=3, label="validation: exact phi > 0 (deterministic)")
+    ax.plot(*read("sound_satisfaction"), lw=0.8, alpha=0.6, label="train batch: sound phi > 0 (sampled)")
+    ax.set_xlabel("step"), ax.set_ylabel("fraction satisfied"), ax.set_ylim(0, 1.02)
+    loss_ax = ax.twinx()
+    loss_ax.plot(*read("loss"), color="tab:gray", lw=0.8, label="loss")
+    loss_ax.set_ylabel("loss (m)")
+    ax.legend(loc="center right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "learning_curve.png", dpi=110)
+    plt.close(fig)
+
+
 def main(cfg: Config) -> dict:
     t_script = time.perf_counter()
     torch.set_num_threads(cfg.threads)
@@ -212,7 +233,7 @@ def main(cfg: Config) -> dict:
             torch.save({"planner": planner.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
                         "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg)},
                        ckpt_path)
-            if val_sat > best:
+            if val_sat >= best:  # ties go to the later, longer-trained weights
                 best = val_sat
                 torch.save(planner.state_dict(), out / "planner_best.pt")
             if val_sat >= cfg.stop_at:
@@ -231,6 +252,7 @@ def main(cfg: Config) -> dict:
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)
     plot_plans(out / "plans.png", task, test_pool, plans, rho)
+    plot_learning_curve(out, f"planner-only training on phi: {cfg.task}, {cfg.preset}")
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return result
