@@ -10,7 +10,7 @@ The paper reports < 0.5 s per plan; its earlier network planner 1.4-4.8 ms, a MI
 No peer planner is installed, so no ratio is printed. Weights do not change the cost: a random
 frozen encoder is used when none is cached.
 
-    python benchmarks/bench_planner.py [--threads 2] [--repeats 30]
+    python benchmarks/bench_planner.py [--threads 2] [--repeats 30] [--no-refine]
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--horizons", type=int, nargs="+", default=[25, 50, 100, 200])
+    parser.add_argument("--no-refine", action="store_true", help="the decoder without its refinement pass")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with warnings.catch_warnings():
@@ -65,7 +66,7 @@ def main():
           f"{'1024 different maps: wall, cpu (plans/s)':>41}")
     rows = []
     for T in args.horizons:
-        planner = PlanningPolicy(horizon=T, encoder=encoder).eval()
+        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine).eval()
         with torch.inference_mode():
             lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats)
             reps = max(3, args.repeats // 5)
