@@ -192,11 +192,14 @@ class PlanningPolicy(TensorDictModuleBase):
 
         n_tokens = encoder.token_grid ** 2
         self.token_proj = nn.Linear(encoder.feature_dim, d_model)
-        self.token_pos = nn.Parameter(torch.randn(1, n_tokens, d_model) * 0.02)
+        # Positions and per-step queries start at unit scale: at 0.02 (the usual transformer init)
+        # every step's query is nearly the same, so the first phi gradients bend all deviations
+        # together (a straight-line plan), and Adam needs hundreds of steps to tell them apart.
+        self.token_pos = nn.Parameter(torch.randn(1, n_tokens, d_model) * 0.5)
         self.fourier = _FourierFeatures()
         self.start_embed = nn.Sequential(nn.Linear(self.fourier.out_dim, d_model), nn.GELU(),
                                          nn.Linear(d_model, d_model))
-        self.step_queries = nn.Parameter(torch.randn(1, self.num_queries, d_model) * 0.02)
+        self.step_queries = nn.Parameter(torch.randn(1, self.num_queries, d_model))
         self.layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward) for _ in range(num_layers))
         self.norm_out = nn.LayerNorm(d_model)
         self.head = nn.Linear(d_model, 4 * self.steps_per_query)
