@@ -20,9 +20,9 @@ from dscrl.tasks import make_task
 __all__ = ["toy_setup", "sample_plan_batch", "path_length_reward"]
 
 
-def path_length_reward(plan: torch.Tensor) -> torch.Tensor:
-    """r^h of the toy: minus the length of the plan in metres, ``[B]``."""
-    return -(plan[:, 1:, :2] - plan[:, :-1, :2]).norm(dim=-1).sum(dim=-1)
+def path_length_reward(plan: torch.Tensor, weight: float = 0.1) -> torch.Tensor:
+    """r^h of the toy: ``-weight * (length of the plan in metres)``, ``[B]``."""
+    return -weight * (plan[:, 1:, :2] - plan[:, :-1, :2]).norm(dim=-1).sum(dim=-1)
 
 
 def toy_setup(
@@ -34,16 +34,20 @@ def toy_setup(
     resolution: int = 64,
     seed: int = 0,
     map_seed: int = 0,
-    d_model: int = 32,
+    d_model: int = 64,
+    num_layers: int = 2,
+    M: int = 2,
+    step_query_scale: float = 1.0,
 ):
     """``(planner, task, plan_batch)``: a small random-weight planner, a task, one sampled batch.
 
     The map is the ``map_seed``-th layout of the preset (its regions kept free of obstacles), the
     start is the layout's start, and the encoder is a small random frozen
-    :class:`~dscrl.planner.MapEncoder` (no pre-trained weights needed).
+    :class:`~dscrl.planner.MapEncoder` (no pre-trained weights needed). ``step_query_scale`` is
+    the std of the planner's per-step queries (see the comment in the code).
     """
     torch.manual_seed(seed)
-    the_task = make_task(task, preset=preset, horizon=horizon)
+    the_task = make_task(task, preset=preset, horizon=horizon, M=M)
     layout = LayoutGenerator.from_preset(preset, keep_free=the_task.keep_free).sample(
         np.random.default_rng(map_seed)
     )
@@ -52,9 +56,15 @@ def toy_setup(
     sdf = SignedDistanceField(mask, extent)
     encoder = MapEncoder(channels=(8, 16, 16, 32, 32), resolution=resolution, token_grid=4)
     planner = PlanningPolicy(
-        horizon=horizon, delta_g=delta_g, encoder=encoder, d_model=d_model, nhead=2,
-        num_layers=1, dim_feedforward=2 * d_model,
+        horizon=horizon, delta_g=delta_g, encoder=encoder, d_model=d_model, nhead=4,
+        num_layers=num_layers, dim_feedforward=2 * d_model,
     )
+    # PlanningPolicy draws its per-step queries with std 0.02, so at start every step's deviation
+    # is nearly the same and the phi gradient first bends all of them together: the plan becomes a
+    # straight line that no Loop window can satisfy, a local optimum none of the losses leaves on
+    # this toy. Larger per-step queries let the steps differ from the first update on.
+    with torch.no_grad():
+        planner.step_queries.normal_(0.0, step_query_scale)
     world = {
         "mask": mask,
         "sdf": sdf.field[0],
@@ -65,8 +75,9 @@ def toy_setup(
     return planner, the_task, sample_plan_batch(planner, world, batch)
 
 
-def sample_plan_batch(planner: PlanningPolicy, world: dict, batch: int) -> TensorDict:
-    """Sample ``batch`` plans on the toy world and attach ``reward_h = -(path length)``."""
+def sample_plan_batch(planner: PlanningPolicy, world: dict, batch: int,
+                      path_length_weight: float = 0.1) -> TensorDict:
+    """Sample ``batch`` plans on the toy world and attach ``reward_h = -w * (path length)``."""
     td = TensorDict(
         {
             ("map", "mask"): world["mask"].expand(batch, *world["mask"].shape),
@@ -78,5 +89,5 @@ def sample_plan_batch(planner: PlanningPolicy, world: dict, batch: int) -> Tenso
     )
     with torch.no_grad():
         td = planner(td)
-    td.set("reward_h", path_length_reward(td["plan"]))
+    td.set("reward_h", path_length_reward(td["plan"], path_length_weight))
     return td
