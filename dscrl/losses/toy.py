@@ -37,7 +37,7 @@ def toy_setup(
     d_model: int = 64,
     num_layers: int = 2,
     M: int = 2,
-    step_query_scale: float = 1.0,
+    step_query_scale: float | None = None,
 ):
     """``(planner, task, plan_batch)``: a small random-weight planner, a task, one sampled batch.
 
@@ -59,12 +59,12 @@ def toy_setup(
         horizon=horizon, delta_g=delta_g, encoder=encoder, d_model=d_model, nhead=4,
         num_layers=num_layers, dim_feedforward=2 * d_model,
     )
-    # PlanningPolicy draws its per-step queries with std 0.02, so at start every step's deviation
-    # is nearly the same and the phi gradient first bends all of them together: the plan becomes a
-    # straight line that no Loop window can satisfy, a local optimum none of the losses leaves on
-    # this toy. Larger per-step queries let the steps differ from the first update on.
-    with torch.no_grad():
-        planner.step_queries.normal_(0.0, step_query_scale)
+    if step_query_scale is not None:
+        # Spread of the planner's per-step queries: with tiny ones (0.02, the planner's first
+        # release) every step's deviation starts alike and the phi gradient bends them together
+        # into a straight line that no Loop window satisfies. None keeps the planner's own init.
+        with torch.no_grad():
+            planner.step_queries.normal_(0.0, step_query_scale)
     world = {
         "mask": mask,
         "sdf": sdf.field[0],
