@@ -22,6 +22,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from dscrl.losses.lagrangian import PIDLagrangian
+from dscrl.maps import SignedDistanceField
 
 __all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS"]
 
@@ -69,7 +70,7 @@ class PlanBatch:
     x0: torch.Tensor  # [B, 2]
     mask: torch.Tensor  # [B, H, W]
     extent: torch.Tensor  # [B, 4]
-    sdf: object  # dscrl.maps.SignedDistanceField over the batch's maps
+    sdf: SignedDistanceField  # over the batch's maps
     robustness_exact: torch.Tensor  # [B] phi(tau) with exact semantics, no grad
 
 
@@ -235,8 +236,6 @@ class PlannerLoss(LossModule):
         return value
 
     def _read(self, td: TensorDictBase) -> PlanBatch:
-        from dscrl.maps import SignedDistanceField
-
         if td.batch_dims != 1:
             raise ValueError(
                 f"expected a plan-level tensordict with batch size [B], got {list(td.batch_size)}"
