@@ -54,6 +54,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from dscrl.envs import doggo_model
+from dscrl.envs.gym_adapter import SingleRobotGymEnv
 from dscrl.envs.common import (
     FreeSpaceSampler,
     RobotMaps,
@@ -597,7 +598,7 @@ class DoggoEnv(EnvBase):
         return super().close(raise_if_closed=raise_if_closed)
 
 
-class DoggoGymEnv(gymnasium.Env):
+class DoggoGymEnv(SingleRobotGymEnv):
     """One Doggo as a gymnasium env with numpy arrays (``gymnasium.make("dscrl/Doggo-v0")``).
 
     Observation: a ``Dict`` with ``"observation"`` (the 74-D vector of :class:`DoggoEnv`),
@@ -615,72 +616,15 @@ class DoggoGymEnv(gymnasium.Env):
         (74,)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    info_flags = ("goal_reached", "collision", "obstacle_contact", "fell")
 
     def __init__(self, render_mode: Optional[str] = None, path_length: int = 100, **kwargs):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         kwargs["num_envs"] = 1
         kwargs["include_map"] = False
         kwargs.setdefault("num_threads", 1)
-        self.env = DoggoEnv(**kwargs)
-        self.render_mode = render_mode
-        self.path_length = int(path_length)
+        super().__init__(DoggoEnv(**kwargs), render_mode, path_length)
         box = lambda n: gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
         self.observation_space = gymnasium.spaces.Dict(
             {"observation": box(OBSERVATION_DIM), "goal_obs": box(2), "goal": box(2)}
         )
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
-        self._td = None
-        self._path: list[np.ndarray] = []
-
-    def _obs(self, td) -> dict:
-        return {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
-
-    def _info(self, td) -> dict:
-        return {
-            "goal_reached": bool(td["goal_reached"][0, 0]),
-            "collision": bool(td["collision"][0, 0]),
-            "obstacle_contact": bool(td["obstacle_contact"][0, 0]),
-            "fell": bool(td["fell"][0, 0]),
-            "position": td["position"][0].cpu().numpy(),
-        }
-
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.env.set_seed(seed)
-        td_in = None
-        if options and "goal" in options:
-            goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
-            td_in = TensorDict({"goal": goal}, batch_size=[1])
-        self._td = self.env.reset(td_in, set_state=td_in is not None)
-        self._path = [self._td["position"][0].cpu().numpy()]
-        return self._obs(self._td), self._info(self._td)
-
-    def step(self, action):
-        if self._td is None:
-            raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
-        td = self._td.exclude("next").set("action", torch.as_tensor(action).reshape(1, ACTION_DIM))
-        nxt = self.env.step(td)["next"]
-        self._td = nxt
-        self._path = (self._path + [nxt["position"][0].cpu().numpy()])[-self.path_length:]
-        return (
-            self._obs(nxt),
-            float(nxt["reward"][0, 0]),
-            bool(nxt["terminated"][0, 0]),
-            bool(nxt["truncated"][0, 0]),
-            self._info(nxt),
-        )
-
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return self.env.render(0, path=np.asarray(self._path))
-
-    def close(self):
-        if not self.env.is_closed:
-            self.env.close()

@@ -39,6 +39,7 @@ from dscrl.envs.common import (
     goal_state_spec,
     sample_start_and_goal,
 )
+from dscrl.envs.gym_adapter import SingleRobotGymEnv
 from dscrl.envs.lidar import PolarRangeTable
 
 __all__ = ["TurtleBotEnv", "TurtleBotGymEnv", "TurtleBotModel", "TURTLEBOT_MODELS"]
@@ -409,7 +410,7 @@ class TurtleBotEnv(EnvBase):
 
 
 
-class TurtleBotGymEnv(gymnasium.Env):
+class TurtleBotGymEnv(SingleRobotGymEnv):
     """One TurtleBot3 as a gymnasium env with numpy arrays (``gymnasium.make("dscrl/TurtleBot3-v0")``).
 
     Observation: a ``Dict`` with ``"observation"`` (40: x, y, sin, cos, 36 ranges / max_range),
@@ -426,17 +427,11 @@ class TurtleBotGymEnv(gymnasium.Env):
         (40,)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
-
     def __init__(self, render_mode: str | None = None, path_length: int = 100, **kwargs):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         kwargs.setdefault("num_maps", 16)
         kwargs["num_envs"] = 1
         kwargs["include_map"] = False
-        self.env = TurtleBotEnv(**kwargs)
-        self.render_mode = render_mode
-        self.path_length = int(path_length)
+        super().__init__(TurtleBotEnv(**kwargs), render_mode, path_length)
         # Finite bounds: positions stay within the arena (a collision ends the episode within a step),
         # so a few arena sizes bound the pose and any goal a user may set.
         reach = 4.0 * float(self.env.maps.extent.abs().max())
@@ -447,53 +442,10 @@ class TurtleBotGymEnv(gymnasium.Env):
             {"observation": gymnasium.spaces.Box(low, high, dtype=np.float32), "goal_obs": box(2 * reach), "goal": box(reach)}
         )
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._td = None
-        self._path: list[np.ndarray] = []
 
     def _obs(self, td) -> dict:
-        obs = {key: td[key][0].cpu().numpy().astype(np.float32) for key in ("observation", "goal_obs", "goal")}
+        obs = super()._obs(td)
         # Keep within the declared bounds (odometry noise on a robot at the wall could step past them).
         space = self.observation_space["observation"]
         obs["observation"] = np.clip(obs["observation"], space.low, space.high)
         return obs
-
-    def _info(self, td) -> dict:
-        return {
-            "goal_reached": bool(td["goal_reached"][0, 0]),
-            "collision": bool(td["collision"][0, 0]),
-            "position": td["position"][0].cpu().numpy(),
-        }
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.env.set_seed(seed)
-        td_in = None
-        if options and "goal" in options:
-            goal = torch.as_tensor(np.asarray(options["goal"], dtype=np.float32).reshape(1, 2))
-            td_in = TensorDict({"goal": goal}, batch_size=[1])
-        self._td = self.env.reset(td_in, set_state=td_in is not None)
-        self._path = [self._td["position"][0].cpu().numpy()]
-        return self._obs(self._td), self._info(self._td)
-
-    def step(self, action):
-        if self._td is None:
-            raise RuntimeError("call reset() before step()")
-        action = torch.as_tensor(np.asarray(action, dtype=np.float32).reshape(1, 2))
-        td = self._td.exclude("next").set("action", action)
-        td = self.env.step(td)
-        nxt = td["next"]
-        self._td = nxt
-        self._path = (self._path + [nxt["position"][0].cpu().numpy()])[-self.path_length:]
-        return (
-            self._obs(nxt),
-            float(nxt["reward"][0, 0]),
-            bool(nxt["terminated"][0, 0]),
-            bool(nxt["truncated"][0, 0]),
-            self._info(nxt),
-        )
-
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return self.env.render(0, path=np.asarray(self._path))
