@@ -26,6 +26,15 @@ def _as_numpy(x):
     return np.asarray(x)
 
 
+def _save(fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_episode(ax, mask, extent, regions=(), plan=None, trajectory=None, title: str | None = None):
     """Draws one episode on ``ax``.
 
@@ -72,12 +81,7 @@ def save_episodes(path, episodes, columns: int = 4, suptitle: str | None = None)
     axes.flat[0].legend(loc="lower left", fontsize=6)
     if suptitle:
         fig.suptitle(suptitle)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def read_scalar(log_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -121,9 +125,4 @@ def plot_training_curves(runs: dict[str, str | Path], scalar: str, path, low=Non
         ax.set_ylabel(scalar)
     ax.set_xlabel(xlabel)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
