@@ -30,7 +30,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
@@ -38,6 +37,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
 from dscrl.planner import MapEncoder, PlanningPolicy  # noqa: E402
+from dscrl.planner.phi_training import phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
 
@@ -116,6 +116,7 @@ def satisfaction(planner, task, pool, embedding, chunk=250):
 
 
 def plot_plans(path, task, pool, plans, rho, n=8):
+    n = min(n, len(pool.mask))
     cols = 4
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(3.2 * cols, 3.2 * math.ceil(n / cols)))
     for k, ax in enumerate(axes.flat):
@@ -209,14 +210,9 @@ def main(cfg: Config) -> dict:
         map_idx = torch.randint(cfg.train_maps, (cfg.maps_per_batch,), generator=gen_t)
         idx = map_idx.repeat_interleave(cfg.starts_per_map)
         x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
-        # reparameterised tau; each map's embedding is attended once for all its starts
-        td = planner.sample(train_pool.mask[idx], train_pool.extent[idx], x0, embedding=embed["train"][map_idx])
-        rho = task.robustness(td["plan"], train_pool.sdf_at(idx), semantics="sound", temperature=temperature)
-        loss = F.relu(cfg.margin - rho).mean()                               # -E[min(phi - margin, 0)]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), 1.0)
-        optimizer.step()
+        # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
+        loss, rho = phi_hinge_step(planner, optimizer, task, train_pool, embed["train"], map_idx, x0,
+                                   temperature, cfg.margin)
         step += 1
         bar.update(1)
         if step % 10 == 0:

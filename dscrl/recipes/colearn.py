@@ -41,6 +41,7 @@ from dscrl.eval import format_table, run_episodes, samples_to_converge, summariz
 from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
+from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
 
@@ -89,7 +90,7 @@ class Config:
     clip_epsilon: float = 0.2
     entropy_coeff: float = 1e-3
     # planner
-    lr_planner: float = 1e-3  # phi-only pre-training
+    lr_planner: float = 3e-3  # phi-only pre-training
     lr_align: float = 1e-4  # planner during alignment
     semantics: str = "sound"
     temperature: float = 100.0  # sound semantics sit ~log(n)/T below exact: 0.02-0.04 m here
@@ -187,7 +188,7 @@ def main(cfg: Config) -> dict:
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     observation_dim = env.observation_spec["observation"].shape[-1]
-    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained())
+    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(), init_scale=0.1)
     actor, critic = make_control_modules(observation_dim, env.action_spec)
     with torch.no_grad():  # materialise lazy shapes
         probe = env.reset()
@@ -257,18 +258,11 @@ def main(cfg: Config) -> dict:
             planner.load_state_dict(torch.load(cfg.planner_checkpoint, weights_only=False))
         starts_per_map = 8
         for step in tqdm(range(0 if cfg.planner_checkpoint else cfg.planner_pretrain_steps), desc="planner on phi"):
-            # the lambda * phi term of eq. 4 alone, as a hinge: push every plan past a small margin
             maps = torch.randint(len(train_pool), (max(1, cfg.planner_pretrain_batch // starts_per_map),), generator=generator)
-            index = maps.repeat_interleave(starts_per_map)
-            x0 = torch.as_tensor(train_pool.sample_free_points(index, clearance, generator), dtype=torch.float32)
-            plans = planner.sample(train_pool.mask[index], train_pool.extent[index].float(), x0, embedding=embeddings[maps])
-            rho = task.robustness(plans["plan"], train_pool.sdf_at(index), semantics=cfg.semantics,
-                                  temperature=cfg.temperature)
-            loss = torch.relu(cfg.phi_margin - rho).mean()
-            planner_optim.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), 1.0)
-            planner_optim.step()
+            x0 = torch.as_tensor(train_pool.sample_free_points(maps.repeat_interleave(starts_per_map), clearance, generator),
+                                 dtype=torch.float32)
+            _, rho = phi_hinge_step(planner, planner_optim, task, train_pool, embeddings, maps, x0,
+                                    cfg.temperature, cfg.phi_margin)
             if step % 50 == 0:
                 logger.log_scalar("pretrain/planner_satisfaction", (rho > 0).float().mean().item(), step=step)
         torch.save(planner.state_dict(), out_dir / "planner_phi.pt")

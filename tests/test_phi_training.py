@@ -1,0 +1,35 @@
+import torch
+
+from dscrl.collectors.plan_follow import encode_pool_maps
+from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.planner import MapEncoder, PlanningPolicy
+from dscrl.planner.phi_training import phi_hinge_step
+from dscrl.tasks import make_task
+
+
+def test_phi_hinge_steps_lower_the_hinge_and_only_move_the_decoder():
+    torch.manual_seed(0)
+    task = make_task("cover", horizon=20)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free),
+                            num_maps=2, resolution=64, seed=0, progress=False)
+    planner = PlanningPolicy(horizon=20, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=0.1)
+    optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=3e-3)
+    embedding = encode_pool_maps(planner, pool.mask)
+    encoder_before = [p.clone() for p in planner.encoder.parameters()]
+    maps = torch.tensor([0, 1])
+    x0 = torch.zeros(4, 2)
+    losses = [phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, temperature=20.0)[0]
+              for _ in range(40)]
+    assert losses[-1] < 0.8 * losses[0]
+    assert all(torch.equal(a, b) for a, b in zip(encoder_before, planner.encoder.parameters()))
+
+
+def test_starts_must_split_evenly_over_the_maps():
+    import pytest
+
+    task = make_task("cover", horizon=5)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=2, resolution=32, seed=0, progress=False)
+    planner = PlanningPolicy(horizon=5, encoder=MapEncoder(resolution=32, token_grid=2).freeze())
+    with pytest.raises(ValueError, match="multiple"):
+        phi_hinge_step(planner, torch.optim.Adam(planner.decoder_parameters()), task, pool,
+                       encode_pool_maps(planner, pool.mask), torch.tensor([0, 1]), torch.zeros(3, 2), 10.0)
