@@ -110,3 +110,17 @@ def test_the_same_collector_drives_the_doggo():
     collector.shutdown()
     assert control["observation"].shape == (2, HORIZON, 74)
     assert records["success"].all() and (records["steps"] == HORIZON).all()
+
+
+def test_an_ended_episode_writes_one_record_even_if_the_robot_is_stepped_on(pool):
+    from torchrl.envs.utils import step_mdp
+
+    transform = PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), subgoal_budget=3)
+    env = TransformedEnv(make_env(pool), transform)
+    td = env.reset()
+    policy = zero_action_policy()
+    for _ in range(3 * HORIZON):  # no reset: the robots go on stepping after their plan ended
+        td = step_mdp(env.step(policy(td)))
+    records = transform.pop_records()
+    assert records.batch_size[0] == NUM_ENVS
+    assert sorted(records["env_index"].tolist()) == list(range(NUM_ENVS))

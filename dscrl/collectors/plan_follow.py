@@ -196,6 +196,8 @@ class PlanFollowTransform(Transform):
                     "subgoal_index": torch.ones(num_envs, dtype=torch.int64, device=device),
                     "subgoal_steps": torch.zeros(num_envs, dtype=torch.int64, device=device),
                     "steps": torch.zeros(num_envs, dtype=torch.int64, device=device),
+                    # an episode writes one record; a robot stepped on after its end writes none
+                    "active": torch.zeros(num_envs, dtype=torch.bool, device=device),
                 },
                 batch_size=[num_envs],
             )
@@ -214,6 +216,7 @@ class PlanFollowTransform(Transform):
         state["subgoal_index"][rows] = 1
         state["subgoal_steps"][rows] = 0
         state["steps"][rows] = 0
+        state["active"][rows] = True
         self._feed_subgoal(tensordict_reset)
         return tensordict_reset
 
@@ -257,8 +260,10 @@ class PlanFollowTransform(Transform):
         next_tensordict.set("truncated", truncated.view(shape))
         next_tensordict.set("done", (terminated | truncated).view(shape))
 
-        if self.record and ended.any():
-            self._write_records(next_tensordict, ended, finished & ~collision, collision)
+        closing = ended & state["active"]
+        state["active"] &= ~ended
+        if self.record and closing.any():
+            self._write_records(next_tensordict, closing, finished & ~collision, collision)
         self._feed_subgoal(next_tensordict)
         return next_tensordict
 
