@@ -105,9 +105,10 @@ def main(argv=None):
         if argv and argv[0] not in ("-h", "--help"):
             print(f"\ndscrl: unknown command {argv[0]!r}", file=sys.stderr)
             raise SystemExit(2)
-        return None
+        return 0
     command, _ = COMMANDS[argv[0]]
-    return command(argv[1:])
+    command(argv[1:])
+    return 0  # the console script exits with main()'s value
 
 
 if __name__ == "__main__":

@@ -1,0 +1,33 @@
+import subprocess
+import sys
+
+import pytest
+
+from dscrl.cli import COMMANDS, main
+
+
+def test_help_lists_every_command(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out
+
+
+def test_unknown_command_exits_with_2():
+    with pytest.raises(SystemExit) as info:
+        main(["fly"])
+    assert info.value.code == 2
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "plot"])
+def test_each_command_explains_its_options(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([command, "--help"])
+    assert info.value.code == 0
+    assert "usage: dscrl " + command in capsys.readouterr().out
+
+
+def test_console_entry_point_exits_zero_on_success():
+    # `python -m dscrl --help` goes through the same main() the console script calls
+    done = subprocess.run([sys.executable, "-m", "dscrl", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "quickstart" in done.stdout
