@@ -232,6 +232,8 @@ def main(cfg: Config) -> dict:
         torch.set_rng_state(state["torch_rng"])
         counters.update(state["counters"])
         results.update(state["results"])
+        if counters["stage"] == "done" and counters["iteration"] < cfg.iterations:
+            counters["stage"] = "align"  # a finished run resumed with more iterations trains on
         resumed = {"iteration": counters["iteration"], "stage": counters["stage"],
                    "lagrangian": {k: v.tolist() for k, v in planner_loss.lagrangian.state_dict().items()}}
         print(f"resumed from {checkpoint_path} at iteration {counters['iteration']} ({counters['stage']})")
