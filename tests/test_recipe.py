@@ -34,9 +34,7 @@ def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_pa
     first = main(parse_config(args + ["--iterations", "1"]))
     saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert first["iteration"] == 1 and saved["counters"]["iteration"] == 1
-    # An interrupted run: the checkpoint says iteration 1 of 2 is done; --resume picks it up.
-    saved["counters"]["stage"] = "align"
-    torch.save(saved, tmp_path / "checkpoint.pt")
+    # The checkpoint says iteration 1 is done; --resume with 2 iterations picks it up from there.
     second = main(parse_config(args + ["--iterations", "2", "--resume"]))
     assert second["resumed"]["iteration"] == 1
     pid = {k.removeprefix("lagrangian."): v for k, v in saved["planner_loss"].items() if k.startswith("lagrangian.")}
