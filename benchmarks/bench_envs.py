@@ -40,7 +40,19 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-maps", type=int, default=64)
-    args = parser.parse_args()
+    parser.add_argument("--robot", choices=("turtlebot3", "doggo"), default="turtlebot3",
+                        help="doggo runs benchmarks/bench_doggo.py (Doggo against torchrl's MuJoCo Ant)")
+    args, rest = parser.parse_known_args()
+    if args.robot == "doggo":
+        import importlib.util
+        from pathlib import Path
+
+        spec = importlib.util.spec_from_file_location("bench_doggo", Path(__file__).with_name("bench_doggo.py"))
+        bench_doggo = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench_doggo)
+        return bench_doggo.main(rest)
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     torch.set_num_threads(args.threads)
     from dscrl.envs.lidar import sphere_trace_ranges
     from dscrl.envs.turtlebot import TurtleBotEnv, default_map_pool
