@@ -14,6 +14,12 @@ Run:  python benchmarks/bench_sdf.py [--queries 1000000] [--repeats 3] [--batch 
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from timing import best_time  # noqa: E402  (the benchmarks' shared timer)
+
 import argparse
 import time
 
@@ -23,16 +29,6 @@ import torch
 from dscrl.maps import LayoutGenerator, SignedDistanceField
 from dscrl.maps.sdf import _outline_points
 from dscrl.maps.transforms import world_to_pixel
-
-
-def best_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:

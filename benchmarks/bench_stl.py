@@ -12,6 +12,12 @@ Run:  python benchmarks/bench_stl.py            (add --threads N to pin torch's 
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from timing import best_time  # noqa: E402  (the benchmarks' shared timer)
+
 import argparse
 import math
 import time
@@ -31,16 +37,6 @@ def make_paths(batch, horizon, seed=0):
     steps = (torch.rand(batch, horizon, 2, generator=g) - 0.5) * 0.3
     start = (torch.rand(batch, 1, 2, generator=g) - 0.5) * 2.0
     return torch.cat([start, start + steps.cumsum(1)], 1)
-
-
-def best_time(fn, repeats):
-    fn()  # warm up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def bench_dscrl(paths, repeats):
