@@ -67,7 +67,7 @@ def main() -> None:
     print("-" * len(header))
     for n in args.num_envs:
         env = TurtleBotEnv(num_envs=n, map_pool=pool, include_map=False, seed=0)
-        td = env.reset()
+        env.reset()
         actions = torch.rand(n, 2) * 2 - 1
         raw_in = TensorDict({"action": actions, "goal": env.goal.clone()}, [n])
         raw = timed(lambda: env._step(raw_in), args.steps)

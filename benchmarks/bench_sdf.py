@@ -21,7 +21,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from timing import best_time  # noqa: E402  (the benchmarks' shared timer)
 
 import argparse
-import time
 
 import numpy as np
 import torch

@@ -1,7 +1,6 @@
 """Tests of dscrl.planner: PlanningPolicy (eq. 6), MapEncoder and its pre-training, control modules."""
 
 import math
-import warnings
 
 import cv2
 import numpy as np

@@ -1,6 +1,5 @@
 """Tests of dscrl.envs.turtlebot: specs, kinematics, collisions, reward (eq. 10), flags, resets, seeding, driving."""
 
-import math
 
 import numpy as np
 import pytest

@@ -21,7 +21,6 @@ of the deviations, the change of variables being the tanh squashing and the ``de
 from __future__ import annotations
 
 import math
-import warnings
 
 import torch
 import torch.nn.functional as F

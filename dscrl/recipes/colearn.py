@@ -22,12 +22,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
