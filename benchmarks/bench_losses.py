@@ -30,7 +30,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from dscrl.losses import (  # noqa: E402
+from dscrl.losses import (
+    planner_step,  # noqa: E402
     PIDLagrangian,
     RewardMachineLoss,
     RewardShapingLoss,
@@ -74,12 +75,7 @@ def run(loss_cls, seed: int, args) -> dict:
     samples, curve, reached = 0, [], None
     while samples < args.budget:
         batch = sample_plan_batch(planner, planner.toy_world, args.batch, args.path_length_weight)
-        out = loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimiser.zero_grad()
-        total.backward()
-        optimiser.step()
-        loss.lagrangian.update(out["violation"])
+        out = planner_step(loss, optimiser, batch)
         samples += args.batch
         curve.append((samples, float(out["satisfaction"])))
         recent = [s for _, s in curve[-args.window:]]

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from dscrl.losses import (
+    planner_step,
     PIDLagrangian,
     RewardMachineLoss,
     RewardShapingLoss,
@@ -190,12 +191,7 @@ def _train(loss_cls, steps=4, seed=0):
     history = []
     for _ in range(steps):
         batch = sample_plan_batch(planner, planner.toy_world, 8)
-        out = loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimiser.zero_grad()
-        total.backward()
-        optimiser.step()
-        loss.lagrangian.update(out["violation"])
+        out = planner_step(loss, optimiser, batch)
         history.append(out.detach())
     return planner, loss, history
 

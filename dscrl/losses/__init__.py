@@ -11,13 +11,14 @@ temperature=, baseline=, ...)``, the same keys and the same logged entries, so a
 them by changing the class. See ``docs/losses.md``.
 """
 
-from dscrl.losses.common import LearnedBaseline, PlannerLoss
+from dscrl.losses.common import LearnedBaseline, PlannerLoss, planner_step
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.losses.reward_machine import RewardMachineLoss
 from dscrl.losses.reward_shaping import RewardShapingLoss
 from dscrl.losses.stl_constrained import STLConstrainedPGLoss
 
 __all__ = [
+    "planner_step",
     "STLConstrainedPGLoss",
     "RewardShapingLoss",
     "RewardMachineLoss",

@@ -24,7 +24,7 @@ from torchrl.objectives import LossModule
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.maps import SignedDistanceField
 
-__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS"]
+__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS", "planner_step"]
 
 SEMANTICS = ("exact", "logsumexp", "sound")
 BASELINES = ("mean", "learned", "none")
@@ -309,3 +309,19 @@ class PlannerLoss(LossModule):
         )
         out.update({k: v.detach() for k, v in logs.items()})
         return TensorDict(out, batch_size=[])
+
+
+def planner_step(loss_module: PlannerLoss, optimizer, tensordict: TensorDictBase,
+                 max_grad_norm: float | None = None) -> TensorDict:
+    """One planner update: the sum of the ``loss_*`` entries, an optimiser step, then the PID
+    update of lambda on the step's violation (once per planner update, as documented on
+    :class:`PIDLagrangian`). Returns the loss module's output, detached."""
+    out = loss_module(tensordict)
+    total = sum(value for key, value in out.items() if key.startswith("loss_"))
+    optimizer.zero_grad()
+    total.backward()
+    if max_grad_norm is not None:
+        torch.nn.utils.clip_grad_norm_(loss_module.parameters(), max_grad_norm)
+    optimizer.step()
+    loss_module.lagrangian.update(out["violation"].detach())
+    return out.detach()

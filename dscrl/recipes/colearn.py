@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
-from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
+from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
 from dscrl.planner.phi_training import phi_hinge_step
@@ -151,18 +151,6 @@ def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Co
             stats.append(out.select("loss_objective", "loss_critic", "loss_entropy").detach())
     stats = torch.stack(stats).mean()
     return {key: value.item() for key, value in stats.items()}
-
-
-def planner_update(records: TensorDict, loss_module, optimizer) -> dict:
-    """One planner step on plan-level records, then the PID update of lambda (once per step)."""
-    out = loss_module(records)
-    loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-    optimizer.zero_grad()
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
-    optimizer.step()
-    loss_module.lagrangian.update(out["violation"].detach())
-    return {key: float(value.detach().mean()) for key, value in out.items()}
 
 
 # ----------------------------------------------------------------------------- the recipe
@@ -325,7 +313,7 @@ def main(cfg: Config) -> dict:
                 # r_h in units of the worst case, [-1, 0]: keeps the policy-gradient term on the
                 # scale of lambda * phi (metres) whatever the horizon and budget.
                 records["reward_h"] = records["reward_h"] / reward_scale
-                loss_stats = planner_update(records, planner_loss, planner_optim)
+                loss_stats = {k: float(v.mean()) for k, v in planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
             seen = torch.cat(plan_stats, 0)
             success = (seen["success"] & (seen["robustness"] > 0)).float().mean().item()
             frames = counters["frames"]
