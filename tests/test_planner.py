@@ -302,6 +302,6 @@ def test_refinement_probe_reads_clearance_from_the_pretrained_encoder():
     emb = planner.encode_maps(mask)
     points = torch.tensor([[[0.0, 0.0], [0.9, 0.9], [-0.9, -0.9], [0.0, 0.35]]])
     probe = planner._probe(emb, points, EXTENT[None, :2], EXTENT[None, 2:])
-    clearance = probe[0, :, planner.encoder.feature_dim]
+    clearance = probe[0, :, planner.hparams["probe_channels"]]
     assert clearance[0] < 0 < min(clearance[1], clearance[2])
     assert clearance[3] < clearance[1]                   # near the edge: less clear than the corner

@@ -155,10 +155,10 @@ class PlanningPolicy(TensorDictModuleBase):
     """
 
     def __init__(self, horizon: int, delta_g: float = 0.2, encoder: MapEncoder | None = None,
-                 d_model: int = 64, nhead: int = 4, num_layers: int = 2, dim_feedforward: int = 128,
+                 d_model: int = 64, nhead: int = 2, num_layers: int = 2, dim_feedforward: int = 128,
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
-                 same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 16,
-                 refine: bool = True):
+                 same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
+                 refine: bool = True, probe_channels: int = 8):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -204,10 +204,16 @@ class PlanningPolicy(TensorDictModuleBase):
         self.head = nn.Linear(d_model, 4 * self.steps_per_query)
         self.refine = bool(refine)
         self.hparams["refine"] = self.refine
+        self.hparams["probe_channels"] = int(probe_channels)
         if self.refine:
-            # Refinement pass: each query probes the map at the subgoals of the first pass (frozen
-            # features + the encoder's predicted clearance and its gradient) and corrects its steps.
-            probe_dim = self.steps_per_query * (encoder.feature_dim + 3)
+            # Refinement pass: each query probes the map at the subgoals of the first pass (a learned
+            # projection of the frozen features + the encoder's predicted clearance and its slope)
+            # and corrects its steps. The projection is per map, so the per-subgoal sampling reads
+            # probe_channels + 3 values, not the encoder's full width.
+            if int(probe_channels) < 1:
+                raise ValueError(f"probe_channels must be >= 1, got {probe_channels!r}")
+            self.probe_proj = nn.Conv2d(encoder.feature_dim, int(probe_channels), 1)
+            probe_dim = self.steps_per_query * (int(probe_channels) + 3)
             self.probe_embed = nn.Sequential(nn.Linear(probe_dim, d_model), nn.GELU(), nn.Linear(d_model, d_model))
             self.refine_layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward)
                                                for _ in range(num_layers))
@@ -228,11 +234,12 @@ class PlanningPolicy(TensorDictModuleBase):
             return extent.shape[0] == 1 or bool((extent == extent[:1]).all())
         if not bool((extent == extent[:1]).all()):
             return False
-        # A strided sample rejects different maps cheaply; only a pass is confirmed in full.
-        sub = mask[:, ::7, ::7]
-        if not bool((sub == sub[:1]).all()):
-            return False
-        return bool((mask == mask[:1]).all())
+        flat = mask.reshape(mask.shape[0], -1)
+        if flat.shape[1] % 8 == 0 and flat.is_contiguous():
+            # 8 mask cells per int64 word: a 1024-map batch costs ~4 ms, not ~30.
+            words = flat.view(torch.uint8).view(torch.int64)
+            return bool((words == words[:1]).all())
+        return bool((flat == flat[:1]).all())
 
     def encode_maps(self, mask: torch.Tensor, extent: torch.Tensor | None = None) -> torch.Tensor:
         """Map embedding ``E`` ``[1 or B, N, C]`` from the encoder; one encoding when all rows share a map.
@@ -272,38 +279,43 @@ class PlanningPolicy(TensorDictModuleBase):
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
         out = self.head(self.norm_out(x)).view(b, steps, 4)[:, : self.horizon]
         if self.refine:
-            first_plan = self.plan_from_pretanh(x0, out[..., :2]).detach()
+            # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
+            first_plan = self.plan_from_pretanh(x0, out[..., :2].contiguous()).detach()
             probe = self._probe(embedding, first_plan[:, 1:], lo, hi)          # [B, T, C + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
                 x = layer(x, memory)
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
-        loc, raw_scale = out.split(2, dim=-1)
+        loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         return loc, F.softplus(raw_scale) + self.min_scale
 
-    def _probe(self, embedding: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
-        """Frozen map features and predicted clearance (value, x- and y-slope) at ``points`` [B, T, 2]."""
+    def _probe_maps(self, embedding: torch.Tensor) -> torch.Tensor:
+        """Per map: projected features, predicted clearance (~[-1, 1]) and its x-/y-slope, ``[M, P + 3, 4g, 4g]``."""
         m, n, c = embedding.shape
         g = self.encoder.token_grid
         fmap = embedding.transpose(1, 2).reshape(m, c, g, g)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.encoder.frozen):
-            clearance = F.pixel_shuffle(self.encoder.sdf_head(fmap), 4) / 0.2      # ~[-1, 1]
+            clearance = F.pixel_shuffle(self.encoder.sdf_head(fmap), 4) / 0.2
+        side = clearance.shape[-1]
+        step = 2.0 / side  # one clearance cell in grid_sample units (the image spans [-1, 1])
+        padded = F.pad(clearance, (1, 1, 1, 1), mode="replicate")
+        slope_x = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / (2 * step)
+        slope_y = (padded[..., :-2, 1:-1] - padded[..., 2:, 1:-1]) / (2 * step)  # row 0 is ymax: up is +y
+        features = F.interpolate(self.probe_proj(fmap), size=(side, side), mode="bilinear", align_corners=False)
+        return torch.cat([features, clearance, 0.1 * slope_x, 0.1 * slope_y], dim=1)
+
+    def _probe(self, embedding: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+        """Projected map features, predicted clearance and its x-/y-slope at ``points`` ``[B, T, 2]`` -> ``[B, T, P + 3]``."""
+        maps = self._probe_maps(embedding)
+        m, k = maps.shape[:2]
         b, t, _ = points.shape
         # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
         u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
         v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
         grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
-        step = 2.0 / clearance.shape[-1]
-        offsets = torch.tensor([[0.0, 0.0], [step, 0.0], [-step, 0.0], [0.0, -step], [0.0, step]])
-        grids = (grid.unsqueeze(2) + offsets.view(1, 1, 5, 2)).reshape(m, -1, 5, 2)
-        sampled = F.grid_sample(clearance, grids, align_corners=False, padding_mode="border")  # [M,1,KT,5]
-        sampled = sampled.reshape(b, t, 5)
-        slope_x = (sampled[..., 1] - sampled[..., 2]) / (2 * step)
-        slope_y = (sampled[..., 3] - sampled[..., 4]) / (2 * step)  # offset -v is up, +y in the world
-        features = F.grid_sample(fmap, grid, align_corners=False, padding_mode="border")     # [M,C,KT,1]
-        features = features.squeeze(-1).transpose(1, 2).reshape(b, t, c)
-        return torch.cat([features, sampled[..., :1], 0.1 * slope_x.unsqueeze(-1), 0.1 * slope_y.unsqueeze(-1)], -1)
+        sampled = F.grid_sample(maps, grid, align_corners=False, padding_mode="border")   # [M, K, BT/M, 1]
+        return sampled.squeeze(-1).transpose(1, 2).reshape(b, t, k)
 
     def _check_inputs(self, mask, extent, x0):
         b = x0.shape[0]
