@@ -56,12 +56,14 @@ class Config:
     maps_per_batch: int = 32             # each step: this many train maps ...
     starts_per_map: int = 8              # ... times this many random starts on each
     lr: float = 3e-3
+    lr_end: float = 3e-3                 # learning rate at the end of the budget (geometric decay from lr)
     max_steps: int = 4000
     time_budget_s: float = 840.0         # training wall time (the issue allows 15 minutes per task)
     temperature_start: float = 100.0     # sound-semantics temperature, geometric ramp (a soft-min over
                                          # n steps sits up to log(n)/T below the exact min: 0.04 m here) ...
     temperature_end: float = 400.0       # ... up to here (robustness is in metres)
     margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
+    avoid_weight: float = 0.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training)
     eval_every: int = 100
     stop_at: float = 0.998               # stop when this fraction of validation plans satisfy phi
     seed: int = 0
@@ -207,12 +209,14 @@ def main(cfg: Config) -> dict:
     while step < cfg.max_steps and time.perf_counter() - t_start < cfg.time_budget_s:
         frac = min(1.0, (time.perf_counter() - t_start) / cfg.time_budget_s)
         temperature = cfg.temperature_start * (cfg.temperature_end / cfg.temperature_start) ** frac
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.lr * (cfg.lr_end / cfg.lr) ** frac
         map_idx = torch.randint(cfg.train_maps, (cfg.maps_per_batch,), generator=gen_t)
         idx = map_idx.repeat_interleave(cfg.starts_per_map)
         x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
         loss, rho = phi_hinge_step(planner, optimizer, task, train_pool, embed["train"], map_idx, x0,
-                                   temperature, cfg.margin)
+                                   temperature, cfg.margin, avoid_weight=cfg.avoid_weight)
         step += 1
         bar.update(1)
         if step % 10 == 0:

@@ -123,3 +123,21 @@ def test_an_ended_episode_writes_one_record_even_if_the_robot_is_stepped_on(pool
     records = transform.pop_records()
     assert records.batch_size[0] == NUM_ENVS
     assert sorted(records["env_index"].tolist()) == list(range(NUM_ENVS))
+
+
+def test_collision_penalty_is_charged_on_the_collision_step_only(pool):
+    full_ahead = TensorDictModule(lambda obs: torch.tensor([[1.0, 0.0]]).expand(obs.shape[0], 2),
+                                  in_keys=["observation"], out_keys=["action"])
+    batches = {}
+    for penalty in (0.0, 2.5):
+        collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([0.0, 0.0]), full_ahead,
+                                        frames_per_batch=NUM_ENVS * 150, total_frames=NUM_ENVS * 150,
+                                        subgoal_budget=200, collision_penalty=penalty)
+        batches[penalty] = next(iter(collector))[0]
+        collector.shutdown()
+    plain, penalised = batches[0.0], batches[2.5]
+    collided = plain["next", "collision"]
+    assert collided.any()                      # driving straight for 15 s hits a wall or an obstacle
+    torch.testing.assert_close(penalised["next", "reward"], plain["next", "reward"] - 2.5 * collided.float())
+    with pytest.raises(ValueError, match="collision_penalty"):
+        PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), collision_penalty=-1.0)

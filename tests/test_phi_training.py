@@ -33,3 +33,24 @@ def test_starts_must_split_evenly_over_the_maps():
     with pytest.raises(ValueError, match="multiple"):
         phi_hinge_step(planner, torch.optim.Adam(planner.decoder_parameters()), task, pool,
                        encode_pool_maps(planner, pool.mask), torch.tensor([0, 1]), torch.zeros(3, 2), 10.0)
+
+
+def test_avoid_weight_adds_the_per_subgoal_obstacle_hinge():
+    task = make_task("cover", horizon=6)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free),
+                            num_maps=1, resolution=64, seed=0, progress=False)
+    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=0.1)
+    embedding = encode_pool_maps(planner, pool.mask)
+    maps, x0 = torch.tensor([0]), pool.starts[:1].float().repeat(2, 1)
+
+    def step(avoid_weight):  # same weights, same noise, a zero learning rate: only the loss differs
+        torch.manual_seed(0)
+        optimizer = torch.optim.SGD(planner.decoder_parameters(), lr=0.0)
+        return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0, margin=0.03,
+                              avoid_weight=avoid_weight)[0]
+
+    torch.manual_seed(0)
+    plan = planner.sample(pool.mask[[0, 0]], pool.extent[[0, 0]].float(), x0, embedding=embedding[[0, 0]])["plan"]
+    clearance = task.avoid_predicate(pool.sdf_at(torch.tensor([0, 0])))(plan)
+    expected = torch.relu(0.03 - clearance).mean()
+    torch.testing.assert_close(step(2.0) - step(0.0), 2.0 * expected, rtol=1e-5, atol=1e-6)

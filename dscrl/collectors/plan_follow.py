@@ -107,6 +107,10 @@ class PlanFollowTransform(Transform):
         robustness_fn: optional ``(plan [R, T+1, 2], sdf_field [R, H, W], extent [R, 4]) -> [R]``,
             the exact robustness phi(tau) written to each record (``dscrl.tasks.Task`` gives one).
         record: keep plan-level records (turn off when only control transitions are wanted).
+        collision_penalty: subtracted from the control reward of a step that ends in a collision
+            (default 0: eq. 10 alone). Eq. 10 rewards progress only, so a collision costs the
+            controller just the progress it forgoes; a penalty teaches it to keep clear of
+            obstacles near which the plan passes.
 
     The base env must expose ``relative_goal(goal)`` and the keys of ``docs/architecture.md``,
     and should be built with ``terminate_on_goal=False``: reaching a subgoal is not the end of a
@@ -119,10 +123,14 @@ class PlanFollowTransform(Transform):
         subgoal_budget: int = 40,
         robustness_fn: Callable | None = None,
         record: bool = True,
+        collision_penalty: float = 0.0,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
         if subgoal_budget < 1:
             raise ValueError(f"subgoal_budget must be a positive number of steps, got {subgoal_budget}")
+        if not collision_penalty >= 0:
+            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}")
+        self.collision_penalty = float(collision_penalty)
         self.planner = planner
         self.subgoal_budget = int(subgoal_budget)
         self.robustness_fn = robustness_fn
@@ -250,6 +258,9 @@ class PlanFollowTransform(Transform):
         finished = state["subgoal_index"] > horizon
         stuck = (state["subgoal_steps"] >= self.subgoal_budget) & ~finished
         collision = next_tensordict.get("collision").reshape(-1)
+        if self.collision_penalty:
+            reward = next_tensordict.get("reward")
+            next_tensordict.set("reward", reward - self.collision_penalty * collision.view(reward.shape).to(reward.dtype))
         env_truncated = next_tensordict.get("truncated").reshape(-1)
         ended = finished | stuck | collision | env_truncated
 
@@ -338,9 +349,11 @@ class PlanFollowCollector:
         subgoal_budget: int = 40,
         robustness_fn: Callable | None = None,
         exploration_type=None,
+        collision_penalty: float = 0.0,
         **collector_kwargs,
     ):
-        self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn)
+        self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn,
+                                             collision_penalty=collision_penalty)
         # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
         # the plan-level records carry each episode's map.
         has_maps = ("map", "mask") in env.observation_spec.keys(True)

@@ -6,6 +6,13 @@ M maps x K starts (rows grouped map-major, so each map's embedding is attended o
 smooth robustness phi(tau) (a lower bound of the exact one, so phi_sound > 0 proves satisfaction),
 and the hinge ``relu(margin - phi)``: every plan is pushed past a small margin, and plans already
 past it stop pulling on the weights.
+
+Why a per-step avoid term (``avoid_weight``). phi ends in ``& G[0,T] avoid``, whose (soft) minimum
+over time sends its gradient to the plan's *worst* subgoal only: a plan that crosses two obstacles
+is fixed one subgoal per step, and the planner learns detours slowly (on the TurtleBot3 tasks the
+region windows were met by 95-98% of plans while only 55-78% kept clear of obstacles). The same
+hinge applied to every subgoal, ``mean_t relu(margin - avoid(g_t))``, is zero exactly when the
+``G avoid`` conjunct holds with the margin, and pushes all offending subgoals at once.
 """
 
 from __future__ import annotations
@@ -14,8 +21,10 @@ import torch
 
 
 def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_index: torch.Tensor,
-                   x0: torch.Tensor, temperature: float, margin: float = 0.03, max_grad_norm: float = 1.0):
-    """One step on ``mean(relu(margin - phi_sound(tau)))``; returns ``(loss, rho)`` (``rho`` detached).
+                   x0: torch.Tensor, temperature: float, margin: float = 0.03, max_grad_norm: float = 1.0,
+                   avoid_weight: float = 0.0):
+    """One step on ``mean(relu(margin - phi_sound(tau))) + avoid_weight * mean_{b,t} relu(margin - avoid(g_t))``;
+    returns ``(loss, rho)`` (``rho`` detached).
 
     Args:
         planner: a :class:`~dscrl.planner.PlanningPolicy`.
@@ -27,14 +36,19 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
         x0: ``[M * K, 2]`` starts, map-major (rows ``k*K .. (k+1)*K - 1`` on ``map_index[k]``).
         temperature: of the sound semantics.
         margin: metres of robustness every plan is pushed past.
+        avoid_weight: weight of the per-subgoal obstacle hinge (0: phi alone).
     """
     starts_per_map = x0.shape[0] // map_index.shape[0]
     if starts_per_map * map_index.shape[0] != x0.shape[0]:
         raise ValueError(f"x0 holds {x0.shape[0]} starts, not a multiple of the {map_index.shape[0]} maps")
     rows = map_index.repeat_interleave(starts_per_map)
     plans = planner.sample(pool.mask[rows], pool.extent[rows].float(), x0, embedding=embedding[map_index])
-    rho = task.robustness(plans["plan"], pool.sdf_at(rows), semantics="sound", temperature=temperature)
+    sdf = pool.sdf_at(rows)
+    rho = task.robustness(plans["plan"], sdf, semantics="sound", temperature=temperature)
     loss = torch.relu(margin - rho).mean()
+    if avoid_weight:
+        clearance = task.avoid_predicate(sdf)(plans["plan"])          # [B, T+1]: SDF minus the robot radius
+        loss = loss + avoid_weight * torch.relu(margin - clearance).mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), max_grad_norm)

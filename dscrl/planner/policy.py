@@ -4,8 +4,8 @@ Owns :class:`PlanningPolicy`: obstacle mask + start ``x0`` -> plan ``tau = (g_0,
 
 Pipeline (figure 2): mask ``M`` (``dscrl.maps.extract_obstacle_mask`` turns a map image into one,
 see :func:`masks_from_images`) -> frozen :class:`~dscrl.planner.encoder.MapEncoder` -> map tokens
-``E`` -> a transformer decoder whose learned per-step queries (one per step up to 16 steps, one
-per run of ``ceil(T / 16)`` steps beyond, so the cost is flat in T), conditioned on ``x0``
+``E`` -> a transformer decoder whose learned per-step queries (one per step up to 12 steps, one
+per run of ``ceil(T / 12)`` steps beyond, so the cost is flat in T), conditioned on ``x0``
 (normalised by the map's extent), self-attend and cross-attend to ``E`` -> a Normal over the
 pre-tanh deviations ``u_t`` -> eq. 6 ``dtau/dt = tanh(u_t) * Delta_g`` -> ``g_t = x0 + sum_{s<=t}``.
 

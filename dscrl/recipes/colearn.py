@@ -67,6 +67,7 @@ class Config:
     # envs
     num_envs: int = 256
     subgoal_budget: int = 40
+    collision_penalty: float = 0.5  # control reward charged on a collision (eq. 10 rewards progress only)
     # pre-training (two-stage / unaligned)
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
@@ -262,7 +263,8 @@ def main(cfg: Config) -> dict:
             # Random goals at the spacing of a plan: random walks of subgoals from each start.
             collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g), actor,
                                             frames_per_batch=cfg.frames_per_batch,
-                                            total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget)
+                                            total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
+                                            collision_penalty=cfg.collision_penalty)
             for batch, records in tqdm(collector, desc="control on random goals",
                                        total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
@@ -285,7 +287,8 @@ def main(cfg: Config) -> dict:
             for group in planner_optim.param_groups:
                 group["lr"] = cfg.lr_align
         collector = PlanFollowCollector(env, planner, actor, frames_per_batch=cfg.frames_per_batch,
-                                        subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn)
+                                        subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn,
+                                        collision_penalty=cfg.collision_penalty)
         batches = iter(collector)
         reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
