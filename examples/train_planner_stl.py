@@ -87,7 +87,7 @@ def parse_config() -> Config:
 
 def batch_of(pool: MapPool, embedding: torch.Tensor, idx: torch.Tensor, x0: torch.Tensor) -> TensorDict:
     return TensorDict({("map", "mask"): pool.mask[idx], ("map", "extent"): pool.extent[idx],
-                       ("map", "embedding"): embedding[idx], "x0": x0}, [len(idx)])
+                       ("map", "sdf"): pool.sdf[idx], ("map", "embedding"): embedding[idx], "x0": x0}, [len(idx)])
 
 
 def free_start_bank(pool: MapPool, per_map: int, clearance: float, generator) -> torch.Tensor:

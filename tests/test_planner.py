@@ -295,13 +295,29 @@ def test_grouped_embedding_matches_per_row_encoding(encoder):
         planner.sample(maps[idx], td["map", "extent"][idx], x0, embedding=torch.cat([emb, emb[:1]]))
 
 
-def test_refinement_probe_reads_clearance_from_the_pretrained_encoder():
+def test_refinement_probe_reads_the_maps_clearance_and_its_slope():
+    from dscrl.maps import SignedDistanceField
+
     planner = PlanningPolicy(horizon=4, encoder=MapEncoder.pretrained(on_missing="error"), d_model=32, nhead=4)
     mask = torch.zeros(1, 224, 224, dtype=torch.bool)
     mask[0, 80:144, 80:144] = True                       # a 0.7 m square in the middle of the map
     emb = planner.encode_maps(mask)
-    points = torch.tensor([[[0.0, 0.0], [0.9, 0.9], [-0.9, -0.9], [0.0, 0.35]]])
-    probe = planner._probe(emb, points, EXTENT[None, :2], EXTENT[None, 2:])
-    clearance = probe[0, :, planner.hparams["probe_channels"]]
-    assert clearance[0] < 0 < min(clearance[1], clearance[2])
-    assert clearance[3] < clearance[1]                   # near the edge: less clear than the corner
+    points = torch.tensor([[[0.0, 0.0], [0.9, 0.9], [-0.9, -0.9], [0.0, 0.55]]])
+    lo, hi = EXTENT[None, :2], EXTENT[None, 2:]
+    sdf = planner._map_sdf(mask, EXTENT[None], None, 1)  # from the mask by a distance transform
+    exact = SignedDistanceField(mask, EXTENT)(points)[0]
+    probe = planner._probe(emb, sdf, points, lo, hi)
+    p = planner.hparams["probe_channels"]
+    torch.testing.assert_close(probe[0, :, p], (exact / 0.2).clamp(-2, 2), atol=0.03, rtol=0)
+    # above the square (y = 0.55 m, 0.2 m clear of its top edge) clearance grows upwards: slope ~ (0, 1)
+    torch.testing.assert_close(probe[0, 3, p + 1:], torch.tensor([0.0, 1.0]), atol=0.05, rtol=0)
+    # a given ("map", "sdf") is what the probe reads
+    torch.testing.assert_close(planner._map_sdf(mask, EXTENT[None], sdf * 2, 1), sdf * 2)
+
+
+def test_an_empty_batch_gives_empty_plans():
+    # a collector's reset may plan for no robot at all
+    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
+    td = TensorDict({("map", "mask"): torch.zeros(0, 64, 64, dtype=torch.bool),
+                     ("map", "extent"): torch.zeros(0, 4), "x0": torch.zeros(0, 2)}, [0])
+    assert planner(td)["plan"].shape == (0, 7, 2)

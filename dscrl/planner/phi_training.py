@@ -42,7 +42,8 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
     if starts_per_map * map_index.shape[0] != x0.shape[0]:
         raise ValueError(f"x0 holds {x0.shape[0]} starts, not a multiple of the {map_index.shape[0]} maps")
     rows = map_index.repeat_interleave(starts_per_map)
-    plans = planner.sample(pool.mask[rows], pool.extent[rows].float(), x0, embedding=embedding[map_index])
+    plans = planner.sample(pool.mask[rows], pool.extent[rows].float(), x0, embedding=embedding[map_index],
+                           sdf=pool.sdf[map_index])
     sdf = pool.sdf_at(rows)
     rho = task.robustness(plans["plan"], sdf, semantics="sound", temperature=temperature)
     loss = torch.relu(margin - rho).mean()

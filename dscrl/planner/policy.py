@@ -121,7 +121,7 @@ class PlanningPolicy(TensorDictModuleBase):
             pre-trained weights, else a random frozen encoder with a warning).
         d_model, nhead, num_layers, dim_feedforward: decoder sizes.
         refine: add a refinement pass (default on): the decoder's first plan is probed on the map
-            (frozen features and the encoder's predicted clearance and slope at each subgoal),
+            (projected frozen features, the map's clearance and its slope at each subgoal),
             and a second stack of decoder layers corrects the deviations - how the decoder sees
             the obstacles its first guess runs into.
         steps_per_query: consecutive steps decoded from one learned query (its head emits their
@@ -132,8 +132,10 @@ class PlanningPolicy(TensorDictModuleBase):
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
 
-    Optional in key: ``("map", "embedding")`` ``[B, N, C]``, the frozen encoder's output
+    Optional in keys: ``("map", "embedding")`` ``[B, N, C]``, the frozen encoder's output
     (:meth:`encode_maps`) precomputed per map; when present the encoder is skipped.
+    ``("map", "sdf")`` ``[B, H, W]``, the maps' signed distances (metres) read by the refinement
+    probe; when absent they are computed from the mask.
 
     Out keys: ``"plan"`` ``[B, T+1, 2]`` (``plan[:, 0] == x0``), ``"plan_loc"``, ``"plan_scale"``,
     ``"plan_noise"``, ``"plan_pretanh"`` (``u = loc + scale * noise``) ``[B, T, 2]`` and
@@ -230,11 +232,13 @@ class PlanningPolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _is_one_map(mask: torch.Tensor, extent: torch.Tensor) -> bool:
+        if mask.shape[0] == 0:
+            return False
         if mask.shape[0] == 1 or mask.stride(0) == 0:
             return extent.shape[0] == 1 or bool((extent == extent[:1]).all())
         if not bool((extent == extent[:1]).all()):
             return False
-        flat = mask.reshape(mask.shape[0], -1)
+        flat = mask.reshape(mask.shape[0], mask.shape[1] * mask.shape[2])
         if flat.shape[1] % 8 == 0 and flat.is_contiguous():
             # 8 mask cells per int64 word: a 1024-map batch costs ~4 ms, not ~30.
             words = flat.view(torch.uint8).view(torch.int64)
@@ -257,14 +261,21 @@ class PlanningPolicy(TensorDictModuleBase):
         return self.encoder(m)
 
     def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
-                            embedding: torch.Tensor | None = None):
+                            embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None):
         """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``.
 
         ``embedding`` (optional, frozen encoder only): ``[M, N, C]`` for M maps with B a multiple
         of M, rows grouped map-major (row b on map ``b // (B / M)``); each map's keys and values
         are then computed once for its B / M starts.
+
+        ``sdf`` (optional): ``[B, H, W]`` (or ``[M, H, W]``) signed distances of the maps in metres,
+        ``("map", "sdf")``, read by the refinement probe; when absent it is computed from the mask
+        (an exact distance transform, :func:`dscrl.maps.sdf.signed_distance_grid`).
         """
         self._check_inputs(mask, extent, x0)
+        if x0.shape[0] == 0:  # a collector's reset may plan for no robot at all
+            empty = x0.new_zeros(0, self.horizon, 2)
+            return empty, empty + self.min_scale
         if embedding is None or not self.encoder.frozen:
             embedding = self.encode_maps(mask, extent)
         if x0.shape[0] % embedding.shape[0]:
@@ -281,7 +292,8 @@ class PlanningPolicy(TensorDictModuleBase):
         if self.refine:
             # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
             first_plan = self.plan_from_pretanh(x0, out[..., :2].contiguous()).detach()
-            probe = self._probe(embedding, first_plan[:, 1:], lo, hi)          # [B, T, C + 3]
+            sdf_maps = self._map_sdf(mask, extent, sdf, embedding.shape[0])
+            probe = self._probe(embedding, sdf_maps, first_plan[:, 1:], lo, hi)   # [B, T, P + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
@@ -290,32 +302,49 @@ class PlanningPolicy(TensorDictModuleBase):
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         return loc, F.softplus(raw_scale) + self.min_scale
 
-    def _probe_maps(self, embedding: torch.Tensor) -> torch.Tensor:
-        """Per map: projected features, predicted clearance (~[-1, 1]) and its x-/y-slope, ``[M, P + 3, 4g, 4g]``."""
+    @staticmethod
+    def _map_sdf(mask: torch.Tensor, extent: torch.Tensor, sdf: torch.Tensor | None, num_maps: int) -> torch.Tensor:
+        """Signed distances ``[M, H, W]`` (metres) of the M maps the rows are grouped on (row ``k * B / M`` is on map k)."""
+        rows = torch.arange(num_maps) * (mask.shape[0] // num_maps)
+        if sdf is not None:
+            sdf = sdf if sdf.shape[0] == num_maps else sdf[rows]
+            return sdf.to(torch.float32)
+        from dscrl.maps.sdf import signed_distance_grid
+
+        masks = mask[rows].cpu().numpy()
+        cells = (extent[rows, 2] - extent[rows, 0]) / mask.shape[-1]
+        field = torch.stack([torch.from_numpy(signed_distance_grid(m)) for m in masks]).to(mask.device, torch.float32)
+        return field * cells.view(-1, 1, 1)
+
+    def _probe(self, embedding: torch.Tensor, sdf: torch.Tensor, points: torch.Tensor, lo: torch.Tensor,
+               hi: torch.Tensor) -> torch.Tensor:
+        """What the refinement pass reads at ``points`` ``[B, T, 2]`` -> ``[B, T, P + 3]``: a learned
+        projection of the frozen map features (P channels), the clearance ``sdf / 0.2 m`` (clamped
+        to +-2) and its x- and y-slope, all bilinear at the points.
+
+        Why the exact SDF and not the encoder's predicted one: the prediction is off by ~5 cm
+        within 0.2 m of an obstacle, more than the margin plans keep, and most failed plans were
+        near misses. The SDF is the obstacle representation of eq. 7 and costs one distance
+        transform per map.
+        """
         m, n, c = embedding.shape
         g = self.encoder.token_grid
-        fmap = embedding.transpose(1, 2).reshape(m, c, g, g)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.encoder.frozen):
-            clearance = F.pixel_shuffle(self.encoder.sdf_head(fmap), 4) / 0.2
-        side = clearance.shape[-1]
-        step = 2.0 / side  # one clearance cell in grid_sample units (the image spans [-1, 1])
-        padded = F.pad(clearance, (1, 1, 1, 1), mode="replicate")
-        slope_x = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / (2 * step)
-        slope_y = (padded[..., :-2, 1:-1] - padded[..., 2:, 1:-1]) / (2 * step)  # row 0 is ymax: up is +y
-        features = F.interpolate(self.probe_proj(fmap), size=(side, side), mode="bilinear", align_corners=False)
-        return torch.cat([features, clearance, 0.1 * slope_x, 0.1 * slope_y], dim=1)
-
-    def _probe(self, embedding: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
-        """Projected map features, predicted clearance and its x-/y-slope at ``points`` ``[B, T, 2]`` -> ``[B, T, P + 3]``."""
-        maps = self._probe_maps(embedding)
-        m, k = maps.shape[:2]
+        features = self.probe_proj(embedding.transpose(1, 2).reshape(m, c, g, g))      # [M, P, g, g]
         b, t, _ = points.shape
+        h, w = sdf.shape[-2:]
+        size = (hi - lo)[torch.arange(m) * (b // m)]                                  # [M, 2] of each map
+        cell_x, cell_y = (size[:, 0] / w).view(-1, 1, 1, 1), (size[:, 1] / h).view(-1, 1, 1, 1)
+        padded = F.pad(sdf.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
+        slope_x = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / (2 * cell_x)
+        slope_y = (padded[..., :-2, 1:-1] - padded[..., 2:, 1:-1]) / (2 * cell_y)    # row 0 is ymax: up is +y
+        clearance = torch.cat([(sdf.unsqueeze(1) / 0.2).clamp(-2.0, 2.0), slope_x, slope_y], dim=1)  # [M, 3, H, W]
         # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
         u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
         v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
         grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
-        sampled = F.grid_sample(maps, grid, align_corners=False, padding_mode="border")   # [M, K, BT/M, 1]
-        return sampled.squeeze(-1).transpose(1, 2).reshape(b, t, k)
+        sampled = [F.grid_sample(image, grid, align_corners=False, padding_mode="border")  # [M, K, BT/M, 1]
+                   .squeeze(-1).transpose(1, 2).reshape(b, t, -1) for image in (features, clearance)]
+        return torch.cat(sampled, dim=-1)
 
     def _check_inputs(self, mask, extent, x0):
         b = x0.shape[0]
@@ -337,12 +366,12 @@ class PlanningPolicy(TensorDictModuleBase):
         mask = td.get(self.in_keys[0])
         extent = td.get(self.in_keys[1]).to(torch.float32)
         x0 = td.get(self.in_keys[2]).to(torch.float32)
-        return mask, extent, x0, td.get(("map", "embedding"), None)
+        return mask, extent, x0, td.get(("map", "embedding"), None), td.get(("map", "sdf"), None)
 
     # ------------------------------------------------------------------ TensorDict API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        mask, extent, x0, embedding = self._read(tensordict)
-        loc, scale = self.distribution_params(mask, extent, x0, embedding)
+        mask, extent, x0, embedding, sdf = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf)
         if interaction_type() in _DETERMINISTIC:
             noise = torch.zeros_like(loc)
         else:
@@ -364,8 +393,8 @@ class PlanningPolicy(TensorDictModuleBase):
         ``"plan_log_prob"`` - the log-probability of the *stored* plan, read from
         ``"plan_pretanh"`` (or, if absent, recovered from ``"plan"`` by atanh, clamped).
         """
-        mask, extent, x0, embedding = self._read(tensordict)
-        loc, scale = self.distribution_params(mask, extent, x0, embedding)
+        mask, extent, x0, embedding, sdf = self._read(tensordict)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf)
         noise = tensordict.get("plan_noise")
         stored = tensordict.get("plan_pretanh", None)
         if stored is None:
@@ -379,10 +408,11 @@ class PlanningPolicy(TensorDictModuleBase):
         }, batch_size=tensordict.batch_size)
 
     def sample(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
-               embedding: torch.Tensor | None = None, deterministic: bool = False) -> TensorDict:
+               embedding: torch.Tensor | None = None, deterministic: bool = False,
+               sdf: torch.Tensor | None = None) -> TensorDict:
         """The forward pass on tensors, with grad; ``embedding`` may hold fewer maps than rows
         (see :meth:`distribution_params`) - how a training loop draws several starts per map cheaply."""
-        loc, scale = self.distribution_params(mask, extent, x0, embedding)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf)
         noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
         pre_tanh = loc + scale * noise
         return TensorDict({"plan": self.plan_from_pretanh(x0, pre_tanh), "plan_loc": loc, "plan_scale": scale,
