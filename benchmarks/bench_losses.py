@@ -7,9 +7,9 @@ size, lambda controller and budget; the figure reported is the number of sampled
 satisfaction rate (exact semantics) of the last ``--window`` batches reaches ``--target``. A run
 that never gets there within ``--budget`` plans counts as "> budget" (the paper's "-").
 
-Run (about 10 minutes on 2 loaded cores):
+Run (about 10-20 minutes on 2 cores: the baselines run their whole budget):
 
-    nice -n 10 python benchmarks/bench_losses.py
+    python benchmarks/bench_losses.py
 
 Prints a table (mean and standard deviation over seeds, with the ratio of each baseline to ours)
 and writes ``docs/benchmarks/losses_samples.png`` (satisfaction against sampled plans).
