@@ -11,17 +11,19 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-1500000}" --out-dir "$OUT/controller"
+    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do
   if [ ! -f "$OUT/planner_$task/planner_best.pt" ]; then
-    python examples/train_planner_stl.py --task "$task" --out-dir "$OUT/planner_$task"
+    python examples/train_planner_stl.py --task "$task" --threads 1 --time-budget-s 840 --max-steps 100000 \
+      --out-dir "$OUT/planner_$task"
   fi
   dscrl train --task "$task" --mode two-stage --loss stl \
     --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
     --control-checkpoint "$OUT/controller/control_random_goals.pt" \
-    --iterations "${ITERATIONS:-6}" --out-dir "$OUT/$task"
+    --iterations "${ITERATIONS:-20}" --control-batches 2 --planner-updates 2 --planner-batch 128 \
+    --out-dir "$OUT/$task"
 done
 
 python - "$OUT" $TASKS <<'PY'
