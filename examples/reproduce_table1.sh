@@ -11,7 +11,7 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --out-dir "$OUT/controller"
+    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 0.5 --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do
@@ -22,7 +22,8 @@ for task in $TASKS; do
   dscrl train --task "$task" --mode two-stage --loss stl \
     --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
     --control-checkpoint "$OUT/controller/control_random_goals.pt" \
-    --iterations "${ITERATIONS:-20}" --control-batches 2 --planner-updates 2 --planner-batch 128 \
+    --iterations "${ITERATIONS:-60}" --control-batches 2 --planner-updates 2 --planner-batch 128 \
+    --collision-penalty 0.5 \
     --out-dir "$OUT/$task"
 done
 

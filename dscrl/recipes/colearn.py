@@ -67,7 +67,7 @@ class Config:
     # envs
     num_envs: int = 256
     subgoal_budget: int = 40
-    collision_penalty: float = 0.5  # control reward charged on a collision (eq. 10 rewards progress only)
+    collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
     # pre-training (two-stage / unaligned)
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
