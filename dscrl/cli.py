@@ -16,7 +16,7 @@ from pathlib import Path
 QUICKSTART_ARGS = [
     "--task", "sequence", "--robot", "turtlebot3", "--mode", "two-stage", "--loss", "stl",
     "--num-maps", "64", "--eval-maps", "200", "--eval-episodes", "200", "--num-envs", "256",
-    "--planner-pretrain-steps", "300", "--control-pretrain-frames", "1000000",
+    "--planner-pretrain-steps", "1000", "--control-pretrain-frames", "1000000",
     "--iterations", "4", "--control-batches", "2", "--planner-updates", "1",
     "--out-dir", "outputs/quickstart",
 ]
