@@ -209,7 +209,7 @@ class PlanningPolicy(TensorDictModuleBase):
         self.hparams["probe_channels"] = int(probe_channels)
         if self.refine:
             # Refinement pass: each query probes the map at the subgoals of the first pass (a learned
-            # projection of the frozen features + the encoder's predicted clearance and its slope)
+            # projection of the frozen features + the map's clearance and its slope, see _probe)
             # and corrects its steps. The projection is per map, so the per-subgoal sampling reads
             # probe_channels + 3 values, not the encoder's full width.
             if int(probe_channels) < 1:
