@@ -10,7 +10,10 @@ The paper reports < 0.5 s per plan; its earlier network planner 1.4-4.8 ms, a MI
 No peer planner is installed, so no ratio is printed. Weights do not change the cost: a random
 frozen encoder is used when none is cached.
 
-    python benchmarks/bench_planner.py [--threads 2] [--repeats 30] [--no-refine]
+    python benchmarks/bench_planner.py [--threads 2] [--repeats 30] [--no-refine] [--min-clearance 0.12]
+
+The deterministic plan goes through the clearance projection (``PlanningPolicy(min_clearance=...)``)
+as the recipes deploy it; ``--min-clearance 0`` times the decoder without it.
 """
 
 from __future__ import annotations
@@ -47,6 +50,10 @@ def main():
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--horizons", type=int, nargs="+", default=[25, 50, 100, 200])
     parser.add_argument("--no-refine", action="store_true", help="the decoder without its refinement pass")
+    parser.add_argument("--min-clearance", type=float, default=0.12,
+                        help="the deterministic plan's clearance projection (metres; the recipes' TurtleBot3 "
+                             "value, robot radius + 1.5 cm; <= 0: off)")
+    parser.add_argument("--clearance-iterations", type=int, default=None, help="its passes (default: the planner's)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with warnings.catch_warnings():
@@ -66,7 +73,10 @@ def main():
           f"{'1024 different maps: wall, cpu (plans/s)':>41}")
     rows = []
     for T in args.horizons:
-        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine).eval()
+        projection = {"min_clearance": args.min_clearance} if args.min_clearance > 0 else {}
+        if projection and args.clearance_iterations:
+            projection["clearance_iterations"] = args.clearance_iterations
+        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection).eval()
         with torch.inference_mode():
             lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats)
             reps = max(3, args.repeats // 5)

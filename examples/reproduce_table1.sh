@@ -11,7 +11,8 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 0.5 --out-dir "$OUT/controller"
+    --control-pretrain-frames "${CONTROL_FRAMES:-6000000}" --collision-penalty 0.5 --random-goal-clearance 0.12 \
+    --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do

@@ -31,6 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
@@ -50,6 +51,9 @@ class Config:
     d_model: int = 64
     num_layers: int = 2
     init_scale: float = 0.1              # initial std of the pre-tanh deviations
+    plan_clearance: float = 0.015        # metres beyond the robot radius every deterministic subgoal keeps
+                                         # (PlanningPolicy's min_clearance; < 0: off) ...
+    plan_segments: bool = False          # ... and every segment's midpoint
     train_maps: int = 1024
     val_maps: int = 256                  # early stopping looks at these, never at the test maps
     test_maps: int = 1000
@@ -63,7 +67,9 @@ class Config:
                                          # n steps sits up to log(n)/T below the exact min: 0.04 m here) ...
     temperature_end: float = 400.0       # ... up to here (robustness is in metres)
     margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
-    avoid_weight: float = 0.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training)
+    avoid_weight: float = 3.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training) ...
+    avoid_margin: float = 0.07           # ... asking this clearance beyond the robot radius (< 0: margin)
+    ema_decay: float = 0.995             # > 0: evaluate and keep an exponential moving average of the weights
     eval_every: int = 100
     stop_at: float = 0.998               # stop when this fraction of validation plans satisfy phi
     seed: int = 0
@@ -122,6 +128,9 @@ def plot_plans(path, task, pool, plans, rho, n=8):
     cols = 4
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(3.2 * cols, 3.2 * math.ceil(n / cols)))
     for k, ax in enumerate(axes.flat):
+        if k >= n:  # a grid cell with no map left to show
+            ax.axis("off")
+            continue
         xmin, ymin, xmax, ymax = pool.extent[k].tolist()
         ax.imshow(pool.mask[k].numpy(), extent=(xmin, xmax, ymin, ymax), origin="upper", cmap="Greys")
         for region in task.regions:
@@ -188,18 +197,27 @@ def main(cfg: Config) -> dict:
     # --- planner: frozen pre-trained encoder, so each map's embedding is computed once
     encoder = MapEncoder.pretrained(on_missing="pretrain")
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
-                             d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale)
+                             d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale,
+                             min_clearance=clearance + cfg.plan_clearance if cfg.plan_clearance >= 0 else None,
+                             clear_segments=cfg.plan_segments)
     embed = {name: torch.cat([planner.encode_maps(p.mask[i:i + 256]) for i in range(0, len(p.mask), 256)])
              for name, p in (("train", train_pool), ("val", val_pool), ("test", test_pool))}
     bank = 64
     start_bank = free_start_bank(train_pool, bank, clearance, torch.Generator().manual_seed(cfg.seed))
     optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr)
+    # Why an average: at a fixed lr the hinge's validation satisfaction swings by +-10 points between
+    # evaluations; the EMA of the weights is what is evaluated, kept and deployed.
+    ema = AveragedModel(planner, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True) \
+        if cfg.ema_decay > 0 else None
+    evaluated = planner if ema is None else ema.module
     logger = CSVLogger(exp_name="train", log_dir=str(out))
     ckpt_path = out / "checkpoint.pt"
     step, elapsed, best = 0, 0.0, -1.0
     if cfg.resume and ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
         planner.load_state_dict(ckpt["planner"]), optimizer.load_state_dict(ckpt["optimizer"])
+        if ema is not None and "ema" in ckpt:
+            ema.load_state_dict(ckpt["ema"])
         step, elapsed, best = ckpt["step"], ckpt["elapsed"], ckpt["best"]
         print(f"resumed from {ckpt_path} at step {step} ({elapsed:.0f} s trained)")
 
@@ -216,7 +234,10 @@ def main(cfg: Config) -> dict:
         x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
         loss, rho = phi_hinge_step(planner, optimizer, task, train_pool, embed["train"], map_idx, x0,
-                                   temperature, cfg.margin, avoid_weight=cfg.avoid_weight)
+                                   temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
+                                   avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None)
+        if ema is not None:
+            ema.update_parameters(planner)
         step += 1
         bar.update(1)
         if step % 10 == 0:
@@ -224,18 +245,18 @@ def main(cfg: Config) -> dict:
             logger.log_scalar("sound_satisfaction", (rho > 0).float().mean().item(), step)
             logger.log_scalar("temperature", temperature, step)
         if step % cfg.eval_every == 0:
-            val_rho, _ = satisfaction(planner, task, val_pool, embed["val"])
+            val_rho, _ = satisfaction(evaluated, task, val_pool, embed["val"])
             val_sat = (val_rho > 0).float().mean().item()
             elapsed = time.perf_counter() - t_start
             logger.log_scalar("val_satisfaction", val_sat, step)
             logger.log_scalar("wall_s", elapsed, step)
             bar.set_postfix(loss=f"{loss.item():.4f}", val=f"{val_sat:.3f}", T=f"{temperature:.0f}")
             torch.save({"planner": planner.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-                        "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg)},
-                       ckpt_path)
+                        "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg),
+                        **({"ema": ema.state_dict()} if ema is not None else {})}, ckpt_path)
             if val_sat >= best:  # ties go to the later, longer-trained weights
                 best = val_sat
-                torch.save(planner.state_dict(), out / "planner_best.pt")
+                torch.save(evaluated.state_dict(), out / "planner_best.pt")
             if val_sat >= cfg.stop_at:
                 break
     bar.close()
@@ -245,9 +266,13 @@ def main(cfg: Config) -> dict:
 
     # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
     rho, plans = satisfaction(planner, task, test_pool, embed["test"])
+    clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
               "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
+              # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
+              "test_fail_obstacle": (clearance <= 0).float().mean().item(),
+              "test_fail_regions_only": ((rho <= 0) & (clearance > 0)).float().mean().item(),
               "val_best": best, "total_wall_s": round(time.perf_counter() - t_script, 1),
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)

@@ -43,14 +43,19 @@ def test_avoid_weight_adds_the_per_subgoal_obstacle_hinge():
     embedding = encode_pool_maps(planner, pool.mask)
     maps, x0 = torch.tensor([0]), pool.starts[:1].float().repeat(2, 1)
 
-    def step(avoid_weight):  # same weights, same noise, a zero learning rate: only the loss differs
+    def step(avoid_weight, avoid_margin=None):  # same weights and noise, a zero learning rate: only the loss differs
         torch.manual_seed(0)
         optimizer = torch.optim.SGD(planner.decoder_parameters(), lr=0.0)
         return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0, margin=0.03,
-                              avoid_weight=avoid_weight)[0]
+                              avoid_weight=avoid_weight, avoid_margin=avoid_margin)[0]
 
     torch.manual_seed(0)
     plan = planner.sample(pool.mask[[0, 0]], pool.extent[[0, 0]].float(), x0, embedding=embedding[[0, 0]])["plan"]
     clearance = task.avoid_predicate(pool.sdf_at(torch.tensor([0, 0])))(plan)
+    clearance = clearance[:, 1:]                       # g_0 = x0 is fixed: not part of the hinge
     expected = torch.relu(0.03 - clearance).mean()
     torch.testing.assert_close(step(2.0) - step(0.0), 2.0 * expected, rtol=1e-5, atol=1e-6)
+    # a separate, larger clearance asked of every subgoal
+    wider = torch.relu(0.08 - clearance).mean()
+    assert wider > expected
+    torch.testing.assert_close(step(2.0, 0.08) - step(0.0), 2.0 * wider, rtol=1e-5, atol=1e-6)

@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules, tanh_deviation_log_prob
 from dscrl.planner.pretrain import pretrain_encoder, sdf_regression_loss
+from dscrl.planner.policy import _field_and_slope
 
 EXTENT = torch.tensor([-1.21, -1.21, 1.21, 1.21])
 
@@ -306,13 +307,68 @@ def test_refinement_probe_reads_the_maps_clearance_and_its_slope():
     lo, hi = EXTENT[None, :2], EXTENT[None, 2:]
     sdf = planner._map_sdf(mask, EXTENT[None], None, 1)  # from the mask by a distance transform
     exact = SignedDistanceField(mask, EXTENT)(points)[0]
-    probe = planner._probe(emb, sdf, points, lo, hi)
+    probe = planner._probe(emb, _field_and_slope(sdf, 1, lo, hi), points, lo, hi)
     p = planner.hparams["probe_channels"]
     torch.testing.assert_close(probe[0, :, p], (exact / 0.2).clamp(-2, 2), atol=0.03, rtol=0)
     # above the square (y = 0.55 m, 0.2 m clear of its top edge) clearance grows upwards: slope ~ (0, 1)
     torch.testing.assert_close(probe[0, 3, p + 1:], torch.tensor([0.0, 1.0]), atol=0.05, rtol=0)
     # a given ("map", "sdf") is what the probe reads
     torch.testing.assert_close(planner._map_sdf(mask, EXTENT[None], sdf * 2, 1), sdf * 2)
+
+
+def _square_map():
+    mask = torch.zeros(1, 224, 224, dtype=torch.bool)
+    mask[0, 80:144, 80:144] = True                       # a 0.7 m square in the middle of the map
+    return mask
+
+
+def test_min_clearance_moves_subgoals_out_of_the_obstacle_band_and_keeps_the_step_bound():
+    from dscrl.maps import SignedDistanceField
+
+    torch.manual_seed(0)
+    mask = _square_map().expand(64, -1, -1)
+    extent = EXTENT[None].expand(64, 4)
+    # starts left of the square (its top edge at y = 0.345 m): rows that graze it or pass within 0.12 m
+    x0 = torch.stack([torch.full((64,), -0.9), torch.linspace(0.3, 0.6, 64)], dim=-1)
+    kwargs = dict(horizon=12, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
+    free, clear = PlanningPolicy(**kwargs), PlanningPolicy(**kwargs, min_clearance=0.12)
+    clear.load_state_dict(free.state_dict())
+    with torch.no_grad():  # plans straight along x: deviations of delta_g * tanh(0.6) = 0.107 m
+        for planner in (free, clear):
+            planner.head.bias.view(-1, 4)[:, 0] = 0.6
+            planner.head.bias.view(-1, 4)[:, 1] = 0.0
+    exact = SignedDistanceField(mask[0], EXTENT)
+    plan_free, plan_clear = free.plan(mask, extent, x0), clear.plan(mask, extent, x0)
+    sdf_free = exact(plan_free[:, 1:].reshape(1, -1, 2)).view(64, -1)
+    sdf_clear = exact(plan_clear[:, 1:].reshape(1, -1, 2)).view(64, -1)
+    assert (sdf_free < 0).any() and (sdf_free < 0.12).float().mean() > 0.1  # the straight plans graze the square
+    assert float(sdf_clear.min()) > 0.105                 # every subgoal keeps ~0.12 m (a corner: a bit less)
+    torch.testing.assert_close(plan_clear[:, 0], x0)
+    assert float((plan_clear[:, 1:] - plan_clear[:, :-1]).abs().max()) <= clear.delta_g + 1e-5
+    # subgoals already clear stay where they were
+    far = sdf_free > 0.2
+    torch.testing.assert_close(plan_clear[:, 1:][far], plan_free[:, 1:][far], atol=2e-3, rtol=0)
+
+
+def test_min_clearance_passes_gradients_and_rejects_bad_values():
+    kwargs = dict(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
+    planner = PlanningPolicy(**kwargs, min_clearance=0.12)
+    mask = _square_map()
+    x0 = torch.tensor([[-0.6, 0.0]])
+    out = planner.sample(mask, EXTENT[None], x0, deterministic=True)   # the projected plan
+    out["plan"].sum().backward()
+    assert planner.head.weight.grad is not None and planner.head.weight.grad.abs().sum() > 0
+    # sampled plans and their log-probabilities use the unprojected distribution
+    torch.manual_seed(3)
+    sampled = planner.sample(mask, EXTENT[None], x0)
+    unprojected = PlanningPolicy(**kwargs)
+    unprojected.load_state_dict(planner.state_dict())
+    torch.manual_seed(3)
+    torch.testing.assert_close(unprojected.sample(mask, EXTENT[None], x0)["plan"], sampled["plan"])
+    with pytest.raises(ValueError, match="min_clearance"):
+        PlanningPolicy(**kwargs, min_clearance=-0.1)
+    with pytest.raises(ValueError, match="clearance_iterations"):
+        PlanningPolicy(**kwargs, min_clearance=0.1, clearance_iterations=0)
 
 
 def test_an_empty_batch_gives_empty_plans():

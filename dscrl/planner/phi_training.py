@@ -22,8 +22,8 @@ import torch
 
 def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_index: torch.Tensor,
                    x0: torch.Tensor, temperature: float, margin: float = 0.03, max_grad_norm: float = 1.0,
-                   avoid_weight: float = 0.0):
-    """One step on ``mean(relu(margin - phi_sound(tau))) + avoid_weight * mean_{b,t} relu(margin - avoid(g_t))``;
+                   avoid_weight: float = 0.0, avoid_margin: float | None = None):
+    """One step on ``mean(relu(margin - phi_sound(tau))) + avoid_weight * mean_{b,t} relu(avoid_margin - avoid(g_t))``;
     returns ``(loss, rho)`` (``rho`` detached).
 
     Args:
@@ -37,7 +37,11 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
         temperature: of the sound semantics.
         margin: metres of robustness every plan is pushed past.
         avoid_weight: weight of the per-subgoal obstacle hinge (0: phi alone).
+        avoid_margin: metres of clearance (beyond the robot radius) the per-subgoal hinge asks of
+            every subgoal; default ``margin``. A margin above phi's keeps a buffer on held-out maps,
+            where the plan's clearance is off by a few centimetres.
     """
+    avoid_margin = margin if avoid_margin is None else float(avoid_margin)
     starts_per_map = x0.shape[0] // map_index.shape[0]
     if starts_per_map * map_index.shape[0] != x0.shape[0]:
         raise ValueError(f"x0 holds {x0.shape[0]} starts, not a multiple of the {map_index.shape[0]} maps")
@@ -49,7 +53,7 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
     loss = torch.relu(margin - rho).mean()
     if avoid_weight:
         clearance = task.avoid_predicate(sdf)(plans["plan"])          # [B, T+1]: SDF minus the robot radius
-        loss = loss + avoid_weight * torch.relu(margin - clearance).mean()
+        loss = loss + avoid_weight * torch.relu(avoid_margin - clearance[:, 1:]).mean()  # g_0 = x0 is fixed
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), max_grad_norm)

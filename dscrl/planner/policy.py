@@ -57,6 +57,30 @@ def masks_from_images(images, **kwargs) -> torch.Tensor:
     return torch.stack(masks)
 
 
+def _field_and_slope(sdf: torch.Tensor, batch: int, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """``[M, 3, H, W]``: the maps' signed distances (metres) and their x- and y-slopes (central
+    differences), for M maps of a batch of ``batch`` rows grouped map-major."""
+    m, (h, w) = sdf.shape[0], sdf.shape[-2:]
+    size = (hi - lo)[torch.arange(m) * (batch // m)]                                  # [M, 2] of each map
+    cell_x, cell_y = (size[:, 0] / w).view(-1, 1, 1, 1), (size[:, 1] / h).view(-1, 1, 1, 1)
+    padded = F.pad(sdf.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
+    slope_x = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / (2 * cell_x)
+    slope_y = (padded[..., :-2, 1:-1] - padded[..., 2:, 1:-1]) / (2 * cell_y)        # row 0 is ymax: up is +y
+    return torch.cat([sdf.unsqueeze(1), slope_x, slope_y], dim=1)
+
+
+def _sample_at(image: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Bilinear reads of ``image [M, K, H, W]`` (row 0 at ``ymax``) at world ``points [B, T, 2]``,
+    rows grouped map-major (B a multiple of M) -> ``[B, T, K]``."""
+    m, b, t = image.shape[0], points.shape[0], points.shape[1]
+    # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
+    u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
+    v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
+    grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
+    return (F.grid_sample(image, grid, align_corners=False, padding_mode="border")  # [M, K, BT/M, 1]
+            .squeeze(-1).transpose(1, 2).reshape(b, t, -1))
+
+
 class _FourierFeatures(nn.Module):
     """Sin/cos features of a normalised position in [-1, 1]^2, so an MLP can resolve fine offsets."""
 
@@ -128,6 +152,17 @@ class PlanningPolicy(TensorDictModuleBase):
             ``loc``/``scale``); default ``ceil(T / max_queries)``, so a query per step up to
             ``T = max_queries`` and a fixed number of queries beyond - the cost stays flat in T.
         min_scale, init_scale: lower bound and initial value of the Normal's scale.
+        min_clearance: metres of signed distance every subgoal ``g_1..g_T`` of the deterministic plan
+            keeps (``None``: off). The deterministic plan's ``loc`` then goes through a
+            parameter-free projection that moves the subgoals coming closer along the SDF's gradient
+            and rewrites the deviations to match (:meth:`project_clear`, ``clearance_iterations``
+            passes): it fixes the near misses a learnt decoder leaves on new maps (the robot radius
+            plus 1-2 cm is a good value). Sampled plans, their log-probabilities and
+            :meth:`evaluate` use the unprojected distribution, so training (phi ascent, policy
+            gradients) is unchanged; running the projection inside training made the phi ascent
+            unstable (the atanh at the bound).
+        clear_segments: with ``min_clearance``, the midpoint of every segment ``g_{t-1} g_t`` keeps
+            it too (a robot driving straight between two clear subgoals can still clip a corner).
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -141,7 +176,7 @@ class PlanningPolicy(TensorDictModuleBase):
     ``"plan_noise"``, ``"plan_pretanh"`` (``u = loc + scale * noise``) ``[B, T, 2]`` and
     ``"plan_log_prob"`` ``[B]``. The plan is a reparameterised sample, or, under
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` (also MODE / MEAN / MEDIAN), the
-    deterministic plan ``u = loc`` (noise zero).
+    deterministic plan ``u = loc`` (noise zero; projected to ``min_clearance`` when set).
 
     Example:
         >>> import warnings; warnings.simplefilter("ignore")
@@ -160,7 +195,8 @@ class PlanningPolicy(TensorDictModuleBase):
                  d_model: int = 64, nhead: int = 2, num_layers: int = 2, dim_feedforward: int = 128,
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
-                 refine: bool = True, probe_channels: int = 8):
+                 refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
+                 clearance_iterations: int = 8, clear_segments: bool = False):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -207,6 +243,16 @@ class PlanningPolicy(TensorDictModuleBase):
         self.refine = bool(refine)
         self.hparams["refine"] = self.refine
         self.hparams["probe_channels"] = int(probe_channels)
+        if min_clearance is not None and not float(min_clearance) > 0:
+            raise ValueError(f"min_clearance must be None (off) or > 0 metres, got {min_clearance!r}")
+        if int(clearance_iterations) < 1:
+            raise ValueError(f"clearance_iterations must be >= 1, got {clearance_iterations!r}")
+        self.min_clearance = None if min_clearance is None else float(min_clearance)
+        self.clearance_iterations = int(clearance_iterations)
+        self.clear_segments = bool(clear_segments)
+        self.hparams["clear_segments"] = self.clear_segments
+        self.hparams["min_clearance"] = self.min_clearance
+        self.hparams["clearance_iterations"] = self.clearance_iterations
         if self.refine:
             # Refinement pass: each query probes the map at the subgoals of the first pass (a learned
             # projection of the frozen features + the map's clearance and its slope, see _probe)
@@ -261,7 +307,8 @@ class PlanningPolicy(TensorDictModuleBase):
         return self.encoder(m)
 
     def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
-                            embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None):
+                            embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
+                            project: bool = False):
         """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``.
 
         ``embedding`` (optional, frozen encoder only): ``[M, N, C]`` for M maps with B a multiple
@@ -289,17 +336,21 @@ class PlanningPolicy(TensorDictModuleBase):
             x = layer(x, memory)
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
         out = self.head(self.norm_out(x)).view(b, steps, 4)[:, : self.horizon]
+        project = project and self.min_clearance is not None
+        if self.refine or project:
+            field = _field_and_slope(self._map_sdf(mask, extent, sdf, embedding.shape[0]), b, lo, hi)
         if self.refine:
             # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
             first_plan = self.plan_from_pretanh(x0, out[..., :2].contiguous()).detach()
-            sdf_maps = self._map_sdf(mask, extent, sdf, embedding.shape[0])
-            probe = self._probe(embedding, sdf_maps, first_plan[:, 1:], lo, hi)   # [B, T, P + 3]
+            probe = self._probe(embedding, field, first_plan[:, 1:], lo, hi)   # [B, T, P + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
                 x = layer(x, memory)
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
+        if project:
+            loc = self.project_clear(x0, loc, field, lo, hi, self.min_clearance, self.clearance_iterations)
         return loc, F.softplus(raw_scale) + self.min_scale
 
     @staticmethod
@@ -316,7 +367,7 @@ class PlanningPolicy(TensorDictModuleBase):
         field = torch.stack([torch.from_numpy(signed_distance_grid(m)) for m in masks]).to(mask.device, torch.float32)
         return field * cells.view(-1, 1, 1)
 
-    def _probe(self, embedding: torch.Tensor, sdf: torch.Tensor, points: torch.Tensor, lo: torch.Tensor,
+    def _probe(self, embedding: torch.Tensor, field: torch.Tensor, points: torch.Tensor, lo: torch.Tensor,
                hi: torch.Tensor) -> torch.Tensor:
         """What the refinement pass reads at ``points`` ``[B, T, 2]`` -> ``[B, T, P + 3]``: a learned
         projection of the frozen map features (P channels), the clearance ``sdf / 0.2 m`` (clamped
@@ -330,21 +381,55 @@ class PlanningPolicy(TensorDictModuleBase):
         m, n, c = embedding.shape
         g = self.encoder.token_grid
         features = self.probe_proj(embedding.transpose(1, 2).reshape(m, c, g, g))      # [M, P, g, g]
-        b, t, _ = points.shape
-        h, w = sdf.shape[-2:]
-        size = (hi - lo)[torch.arange(m) * (b // m)]                                  # [M, 2] of each map
-        cell_x, cell_y = (size[:, 0] / w).view(-1, 1, 1, 1), (size[:, 1] / h).view(-1, 1, 1, 1)
-        padded = F.pad(sdf.unsqueeze(1), (1, 1, 1, 1), mode="replicate")
-        slope_x = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / (2 * cell_x)
-        slope_y = (padded[..., :-2, 1:-1] - padded[..., 2:, 1:-1]) / (2 * cell_y)    # row 0 is ymax: up is +y
-        clearance = torch.cat([(sdf.unsqueeze(1) / 0.2).clamp(-2.0, 2.0), slope_x, slope_y], dim=1)  # [M, 3, H, W]
-        # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
-        u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
-        v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
-        grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
-        sampled = [F.grid_sample(image, grid, align_corners=False, padding_mode="border")  # [M, K, BT/M, 1]
-                   .squeeze(-1).transpose(1, 2).reshape(b, t, -1) for image in (features, clearance)]
-        return torch.cat(sampled, dim=-1)
+        clearance = torch.cat([(field[:, :1] / 0.2).clamp(-2.0, 2.0), field[:, 1:]], dim=1)  # [M, 3, H, W]
+        return torch.cat([_sample_at(image, points, lo, hi) for image in (features, clearance)], dim=-1)
+
+    def project_clear(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, lo: torch.Tensor,
+                      hi: torch.Tensor, clearance: float, iterations: int = 8, tracking_passes: int = 4) -> torch.Tensor:
+        """``loc`` whose deterministic plan keeps ``clearance`` metres of SDF at every subgoal ``g_1..g_T``.
+
+        Each iteration moves every subgoal with ``sdf(g_t) < clearance`` along the SDF's gradient by
+        the shortfall (one bilinear read of the field and its slope); the other subgoals are targets
+        where they are. The deviations then track the targets within eq. 6's bound,
+        ``delta_g tanh(loc'_t) = clip(target_t - g'_{t-1})``: where a move needs more than the bound
+        allows, the subgoal falls short and the next deviation catches up, so the clip does not shift
+        the rest of the plan (``tracking_passes`` Jacobi sweeps of that recursion, each exact one step
+        further past a clip). With ``clear_segments`` a short midpoint moves both ends of its segment. A subgoal deep inside an obstacle is beyond repair by small moves.
+        ``field`` is ``[M, 3, H, W]``: the M maps' signed distances and slopes (rows of ``x0`` grouped
+        map-major). The moves are smooth in the plan away from the band's edge, so phi's gradient
+        flows through them.
+        """
+        limit = self.delta_g * (1.0 - 1e-3)   # atanh's slope stays <= 500 at the bound
+        start, t = x0.unsqueeze(1), loc.shape[1]
+        segments = self.clear_segments
+        for _ in range(iterations):
+            full = self.plan_from_pretanh(x0, loc)
+            plan = full[:, 1:]
+            if segments:  # read the subgoals and the segments' midpoints in one go
+                points = torch.cat([plan, 0.5 * (full[:, 1:] + full[:, :-1])], dim=1)
+            else:
+                points = plan
+            read = _sample_at(field, points, lo, hi)                                 # [B, T or 2T, 3]
+            shortfall = torch.relu(clearance - read[..., :1])
+            if not bool(shortfall.any()):  # every plan is clear: done (the common case once trained)
+                break
+            push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
+            target = plan + push[:, :t]
+            if segments:  # a short midpoint moves both ends of its segment (g_0 = x0 stays)
+                mid = push[:, t:]
+                target = target + mid + F.pad(mid[:, 1:], (0, 0, 0, 1))
+            deviation = target - torch.cat([start, target[:, :-1]], dim=1)
+            if bool((deviation.abs() > limit).any()):  # some move needs more than eq. 6's bound
+                for _ in range(tracking_passes):  # a jump over the bound pulls the subgoal before it along
+                    excess = deviation - deviation.clamp(-limit, limit)
+                    target = target + F.pad(excess[:, 1:], (0, 0, 0, 1))
+                    deviation = target - torch.cat([start, target[:, :-1]], dim=1)
+                previous = torch.cat([start, target[:, :-1]], dim=1)
+                for _ in range(tracking_passes):
+                    deviation = (target - previous).clamp(-limit, limit)
+                    previous = torch.cat([start, start + deviation[:, :-1].cumsum(dim=1)], dim=1)
+            loc = torch.atanh(deviation / self.delta_g)
+        return loc
 
     def _check_inputs(self, mask, extent, x0):
         b = x0.shape[0]
@@ -371,11 +456,9 @@ class PlanningPolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ TensorDict API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         mask, extent, x0, embedding, sdf = self._read(tensordict)
-        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf)
-        if interaction_type() in _DETERMINISTIC:
-            noise = torch.zeros_like(loc)
-        else:
-            noise = torch.randn_like(loc)
+        deterministic = interaction_type() in _DETERMINISTIC
+        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf, project=deterministic)
+        noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
         pre_tanh = loc + scale * noise
         tensordict.set("plan", self.plan_from_pretanh(x0, pre_tanh))
         tensordict.set("plan_loc", loc)
@@ -412,7 +495,7 @@ class PlanningPolicy(TensorDictModuleBase):
                sdf: torch.Tensor | None = None) -> TensorDict:
         """The forward pass on tensors, with grad; ``embedding`` may hold fewer maps than rows
         (see :meth:`distribution_params`) - how a training loop draws several starts per map cheaply."""
-        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf)
+        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf, project=deterministic)
         noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
         pre_tanh = loc + scale * noise
         return TensorDict({"plan": self.plan_from_pretanh(x0, pre_tanh), "plan_loc": loc, "plan_scale": scale,
@@ -437,7 +520,7 @@ class PlanningPolicy(TensorDictModuleBase):
             extent = extent.unsqueeze(0)
         if extent.shape[0] == 1 and b > 1:
             extent = extent.expand(b, 4)
-        loc, scale = self.distribution_params(mask, extent, x0)
+        loc, scale = self.distribution_params(mask, extent, x0, project=deterministic)
         pre_tanh = loc if deterministic else loc + scale * torch.randn_like(loc)
         return self.plan_from_pretanh(x0, pre_tanh)
 

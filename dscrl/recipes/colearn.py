@@ -64,6 +64,8 @@ class Config:
     resolution: int = 224
     horizon: int = 0  # 0: the task's default
     delta_g: float = 0.2
+    plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
+    plan_segments: bool = False  # ... and every segment's midpoint
     # envs
     num_envs: int = 256
     subgoal_budget: int = 40
@@ -72,6 +74,7 @@ class Config:
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
     control_pretrain_frames: int = 1_500_000
+    random_goal_clearance: float = 0.15  # metres of SDF the random-walk goals of control pre-training keep
     control_checkpoint: str = ""  # reuse a random-goal controller (it does not depend on the task)
     planner_checkpoint: str = ""  # start from a phi-only planner (examples/train_planner_stl.py's planner_best.pt)
     # alignment
@@ -124,6 +127,15 @@ def parse_config(argv=None) -> Config:
 
 
 # ----------------------------------------------------------------------------- the parts
+def make_planner(cfg: Config, task) -> PlanningPolicy:
+    """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder; its
+    deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal (and
+    segment midpoint with ``cfg.plan_segments``)."""
+    clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
+    return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
+                          init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments)
+
+
 def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
     """The batched robot env for plan following: the plan-following transform ends episodes
     (last subgoal, stuck subgoal, collision), and the maps stay in the pool (read by "map_index")."""
@@ -175,7 +187,7 @@ def main(cfg: Config) -> dict:
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     observation_dim = env.observation_spec["observation"].shape[-1]
-    planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(), init_scale=0.1)
+    planner = make_planner(cfg, task)
     actor, critic = make_control_modules(observation_dim, env.action_spec)
     with torch.no_grad():  # materialise lazy shapes
         probe = env.reset()
@@ -261,7 +273,7 @@ def main(cfg: Config) -> dict:
             critic.load_state_dict(state["critic"])
         else:
             # Random goals at the spacing of a plan: random walks of subgoals from each start.
-            collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g), actor,
+            collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g, cfg.random_goal_clearance), actor,
                                             frames_per_batch=cfg.frames_per_batch,
                                             total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
                                             collision_penalty=cfg.collision_penalty)

@@ -1,0 +1,45 @@
+"""examples/train_planner_stl.py end to end on a tiny budget: outputs, the weight average, resume."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+RECIPE = Path(__file__).resolve().parents[1] / "examples" / "train_planner_stl.py"
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("train_planner_stl", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
+    recipe = _recipe()
+    cfg = recipe.Config(task="cover", train_maps=8, val_maps=4, test_maps=6, maps_per_batch=4, starts_per_map=2,
+                        max_steps=4, eval_every=2, threads=1, out_dir=str(tmp_path / "run"),
+                        pool_cache=str(tmp_path / "pools"))
+    result = recipe.main(cfg)
+    out = Path(cfg.out_dir)
+    for name in ("checkpoint.pt", "planner_best.pt", "plans.png", "learning_curve.png", "result.json"):
+        assert (out / name).exists(), name
+    assert result["steps"] == 4 and result["test_maps"] == 6
+    assert 0.0 <= result["test_satisfaction"] <= 1.0
+    # the failure split adds up: a failed plan misses an obstacle's band or (only) the regions
+    failed = 1.0 - result["test_satisfaction"]
+    assert abs(result["test_fail_obstacle"] + result["test_fail_regions_only"] - failed) < 1e-6
+    checkpoint = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert "ema" in checkpoint and checkpoint["step"] == 4
+    # the kept weights are the average, not the last step's
+    best = torch.load(out / "planner_best.pt", weights_only=True)
+    name = next(k for k in best if k.startswith("head."))
+    assert not torch.equal(best[name], checkpoint["planner"][name])
+    # an interrupted run resumes from its checkpoint and goes on to the new step budget
+    cfg.max_steps = 6
+    resumed = recipe.main(cfg)
+    assert resumed["steps"] == 6
+    assert json.loads((out / "result.json").read_text())["steps"] == 6
