@@ -11,9 +11,13 @@ No peer planner is installed, so no ratio is printed. Weights do not change the 
 frozen encoder is used when none is cached.
 
     python benchmarks/bench_planner.py [--threads 2] [--repeats 30] [--no-refine] [--min-clearance 0.12]
+        [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence]
 
-The deterministic plan goes through the clearance projection (``PlanningPolicy(min_clearance=...)``)
-as the recipes deploy it; ``--min-clearance 0`` times the decoder without it.
+The T sweep times the decoder (random weights: they do not change its cost). The clearance
+projection the recipes deploy (``PlanningPolicy(min_clearance=0.12)``) does depend on the weights -
+it stops once every plan is clear - so ``--checkpoint`` times a trained planner with and without
+it; ``--min-clearance 0.12`` adds it to the sweep, where random weights make every pass run (a
+worst case).
 """
 
 from __future__ import annotations
@@ -50,10 +54,13 @@ def main():
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--horizons", type=int, nargs="+", default=[25, 50, 100, 200])
     parser.add_argument("--no-refine", action="store_true", help="the decoder without its refinement pass")
-    parser.add_argument("--min-clearance", type=float, default=0.12,
-                        help="the deterministic plan's clearance projection (metres; the recipes' TurtleBot3 "
-                             "value, robot radius + 1.5 cm; <= 0: off)")
+    parser.add_argument("--min-clearance", type=float, default=0.0,
+                        help="run the deterministic plan's clearance projection in the T sweep (metres; <= 0: off). "
+                             "With random decoder weights every pass runs: a worst case")
     parser.add_argument("--clearance-iterations", type=int, default=None, help="its passes (default: the planner's)")
+    parser.add_argument("--checkpoint", default="", help="a trained planner_best.pt (examples/train_planner_stl.py): "
+                        "also time it as deployed, with and without the projection, on its task's maps")
+    parser.add_argument("--task", default="sequence", help="the checkpoint's task (its horizon and region layout)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with warnings.catch_warnings():
@@ -89,6 +96,39 @@ def main():
     print(f"batch-1 wall latency max {max(lats) * 1e3:.2f} ms (target <= 5 ms), max/min over T "
           f"{max(lats) / min(lats):.2f}; one-map wall throughput min {min(r[2][0] for r in rows):,.0f} plans/s "
           f"(target >= 10,000); load average now {os.getloadavg()[0]:.2f}")
+    if args.checkpoint:
+        deployed(args, encoder)
+
+
+def deployed(args, encoder):
+    """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
+    radius + 1.5 cm) and without: batch-1 latency over 64 held-out maps (each map's own start) and
+    throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
+    projection's early exit makes it cheaper than the worst case of the sweep."""
+    from dscrl.tasks import make_task
+
+    task = make_task(args.task)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), 64, seed=123,
+                            progress=False)
+    starts = pool.starts.float()
+    x0 = pool.sample_free_points(torch.zeros(1024, dtype=torch.long), clearance=0.105,
+                                 generator=torch.Generator().manual_seed(0))
+    mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
+    state = torch.load(args.checkpoint, weights_only=True)
+    print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}):")
+    figures = {}
+    for label, clearance in (("without projection", None), ("with projection 0.12 m", task.robot_radius + 0.015)):
+        planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, min_clearance=clearance).eval()
+        planner.load_state_dict(state)
+        with torch.inference_mode():
+            per_map = [timed(lambda k=k: planner.plan(pool.mask[k:k + 1], pool.extent[k:k + 1], starts[k:k + 1]),
+                             max(3, args.repeats // 5))[0] for k in range(len(pool.mask))]
+            one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), max(3, args.repeats // 5))[0]
+        figures[label] = (statistics.median(per_map), max(per_map), one)
+        print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
+              f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
+    (a, _, one_a), (b, _, one_b) = figures.values()
+    print(f"  projection cost: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")
 
 
 if __name__ == "__main__":

@@ -402,7 +402,8 @@ class PlanningPolicy(TensorDictModuleBase):
         limit = self.delta_g * (1.0 - 1e-3)   # atanh's slope stays <= 500 at the bound
         start, t = x0.unsqueeze(1), loc.shape[1]
         segments = self.clear_segments
-        for _ in range(iterations):
+        all_loc, rows = loc, None
+        for iteration in range(iterations):
             full = self.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
             if segments:  # read the subgoals and the segments' midpoints in one go
@@ -411,8 +412,15 @@ class PlanningPolicy(TensorDictModuleBase):
                 points = plan
             read = _sample_at(field, points, lo, hi)                                 # [B, T or 2T, 3]
             shortfall = torch.relu(clearance - read[..., :1])
-            if not bool(shortfall.any()):  # every plan is clear: done (the common case once trained)
+            active = shortfall.flatten(1).any(dim=1)
+            if not bool(active.any()):  # every plan is clear: done (the common case once trained)
                 break
+            if iteration == 0 and not bool(active.all()) and field.shape[0] in (1, x0.shape[0]):
+                # go on with the plans that need it (rows stay grouped: one map, or one map per row)
+                rows = active.nonzero().squeeze(-1)
+                field = field if field.shape[0] == 1 else field[rows]
+                x0, loc, lo, hi = x0[rows], loc[rows], lo[rows], hi[rows]
+                plan, read, shortfall, start = plan[rows], read[rows], shortfall[rows], start[rows]
             push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
             target = plan + push[:, :t]
             if segments:  # a short midpoint moves both ends of its segment (g_0 = x0 stays)
@@ -429,7 +437,11 @@ class PlanningPolicy(TensorDictModuleBase):
                     deviation = (target - previous).clamp(-limit, limit)
                     previous = torch.cat([start, start + deviation[:, :-1].cumsum(dim=1)], dim=1)
             loc = torch.atanh(deviation / self.delta_g)
-        return loc
+        if rows is None:
+            return loc
+        out = all_loc.clone()
+        out[rows] = loc
+        return out
 
     def _check_inputs(self, mask, extent, x0):
         b = x0.shape[0]
