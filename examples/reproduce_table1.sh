@@ -4,6 +4,7 @@
 #   2. the random-goal controller (task independent, trained once): dscrl train --mode unaligned
 #   3. two-stage alignment from that pair, evaluated before (w.o.) and after (w.) on 1,000 held-out episodes.
 # Usage: bash examples/reproduce_table1.sh [out_dir]   (results in <out_dir>/<task>/results.json and table.md)
+# CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration (docs/results.md).
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -11,8 +12,7 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-6000000}" --collision-penalty 0.5 --random-goal-clearance 0.12 \
-    --out-dir "$OUT/controller"
+    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 0.5 --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do
@@ -23,7 +23,7 @@ for task in $TASKS; do
   dscrl train --task "$task" --mode two-stage --loss stl \
     --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
     --control-checkpoint "$OUT/controller/control_random_goals.pt" \
-    --iterations "${ITERATIONS:-60}" --control-batches 2 --planner-updates 2 --planner-batch 128 \
+    --iterations "${ITERATIONS:-60}" --control-batches "${CONTROL_BATCHES:-2}" --planner-updates 2 --planner-batch 128 \
     --collision-penalty 0.5 \
     --out-dir "$OUT/$task"
 done
