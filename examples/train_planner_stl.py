@@ -266,13 +266,13 @@ def main(cfg: Config) -> dict:
 
     # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
     rho, plans = satisfaction(planner, task, test_pool, embed["test"])
-    clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
+    worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
               "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
               # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
-              "test_fail_obstacle": (clearance <= 0).float().mean().item(),
-              "test_fail_regions_only": ((rho <= 0) & (clearance > 0)).float().mean().item(),
+              "test_fail_obstacle": (worst_clearance <= 0).float().mean().item(),
+              "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),
               "val_best": best, "total_wall_s": round(time.perf_counter() - t_script, 1),
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)

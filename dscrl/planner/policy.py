@@ -394,7 +394,8 @@ class PlanningPolicy(TensorDictModuleBase):
         ``delta_g tanh(loc'_t) = clip(target_t - g'_{t-1})``: where a move needs more than the bound
         allows, the subgoal falls short and the next deviation catches up, so the clip does not shift
         the rest of the plan (``tracking_passes`` Jacobi sweeps of that recursion, each exact one step
-        further past a clip). With ``clear_segments`` a short midpoint moves both ends of its segment. A subgoal deep inside an obstacle is beyond repair by small moves.
+        further past a clip). With ``clear_segments`` a short midpoint moves both ends of its
+        segment. A subgoal deep inside an obstacle is beyond repair by small moves.
         ``field`` is ``[M, 3, H, W]``: the M maps' signed distances and slopes (rows of ``x0`` grouped
         map-major). The moves are smooth in the plan away from the band's edge, so phi's gradient
         flows through them.
