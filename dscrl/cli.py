@@ -46,20 +46,17 @@ def _eval(argv):
 
     from dscrl.eval import EvalResult, format_table, run_episodes, summarize
     from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
-    from dscrl.planner import make_control_modules
-    from dscrl.recipes.colearn import Config, make_env, make_planner
+    from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
-    cfg = Config(**state["config"])
+    cfg = config_from_checkpoint(state)
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
     env = make_env(cfg, pool, args.episodes, seed=args.seed)
     planner = make_planner(cfg, task)
-    actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
-    with torch.no_grad():
-        actor(env.reset())
+    actor, _ = make_controller(cfg, env)
     planner.load_state_dict(state["planner"])
     actor.load_state_dict(state["actor"])
 

@@ -89,6 +89,18 @@ def test_the_env_is_fed_the_current_subgoal(pool):
     td = env.reset()
     torch.testing.assert_close(td["goal"], td["position"] + torch.tensor([0.05, 0.0]))
     torch.testing.assert_close(td["goal_obs"], env.base_env.relative_goal(td["goal"]))
+    # the subgoal after the current one, in the robot frame
+    torch.testing.assert_close(td["next_goal_obs"], env.base_env.relative_goal(td["position"] + torch.tensor([0.1, 0.0])))
+
+
+def test_the_next_subgoal_repeats_the_last_one_at_the_end_of_the_plan(pool):
+    # Every subgoal is x0: the robot advances one per step; at the last subgoal "next" is that one.
+    env = TransformedEnv(make_env(pool), PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), subgoal_budget=50))
+    td = env.rollout(HORIZON, zero_action_policy(), break_when_any_done=False)
+    last = td["next"][:, HORIZON - 2]  # the step whose next subgoal index is HORIZON
+    assert (last["subgoal_index"] == HORIZON).all()
+    torch.testing.assert_close(last["next_goal_obs"], last["goal_obs"])
+    assert "next_goal_obs" in env.observation_spec.keys()
 
 
 def test_budget_must_be_positive():

@@ -277,6 +277,37 @@ def test_control_modules_feed_clip_ppo_loss():
         make_control_modules(0, spec)
 
 
+def test_control_modules_read_the_next_subgoal_and_the_near_range_lidar():
+    from torchrl.data import Bounded
+
+    from dscrl.planner.control import NearRangeLidar
+
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    actor, critic = make_control_modules(40, spec, next_goal_key="next_goal_obs", lidar=(slice(4, 40), 3.5),
+                                         near_range=0.5)
+    assert "next_goal_obs" in actor.in_keys and "next_goal_obs" in critic.in_keys
+    td = TensorDict({"observation": torch.rand(3, 40), "goal_obs": torch.randn(3, 2),
+                     "next_goal_obs": torch.randn(3, 2)}, [3])
+    with torch.no_grad():
+        actor(td)
+        critic(td)
+        moved = td.clone()
+        moved["next_goal_obs"] = moved["next_goal_obs"] + 1.0
+        # the next subgoal changes the value (the network reads it)
+        assert not torch.allclose(critic(moved)["state_value"], td["state_value"])
+    # the feature: 1 at the sensor, 0 from near_range on, linear in between
+    features = NearRangeLidar(slice(1, 4), max_range=3.5, near_range=0.5)
+    observation = torch.tensor([[9.0, 0.0, 0.25 / 3.5, 1.0]])
+    out = features(observation)
+    assert out.shape == (1, 7) and features.extra_features(4) == 3
+    torch.testing.assert_close(out[0, 4:], torch.tensor([1.0, 0.5, 0.0]))
+    torch.testing.assert_close(out[0, :4], observation[0])
+    with pytest.raises(ValueError, match="lidar"):
+        make_control_modules(40, spec, near_range=0.5)
+    with pytest.raises(ValueError, match="near_range"):
+        NearRangeLidar(slice(0, 2), 3.5, 0.0)
+
+
 def test_grouped_embedding_matches_per_row_encoding(encoder):
     planner = make_planner(encoder, 10)
     td = batch(4)

@@ -42,3 +42,24 @@ def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_pa
         assert torch.allclose(torch.as_tensor(value, dtype=torch.float64), pid[name].double())
     assert second["iteration"] == 2
     assert second["frames"] > first["frames"]
+
+
+def test_a_controller_with_the_next_subgoal_and_near_range_lidar_trains_and_reloads(tmp_path):
+    from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env
+    from dscrl.maps import LayoutGenerator, MapPool
+
+    args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-lookahead", "--control-near-range", "0.5",
+                   "--out-dir", str(tmp_path)]
+    report = main(parse_config(args))
+    assert report["iteration"] == 1
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    cfg = config_from_checkpoint(state)
+    assert cfg.control_lookahead and cfg.control_near_range == 0.5
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=2, resolution=64, seed=0, progress=False)
+    actor, _ = make_controller(cfg, make_env(cfg, pool, 2, seed=0))
+    actor.load_state_dict(state["actor"])  # same inputs, same shapes
+    assert "next_goal_obs" in actor.in_keys
+    # a checkpoint written before these options existed is read with the values it was trained with
+    del state["config"]["control_lookahead"], state["config"]["control_near_range"]
+    old = config_from_checkpoint(state)
+    assert not old.control_lookahead and old.control_near_range == 0.0

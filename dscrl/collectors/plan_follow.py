@@ -5,9 +5,10 @@ control policy follows it in a batched env. This module owns that loop and nothi
 
 * :class:`PlanFollowTransform` is a torchrl :class:`~torchrl.envs.Transform`. At every (partial)
   reset it asks the planner for a plan on the robots' new maps and starts, feeds the current
-  subgoal to the env as its ``"goal"``, advances to the next subgoal on ``"goal_reached"``, ends an
-  episode when the last subgoal is reached (terminated), when a subgoal's step budget runs out
-  (truncated) or on a collision, and writes one plan-level record per finished episode.
+  subgoal to the env as its ``"goal"`` (and the one after it, ``"next_goal_obs"``, in the robot
+  frame), advances to the next subgoal on ``"goal_reached"``, ends an episode when the last
+  subgoal is reached (terminated), when a subgoal's step budget runs out (truncated) or on a
+  collision, and writes one plan-level record per finished episode.
 * :class:`PlanFollowCollector` runs that transformed env under torchrl's
   :class:`~torchrl.collectors.Collector` and yields, per batch, the control transitions (what PPO
   trains on) and the plan-level records of the episodes that ended in the batch (what the planner
@@ -145,6 +146,7 @@ class PlanFollowTransform(Transform):
         observation_spec["subgoal_index"] = Unbounded(
             shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
         )
+        observation_spec["next_goal_obs"] = observation_spec["goal_obs"].clone()
         return observation_spec
 
     # ------------------------------------------------------------ env hooks
@@ -228,16 +230,19 @@ class PlanFollowTransform(Transform):
         self._feed_subgoal(tensordict_reset)
         return tensordict_reset
 
-    def _current_subgoal(self) -> torch.Tensor:
+    def _current_subgoal(self, ahead: int = 0) -> torch.Tensor:
+        """The current subgoal of every robot (``ahead=1``: the one after it; the last repeats)."""
         state = self._state
         horizon = state["plan"].shape[1] - 1
-        index = state["subgoal_index"].clamp(max=horizon)
+        index = (state["subgoal_index"] + ahead).clamp(max=horizon)
         return state["plan"].gather(1, index.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
 
     def _feed_subgoal(self, tensordict: TensorDictBase) -> None:
         goal = self._current_subgoal()
+        relative_goal = self.parent.base_env.relative_goal
         tensordict.set("goal", goal)
-        tensordict.set("goal_obs", self.parent.base_env.relative_goal(goal).to(tensordict.device))
+        tensordict.set("goal_obs", relative_goal(goal).to(tensordict.device))
+        tensordict.set("next_goal_obs", relative_goal(self._current_subgoal(ahead=1)).to(tensordict.device))
         tensordict.set("subgoal_index", self._state["subgoal_index"].clone())
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -561,6 +561,11 @@ class DoggoEnv(EnvBase):
         finally:
             renderer.close()
 
+    @property
+    def lidar_block(self) -> tuple[slice, float]:
+        """Where the LiDAR ranges sit in ``"observation"`` and the range that normalises them (metres)."""
+        return OBSERVATION_BLOCKS["lidar"], self.lidar_max_range
+
     def lidar_ranges(self) -> torch.Tensor:
         """``[N, 16]`` LiDAR ranges in metres (the observation's last block times ``lidar_max_range``)."""
         lidar = self._observation[:, OBSERVATION_BLOCKS["lidar"]] * self.lidar_max_range

@@ -276,6 +276,11 @@ class TurtleBotEnv(EnvBase):
         )
         return torch.minimum(inside, wall)
 
+    @property
+    def lidar_block(self) -> tuple[slice, float]:
+        """Where the LiDAR ranges sit in ``"observation"`` and the range that normalises them (metres)."""
+        return slice(OBSERVATION_POSE_DIM, OBSERVATION_POSE_DIM + self.num_beams), self.max_range
+
     def lidar_ranges(self, pose: torch.Tensor | None = None) -> torch.Tensor:
         """Noise-free LiDAR ranges ``[N, num_beams]`` in metres; beam ``k`` at ``theta + 2 pi k / num_beams``."""
         pose = self.pose if pose is None else pose

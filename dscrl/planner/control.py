@@ -4,7 +4,9 @@ Owns :func:`make_control_modules`: the actor (torchrl ``ProbabilisticActor`` wit
 bounded by the env's action spec) and the critic (``ValueOperator``), both reading the robot
 observation and the goal relative to the robot (``"observation"``, ``"goal_obs"``), ready for
 torchrl's ``ClipPPOLoss`` trained on the control reward (eq. 10) towards the objective (eq. 11-12).
-The reward and the training loop are not here.
+Two options beyond the paper's inputs: the subgoal after the current one (``"next_goal_obs"``,
+written by the plan-following transform) and a near-range LiDAR feature
+(:class:`NearRangeLidar`). The reward and the training loop are not here.
 """
 
 from __future__ import annotations
@@ -14,26 +16,56 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
-__all__ = ["make_control_modules", "GoalConditionedMLP"]
+__all__ = ["make_control_modules", "GoalConditionedMLP", "NearRangeLidar"]
+
+
+class NearRangeLidar(nn.Module):
+    """Appends ``1 - min(r, near_range) / near_range`` per LiDAR beam to the observation.
+
+    The paper's observation normalises the ranges by the LiDAR's maximum range (3.5 m on the
+    TurtleBot3), so the last centimetres before a contact move an input by ~0.003; this feature
+    spans [0, 1] over the first ``near_range`` metres (1 at the sensor, 0 from ``near_range`` on).
+
+    Args:
+        lidar_slice: where the normalised ranges sit in the observation's last dimension.
+        max_range: the range that normalised them (metres).
+        near_range: the distance the feature covers (metres).
+    """
+
+    def __init__(self, lidar_slice: slice, max_range: float, near_range: float = 0.5):
+        super().__init__()
+        if not (max_range > 0 and near_range > 0):
+            raise ValueError(f"max_range and near_range must be > 0 metres, got {max_range!r}, {near_range!r}")
+        self.lidar_slice, self.max_range, self.near_range = lidar_slice, float(max_range), float(near_range)
+
+    def extra_features(self, observation_dim: int) -> int:
+        """How many features it appends to an observation of ``observation_dim``."""
+        return len(range(observation_dim)[self.lidar_slice])
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        ranges = observation[..., self.lidar_slice] * self.max_range
+        return torch.cat([observation, 1.0 - ranges.clamp(0.0, self.near_range) / self.near_range], dim=-1)
 
 
 class GoalConditionedMLP(nn.Module):
-    """``MLP(concat(observation, goal))``: a goal-conditioned network (universal value function)."""
+    """``MLP(concat(features(observation), goal, ...))``: a goal-conditioned network (universal value function)."""
 
     def __init__(self, in_features: int, out_features: int, num_cells=(256, 256), activation=nn.Tanh,
-                 output_module: nn.Module | None = None):
+                 output_module: nn.Module | None = None, features: nn.Module | None = None):
         super().__init__()
         self.mlp = MLP(in_features=in_features, out_features=out_features, num_cells=list(num_cells),
                        activation_class=activation)
         self.output_module = output_module if output_module is not None else nn.Identity()
+        self.features = features if features is not None else nn.Identity()
 
-    def forward(self, observation: torch.Tensor, goal: torch.Tensor):
-        return self.output_module(self.mlp(torch.cat([observation, goal], dim=-1)))
+    def forward(self, observation: torch.Tensor, *goals: torch.Tensor):
+        return self.output_module(self.mlp(torch.cat([self.features(observation), *goals], dim=-1)))
 
 
 def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs", observation_key="observation",
                          goal_dim: int = 2, num_cells=(256, 256), activation=nn.Tanh,
-                         scale_lb: float = 1e-4):
+                         scale_lb: float = 1e-4, next_goal_key: str | None = None,
+                         lidar: tuple[slice, float] | None = None, near_range: float = 0.0):
     """Build the goal-conditioned actor and critic of the control policy (section 4-B).
 
     Args:
@@ -43,6 +75,12 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
         goal_key, observation_key: the tensordict keys read by both modules.
         goal_dim: size of the goal entry (2: relative (x, y) in the robot frame).
         num_cells, activation: hidden layers of both MLPs.
+        next_goal_key: also read the subgoal after the current one (``"next_goal_obs"``, same
+            size as the goal), so the policy can turn towards where it goes next; ``None``: the
+            paper's current subgoal only.
+        lidar, near_range: ``(slice, max_range)`` of the normalised LiDAR ranges in the
+            observation (``env.lidar_block``); with ``near_range > 0`` both networks also see
+            :class:`NearRangeLidar` of them.
 
     Returns:
         ``(actor, critic)``: a ``ProbabilisticActor`` writing ``"action"`` and ``"action_log_prob"``
@@ -62,11 +100,17 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
     if shape is None or len(shape) < 1 or not hasattr(action_spec, "space") or not hasattr(action_spec.space, "low"):
         raise ValueError(f"action_spec must be a bounded torchrl spec (e.g. Bounded), got {action_spec!r}")
     action_dim = int(shape[-1])
-    in_keys = [observation_key, goal_key]
-    in_features = int(observation_dim) + int(goal_dim)
+    in_keys = [observation_key, goal_key] + ([next_goal_key] if next_goal_key else [])
+    in_features = int(observation_dim) + int(goal_dim) * (len(in_keys) - 1)
+    features = None
+    if near_range:
+        if lidar is None:
+            raise ValueError("near_range needs lidar=(slice, max_range): where the observation's LiDAR ranges are")
+        features = NearRangeLidar(lidar[0], lidar[1], near_range)
+        in_features += features.extra_features(int(observation_dim))
 
     policy_net = GoalConditionedMLP(in_features, 2 * action_dim, num_cells, activation,
-                                    output_module=NormalParamExtractor(scale_lb=scale_lb))
+                                    output_module=NormalParamExtractor(scale_lb=scale_lb), features=features)
     actor = ProbabilisticActor(
         module=TensorDictModule(policy_net, in_keys=in_keys, out_keys=["loc", "scale"]),
         spec=action_spec,
@@ -75,5 +119,5 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
         return_log_prob=True,
     )
-    critic = ValueOperator(GoalConditionedMLP(in_features, 1, num_cells, activation), in_keys=in_keys)
+    critic = ValueOperator(GoalConditionedMLP(in_features, 1, num_cells, activation, features=features), in_keys=in_keys)
     return actor, critic

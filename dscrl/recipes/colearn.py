@@ -70,6 +70,9 @@ class Config:
     num_envs: int = 256
     subgoal_budget: int = 40
     collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
+    # control policy inputs beyond the paper's (observation, current subgoal)
+    control_lookahead: bool = False  # the controller also sees the subgoal after the current one
+    control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
     # pre-training (two-stage / unaligned)
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
@@ -106,6 +109,15 @@ class Config:
     plot_episodes: int = 8
 
 
+# Values of options added after a checkpoint was written: what those runs used.
+_OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0}
+
+
+def config_from_checkpoint(state: dict) -> Config:
+    """The :class:`Config` a checkpoint was trained with (options it predates get the values it used)."""
+    return Config(**{**_OPTIONS_BEFORE_THEY_EXISTED, **state["config"]})
+
+
 def parse_config(argv=None) -> Config:
     parser = argparse.ArgumentParser(
         prog="dscrl train",
@@ -134,6 +146,13 @@ def make_planner(cfg: Config, task) -> PlanningPolicy:
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
                           init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments)
+
+
+def make_controller(cfg: Config, env):
+    """The goal-conditioned actor and critic (section 4-B) for ``env``, with the inputs ``cfg`` asks for."""
+    return make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec,
+                                next_goal_key="next_goal_obs" if cfg.control_lookahead else None,
+                                lidar=env.lidar_block, near_range=cfg.control_near_range)
 
 
 def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
@@ -186,13 +205,8 @@ def main(cfg: Config) -> dict:
         return task.robustness(plan, SignedDistanceField.from_field(sdf_field, extent), semantics="exact")
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
-    observation_dim = env.observation_spec["observation"].shape[-1]
     planner = make_planner(cfg, task)
-    actor, critic = make_control_modules(observation_dim, env.action_spec)
-    with torch.no_grad():  # materialise lazy shapes
-        probe = env.reset()
-        actor(probe)
-        critic(probe)
+    actor, critic = make_controller(cfg, env)
 
     ppo = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                       normalize_advantage=True)
