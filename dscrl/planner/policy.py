@@ -196,7 +196,7 @@ class PlanningPolicy(TensorDictModuleBase):
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
-                 clearance_iterations: int = 8, clear_segments: bool = False):
+                 clearance_iterations: int = 32, clear_segments: bool = False):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -385,7 +385,8 @@ class PlanningPolicy(TensorDictModuleBase):
         return torch.cat([_sample_at(image, points, lo, hi) for image in (features, clearance)], dim=-1)
 
     def project_clear(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, lo: torch.Tensor,
-                      hi: torch.Tensor, clearance: float, iterations: int = 8, tracking_passes: int = 4) -> torch.Tensor:
+                      hi: torch.Tensor, clearance: float, iterations: int = 32, tracking_passes: int = 4,
+                      patience: int = 8) -> torch.Tensor:
         """``loc`` whose deterministic plan keeps ``clearance`` metres of SDF at every subgoal ``g_1..g_T``.
 
         Each iteration moves every subgoal with ``sdf(g_t) < clearance`` along the SDF's gradient by
@@ -395,7 +396,9 @@ class PlanningPolicy(TensorDictModuleBase):
         allows, the subgoal falls short and the next deviation catches up, so the clip does not shift
         the rest of the plan (``tracking_passes`` Jacobi sweeps of that recursion, each exact one step
         further past a clip). With ``clear_segments`` a short midpoint moves both ends of its
-        segment. A subgoal deep inside an obstacle is beyond repair by small moves.
+        segment. A plan leaves the loop once it is clear, or once its total shortfall has not
+        shrunk by 1% in ``patience`` passes: a subgoal deep inside an obstacle is beyond repair by
+        small moves, and would otherwise cost every pass.
         ``field`` is ``[M, 3, H, W]``: the M maps' signed distances and slopes (rows of ``x0`` grouped
         map-major). The moves are smooth in the plan away from the band's edge, so phi's gradient
         flows through them.
@@ -403,7 +406,9 @@ class PlanningPolicy(TensorDictModuleBase):
         limit = self.delta_g * (1.0 - 1e-3)   # atanh's slope stays <= 500 at the bound
         start, t = x0.unsqueeze(1), loc.shape[1]
         segments = self.clear_segments
-        all_loc, rows = loc, None
+        out, rows, best, stalls = loc, None, None, None
+        # rows can be set aside when they stay grouped: one map for all, or one map per row
+        separable = field.shape[0] in (1, x0.shape[0])
         for iteration in range(iterations):
             full = self.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
@@ -413,15 +418,30 @@ class PlanningPolicy(TensorDictModuleBase):
                 points = plan
             read = _sample_at(field, points, lo, hi)                                 # [B, T or 2T, 3]
             shortfall = torch.relu(clearance - read[..., :1])
-            active = shortfall.flatten(1).any(dim=1)
-            if not bool(active.any()):  # every plan is clear: done (the common case once trained)
+            total = shortfall.flatten(1).sum(dim=1)
+            # a plan goes on while it is short of clearance and its shortfall still shrinks: one
+            # whose best shortfall has not improved in `patience` passes (a subgoal deep inside an
+            # obstacle) is set aside, so it costs a few passes, not all of them
+            if best is None:
+                best, stalls = total, torch.zeros_like(total)
+            else:
+                improved = total < 0.99 * best
+                best = torch.where(improved, total, best)
+                stalls = torch.where(improved, torch.zeros_like(stalls), stalls + 1)
+            active = (total > 0) & (stalls < patience)
+            if not bool(active.any()):  # every plan is clear or stalled: done
                 break
-            if iteration == 0 and not bool(active.all()) and field.shape[0] in (1, x0.shape[0]):
-                # go on with the plans that need it (rows stay grouped: one map, or one map per row)
-                rows = active.nonzero().squeeze(-1)
-                field = field if field.shape[0] == 1 else field[rows]
-                x0, loc, lo, hi = x0[rows], loc[rows], lo[rows], hi[rows]
-                plan, read, shortfall, start = plan[rows], read[rows], shortfall[rows], start[rows]
+            if separable and not bool(active.all()):
+                # set the finished rows aside and go on with the others
+                if rows is None:
+                    out, rows = loc.clone(), torch.arange(x0.shape[0], device=loc.device)
+                keep = active.nonzero().squeeze(-1)
+                out[rows] = loc
+                rows = rows[keep]
+                field = field if field.shape[0] == 1 else field[keep]
+                x0, loc, lo, hi, start = x0[keep], loc[keep], lo[keep], hi[keep], start[keep]
+                plan, read, shortfall = plan[keep], read[keep], shortfall[keep]
+                best, stalls = best[keep], stalls[keep]
             push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
             target = plan + push[:, :t]
             if segments:  # a short midpoint moves both ends of its segment (g_0 = x0 stays)
@@ -440,7 +460,6 @@ class PlanningPolicy(TensorDictModuleBase):
             loc = torch.atanh(deviation / self.delta_g)
         if rows is None:
             return loc
-        out = all_loc.clone()
         out[rows] = loc
         return out
 
