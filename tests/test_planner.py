@@ -381,6 +381,39 @@ def test_min_clearance_moves_subgoals_out_of_the_obstacle_band_and_keeps_the_ste
     torch.testing.assert_close(plan_clear[:, 1:][far], plan_free[:, 1:][far], atol=2e-3, rtol=0)
 
 
+def test_clear_segments_keeps_the_inside_of_a_segment_off_a_corner():
+    from dscrl.maps import SignedDistanceField
+
+    mask = _square_map()                                  # the square spans +-0.343 m
+    x0 = torch.tensor([[-0.4, 1.1]])
+    kwargs = dict(horizon=3, delta_g=0.4, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
+    subgoals_only = PlanningPolicy(**kwargs, min_clearance=0.12)
+    segments = PlanningPolicy(**kwargs, min_clearance=0.12, clear_segments=3)
+    segments.load_state_dict(subgoals_only.state_dict())
+    with torch.no_grad():  # steps of (0.3, -0.3): subgoals at (0.2, 0.5) and (0.5, 0.2) jump the corner
+        for planner in (subgoals_only, segments):
+            planner.head.bias.view(-1, 4)[:, 0] = math.atanh(0.75)
+            planner.head.bias.view(-1, 4)[:, 1] = -math.atanh(0.75)
+            planner.head.weight.zero_()
+            if planner.refine:
+                planner.refine_head.weight.zero_()
+                planner.refine_head.bias.zero_()
+    exact = SignedDistanceField(mask[0], EXTENT)
+
+    def along(plan):  # exact SDF at 21 points of every segment
+        t = torch.linspace(0, 1, 21).view(1, -1, 1)
+        points = plan[0, :-1].unsqueeze(1) + t * (plan[0, 1:] - plan[0, :-1]).unsqueeze(1)
+        return exact(points.reshape(-1, 2))
+
+    plain, cleared = subgoals_only.plan(mask, EXTENT[None], x0), segments.plan(mask, EXTENT[None], x0)
+    assert float(exact(plain[0, 1:]).min()) > 0.12 and float(along(plain).min()) < 0.03  # clear subgoals, a clipped corner
+    assert float(along(cleared).min()) > 0.09           # K = 3 inside points: the segment keeps off the corner
+    torch.testing.assert_close(cleared[:, 0], x0)
+    assert float((cleared[:, 1:] - cleared[:, :-1]).abs().max()) <= 0.4 + 1e-5
+    with pytest.raises(ValueError, match="clear_segments"):
+        PlanningPolicy(**kwargs, clear_segments=-1)
+
+
 def test_min_clearance_passes_gradients_and_rejects_bad_values():
     kwargs = dict(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
     planner = PlanningPolicy(**kwargs, min_clearance=0.12)

@@ -161,8 +161,9 @@ class PlanningPolicy(TensorDictModuleBase):
             :meth:`evaluate` use the unprojected distribution, so training (phi ascent, policy
             gradients) is unchanged; running the projection inside training made the phi ascent
             unstable (the atanh at the bound).
-        clear_segments: with ``min_clearance``, the midpoint of every segment ``g_{t-1} g_t`` keeps
-            it too (a robot driving straight between two clear subgoals can still clip a corner).
+        clear_segments: with ``min_clearance``, ``K`` evenly spaced points inside every segment
+            ``g_{t-1} g_t`` keep it too (``True``: the midpoint, ``K = 1``): a robot driving
+            straight between two clear subgoals can still clip a corner.
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -196,7 +197,7 @@ class PlanningPolicy(TensorDictModuleBase):
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
-                 clearance_iterations: int = 32, clear_segments: bool = False):
+                 clearance_iterations: int = 32, clear_segments: bool | int = False):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -249,7 +250,9 @@ class PlanningPolicy(TensorDictModuleBase):
             raise ValueError(f"clearance_iterations must be >= 1, got {clearance_iterations!r}")
         self.min_clearance = None if min_clearance is None else float(min_clearance)
         self.clearance_iterations = int(clearance_iterations)
-        self.clear_segments = bool(clear_segments)
+        if int(clear_segments) != clear_segments or clear_segments < 0:
+            raise ValueError(f"clear_segments must be a bool or a number of points >= 0, got {clear_segments!r}")
+        self.clear_segments = int(clear_segments)
         self.hparams["clear_segments"] = self.clear_segments
         self.hparams["min_clearance"] = self.min_clearance
         self.hparams["clearance_iterations"] = self.clearance_iterations
@@ -395,8 +398,8 @@ class PlanningPolicy(TensorDictModuleBase):
         ``delta_g tanh(loc'_t) = clip(target_t - g'_{t-1})``: where a move needs more than the bound
         allows, the subgoal falls short and the next deviation catches up, so the clip does not shift
         the rest of the plan (``tracking_passes`` Jacobi sweeps of that recursion, each exact one step
-        further past a clip). With ``clear_segments`` a short midpoint moves both ends of its
-        segment. A plan leaves the loop once it is clear, or once its total shortfall has not
+        further past a clip). With ``clear_segments`` the shortest point inside a segment moves
+        both ends of it. A plan leaves the loop once it is clear, or once its total shortfall has not
         shrunk by 1% in ``patience`` passes: a subgoal deep inside an obstacle is beyond repair by
         small moves, and would otherwise cost every pass.
         ``field`` is ``[M, 3, H, W]``: the M maps' signed distances and slopes (rows of ``x0`` grouped
@@ -406,14 +409,17 @@ class PlanningPolicy(TensorDictModuleBase):
         limit = self.delta_g * (1.0 - 1e-3)   # atanh's slope stays <= 500 at the bound
         start, t = x0.unsqueeze(1), loc.shape[1]
         segments = self.clear_segments
+        fractions = torch.arange(1, segments + 1, dtype=loc.dtype, device=loc.device) / (segments + 1)
         out, rows, best, stalls = loc, None, None, None
         # rows can be set aside when they stay grouped: one map for all, or one map per row
         separable = field.shape[0] in (1, x0.shape[0])
         for iteration in range(iterations):
             full = self.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
-            if segments:  # read the subgoals and the segments' midpoints in one go
-                points = torch.cat([plan, 0.5 * (full[:, 1:] + full[:, :-1])], dim=1)
+            if segments:  # read the subgoals and the points inside the segments in one go
+                step = (full[:, 1:] - full[:, :-1]).unsqueeze(2)                       # [B, T, 1, 2]
+                inside = full[:, :-1].unsqueeze(2) + fractions.view(1, 1, -1, 1) * step  # [B, T, K, 2]
+                points = torch.cat([plan, inside.flatten(1, 2)], dim=1)
             else:
                 points = plan
             read = _sample_at(field, points, lo, hi)                                 # [B, T or 2T, 3]
@@ -444,8 +450,10 @@ class PlanningPolicy(TensorDictModuleBase):
                 best, stalls = best[keep], stalls[keep]
             push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
             target = plan + push[:, :t]
-            if segments:  # a short midpoint moves both ends of its segment (g_0 = x0 stays)
-                mid = push[:, t:]
+            if segments:  # a segment's shortest inside point moves both its ends (g_0 = x0 stays)
+                inside_push = push[:, t:].unflatten(1, (t, segments))                  # [B, T, K, 2]
+                worst = shortfall[:, t:, 0].unflatten(1, (t, segments)).argmax(-1)   # [B, T]
+                mid = inside_push.gather(2, worst[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
                 target = target + mid + F.pad(mid[:, 1:], (0, 0, 0, 1))
             deviation = target - torch.cat([start, target[:, :-1]], dim=1)
             if bool((deviation.abs() > limit).any()):  # some move needs more than eq. 6's bound

@@ -65,9 +65,10 @@ class Config:
     horizon: int = 0  # 0: the task's default
     delta_g: float = 0.2
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
-    plan_segments: bool = False  # ... and every segment's midpoint
+    plan_segments: int = 0  # ... and this many points inside every segment (1: the midpoint)
     # envs
     num_envs: int = 256
+    goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
     subgoal_budget: int = 40
     collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
     # control policy inputs beyond the paper's (observation, current subgoal)
@@ -142,7 +143,7 @@ def parse_config(argv=None) -> Config:
 def make_planner(cfg: Config, task) -> PlanningPolicy:
     """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder; its
     deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal (and
-    segment midpoint with ``cfg.plan_segments``)."""
+    ``cfg.plan_segments`` points inside every segment)."""
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
                           init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments)
@@ -162,8 +163,9 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
+    radius = {"goal_radius": cfg.goal_radius} if cfg.goal_radius > 0 else {}
     return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
-               include_map=False, seed=seed, device=cfg.device)
+               include_map=False, seed=seed, device=cfg.device, **radius)
 
 
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
