@@ -153,3 +153,25 @@ def test_collision_penalty_is_charged_on_the_collision_step_only(pool):
     torch.testing.assert_close(penalised["next", "reward"], plain["next", "reward"] - 2.5 * collided.float())
     with pytest.raises(ValueError, match="collision_penalty"):
         PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), collision_penalty=-1.0)
+
+
+def test_deployed_plans_are_the_planners_deterministic_ones_and_records_say_so(pool):
+    from dscrl.planner import MapEncoder, PlanningPolicy
+
+    torch.manual_seed(0)
+    planner = PlanningPolicy(horizon=HORIZON, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
+    collector = PlanFollowCollector(make_env(pool), planner, zero_action_policy(), frames_per_batch=NUM_ENVS * 4,
+                                    total_frames=-1, subgoal_budget=1)
+    transform = collector.transform
+    batches = iter(collector)
+    _, sampled = next(batches)                       # the collector's exploration mode: sampled plans
+    assert sampled is not None and sampled["plan_sampled"].all()
+    transform.deployed_plans = True
+    next(batches)                                    # episodes planned from here on are deterministic
+    _, deployed = next(batches)
+    collector.shutdown()
+    deployed = deployed[~deployed["plan_sampled"]]
+    assert deployed.batch_size[0] > 0 and (deployed["plan_noise"] == 0).all()
+    with torch.no_grad():
+        again = planner.plan(deployed["map", "mask"], deployed["map", "extent"], deployed["x0"])
+    torch.testing.assert_close(deployed["plan"], again, atol=1e-5, rtol=0)

@@ -44,11 +44,12 @@ def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_pa
     assert second["frames"] > first["frames"]
 
 
-def test_a_controller_with_the_next_subgoal_and_near_range_lidar_trains_and_reloads(tmp_path):
+def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deployed_plans_and_reloads(tmp_path):
     from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env
     from dscrl.maps import LayoutGenerator, MapPool
 
     args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-lookahead", "--control-near-range", "0.5",
+                   "--align-on-deployed-plans",
                    "--out-dir", str(tmp_path)]
     report = main(parse_config(args))
     assert report["iteration"] == 1

@@ -31,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, ExcludeTransform, Transform, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 MAP_KEYS = (("map", "mask"), ("map", "sdf"), ("map", "extent"))
 
@@ -112,6 +113,10 @@ class PlanFollowTransform(Transform):
             (default 0: eq. 10 alone). Eq. 10 rewards progress only, so a collision costs the
             controller just the progress it forgoes; a penalty teaches it to keep clear of
             obstacles near which the plan passes.
+        deployed_plans: plan with the planner's deterministic (deployed) mode instead of the
+            exploration mode in force (a collector samples). Settable between batches
+            (``transform.deployed_plans = True``); each record says which it got
+            (``"plan_sampled"``), since only sampled plans carry a policy-gradient signal.
 
     The base env must expose ``relative_goal(goal)`` and the keys of ``docs/architecture.md``,
     and should be built with ``terminate_on_goal=False``: reaching a subgoal is not the end of a
@@ -125,8 +130,10 @@ class PlanFollowTransform(Transform):
         robustness_fn: Callable | None = None,
         record: bool = True,
         collision_penalty: float = 0.0,
+        deployed_plans: bool = False,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
+        self.deployed_plans = bool(deployed_plans)
         if subgoal_budget < 1:
             raise ValueError(f"subgoal_budget must be a positive number of steps, got {subgoal_budget}")
         if not collision_penalty >= 0:
@@ -185,6 +192,9 @@ class PlanFollowTransform(Transform):
         if embedding is not None:
             planner_input.set(("map", "embedding"), embedding)
         with torch.no_grad():
+            if self.deployed_plans:
+                with set_exploration_type(ExplorationType.DETERMINISTIC):
+                    return self.planner(planner_input), maps
             return self.planner(planner_input), maps
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -201,6 +211,7 @@ class PlanFollowTransform(Transform):
                     "plan_noise": torch.zeros(num_envs, horizon, 2, device=device),
                     "plan_log_prob": torch.zeros(num_envs, device=device),
                     "robustness": torch.zeros(num_envs, device=device),
+                    "plan_sampled": torch.zeros(num_envs, dtype=torch.bool, device=device),
                     "x0": torch.zeros(num_envs, 2, device=device),
                     "map_index": torch.zeros(num_envs, dtype=torch.int64, device=device),
                     "subgoal_index": torch.ones(num_envs, dtype=torch.int64, device=device),
@@ -216,6 +227,8 @@ class PlanFollowTransform(Transform):
         state["plan_noise"][rows] = planned.get("plan_noise").to(device)
         state["plan_log_prob"][rows] = planned.get("plan_log_prob").to(device)
         state["x0"][rows] = plan[:, 0].to(device)
+        # a plan is a sample unless the noise that made it is zero (deterministic mode)
+        state["plan_sampled"][rows] = planned.get("plan_noise").flatten(1).abs().sum(1).to(device) > 0
         if "map_index" in tensordict_reset.keys():
             state["map_index"][rows] = tensordict_reset.get("map_index")[rows]
         if self.robustness_fn is not None:
@@ -297,6 +310,7 @@ class PlanFollowTransform(Transform):
                 "plan_noise": state["plan_noise"][rows],
                 "plan_log_prob": state["plan_log_prob"][rows],
                 "robustness": state["robustness"][rows],
+                "plan_sampled": state["plan_sampled"][rows],
                 "map_index": state["map_index"][rows],
                 "env_index": rows,
                 "reward_h": reward_h,

@@ -86,6 +86,7 @@ class Config:
     control_batches: int = 4  # PPO batches per control phase
     planner_updates: int = 2  # planner updates per planner phase
     planner_batch: int = 256  # plans per planner update
+    align_on_deployed_plans: bool = False  # the control phase follows the planner's deterministic (deployed) plans
     frames_per_batch: int = 256 * 64
     # PPO
     ppo_epochs: int = 4
@@ -323,6 +324,7 @@ def main(cfg: Config) -> dict:
         for iteration in progress:
             # control phase: the planner is frozen, PPO on goals drawn from its plans
             planner.eval()
+            collector.transform.deployed_plans = cfg.align_on_deployed_plans
             plan_stats = []
             for _ in range(cfg.control_batches):
                 control, records = next(batches)
@@ -332,13 +334,14 @@ def main(cfg: Config) -> dict:
                     plan_stats.append(records.select("success", "robustness", "reward_h"))
             # planner phase: the controller is frozen, the planner loss on the plans it follows
             planner.train()
+            collector.transform.deployed_plans = False  # policy gradients need sampled plans
             for _ in range(cfg.planner_updates):
                 pending = []
                 while sum(r.batch_size[0] for r in pending) < cfg.planner_batch:
                     control, records = next(batches)
                     counters["frames"] += control.numel()
-                    if records is not None:
-                        pending.append(records)
+                    if records is not None and records["plan_sampled"].any():
+                        pending.append(records[records["plan_sampled"]])
                 records = torch.cat(pending, 0)
                 plan_stats.append(records.select("success", "robustness", "reward_h"))
                 # r_h in units of the worst case, [-1, 0]: keeps the policy-gradient term on the
