@@ -422,7 +422,7 @@ class PlanningPolicy(TensorDictModuleBase):
                 points = torch.cat([plan, inside.flatten(1, 2)], dim=1)
             else:
                 points = plan
-            read = _sample_at(field, points, lo, hi)                                 # [B, T or 2T, 3]
+            read = _sample_at(field, points, lo, hi)                                 # [B, T (1 + K), 3]
             shortfall = torch.relu(clearance - read[..., :1])
             total = shortfall.flatten(1).sum(dim=1)
             # a plan goes on while it is short of clearance and its shortfall still shrinks: one
@@ -448,6 +448,8 @@ class PlanningPolicy(TensorDictModuleBase):
                 x0, loc, lo, hi, start = x0[keep], loc[keep], lo[keep], hi[keep], start[keep]
                 plan, read, shortfall = plan[keep], read[keep], shortfall[keep]
                 best, stalls = best[keep], stalls[keep]
+            elif not separable:  # rows on shared maps stay in the batch: the finished ones stop moving
+                shortfall = shortfall * active.view(-1, 1, 1)
             push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
             target = plan + push[:, :t]
             if segments:  # a segment's shortest inside point moves both its ends (g_0 = x0 stays)
