@@ -175,3 +175,17 @@ def test_deployed_plans_are_the_planners_deterministic_ones_and_records_say_so(p
     with torch.no_grad():
         again = planner.plan(deployed["map", "mask"], deployed["map", "extent"], deployed["x0"])
     torch.testing.assert_close(deployed["plan"], again, atol=1e-5, rtol=0)
+
+
+def test_a_stuck_penalty_is_charged_on_the_step_that_spends_the_budget(pool):
+    budget = 4
+    collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([1.0, 0.0]), zero_action_policy(),
+                                    frames_per_batch=NUM_ENVS * budget, total_frames=NUM_ENVS * budget,
+                                    subgoal_budget=budget, stuck_penalty=0.7)
+    control, _ = next(iter(collector))
+    collector.shutdown()
+    reward = control["next", "reward"].squeeze(-1)     # a robot standing still makes no progress: 0 per step
+    torch.testing.assert_close(reward[:, budget - 1], torch.full((NUM_ENVS,), -0.7))
+    torch.testing.assert_close(reward[:, : budget - 1], torch.zeros(NUM_ENVS, budget - 1))
+    with pytest.raises(ValueError, match="stuck_penalty"):
+        PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), stuck_penalty=-1.0)

@@ -113,6 +113,9 @@ class PlanFollowTransform(Transform):
             (default 0: eq. 10 alone). Eq. 10 rewards progress only, so a collision costs the
             controller just the progress it forgoes; a penalty teaches it to keep clear of
             obstacles near which the plan passes.
+        stuck_penalty: the same for a step that spends a subgoal's budget (default 0). With a
+            collision penalty alone, stalling near an obstacle until the budget runs out costs less
+            than trying to pass it; this makes both failures cost alike.
         deployed_plans: plan with the planner's deterministic (deployed) mode instead of the
             exploration mode in force (a collector samples). Settable between batches
             (``transform.deployed_plans = True``); each record says which it got
@@ -131,6 +134,7 @@ class PlanFollowTransform(Transform):
         record: bool = True,
         collision_penalty: float = 0.0,
         deployed_plans: bool = False,
+        stuck_penalty: float = 0.0,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
         self.deployed_plans = bool(deployed_plans)
@@ -138,7 +142,10 @@ class PlanFollowTransform(Transform):
             raise ValueError(f"subgoal_budget must be a positive number of steps, got {subgoal_budget}")
         if not collision_penalty >= 0:
             raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}")
+        if not stuck_penalty >= 0:
+            raise ValueError(f"stuck_penalty must be >= 0, got {stuck_penalty!r}")
         self.collision_penalty = float(collision_penalty)
+        self.stuck_penalty = float(stuck_penalty)
         self.planner = planner
         self.subgoal_budget = int(subgoal_budget)
         self.robustness_fn = robustness_fn
@@ -276,9 +283,11 @@ class PlanFollowTransform(Transform):
         finished = state["subgoal_index"] > horizon
         stuck = (state["subgoal_steps"] >= self.subgoal_budget) & ~finished
         collision = next_tensordict.get("collision").reshape(-1)
-        if self.collision_penalty:
+        if self.collision_penalty or self.stuck_penalty:
             reward = next_tensordict.get("reward")
-            next_tensordict.set("reward", reward - self.collision_penalty * collision.view(reward.shape).to(reward.dtype))
+            penalty = (self.collision_penalty * collision.to(reward.dtype)
+                       + self.stuck_penalty * (stuck & ~collision).to(reward.dtype))
+            next_tensordict.set("reward", reward - penalty.view(reward.shape))
         env_truncated = next_tensordict.get("truncated").reshape(-1)
         ended = finished | stuck | collision | env_truncated
 
@@ -369,10 +378,11 @@ class PlanFollowCollector:
         robustness_fn: Callable | None = None,
         exploration_type=None,
         collision_penalty: float = 0.0,
+        stuck_penalty: float = 0.0,
         **collector_kwargs,
     ):
         self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn,
-                                             collision_penalty=collision_penalty)
+                                             collision_penalty=collision_penalty, stuck_penalty=stuck_penalty)
         # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
         # the plan-level records carry each episode's map.
         has_maps = ("map", "mask") in env.observation_spec.keys(True)

@@ -71,6 +71,7 @@ class Config:
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
     subgoal_budget: int = 40
     collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
+    stuck_penalty: float = 0.0  # charged when a subgoal's budget runs out
     # control policy inputs beyond the paper's (observation, current subgoal)
     control_lookahead: bool = False  # the controller also sees the subgoal after the current one
     control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
@@ -293,7 +294,7 @@ def main(cfg: Config) -> dict:
             collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g, cfg.random_goal_clearance), actor,
                                             frames_per_batch=cfg.frames_per_batch,
                                             total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
-                                            collision_penalty=cfg.collision_penalty)
+                                            collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty)
             for batch, records in tqdm(collector, desc="control on random goals",
                                        total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
@@ -317,7 +318,7 @@ def main(cfg: Config) -> dict:
                 group["lr"] = cfg.lr_align
         collector = PlanFollowCollector(env, planner, actor, frames_per_batch=cfg.frames_per_batch,
                                         subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn,
-                                        collision_penalty=cfg.collision_penalty)
+                                        collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty)
         batches = iter(collector)
         reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
