@@ -4,7 +4,9 @@
 #   2. the random-goal controller (task independent, trained once): dscrl train --mode unaligned
 #   3. two-stage alignment from that pair, evaluated before (w.o.) and after (w.) on 1,000 held-out episodes.
 # Usage: bash examples/reproduce_table1.sh [out_dir]   (results in <out_dir>/<task>/results.json and table.md)
-# CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration (docs/results.md).
+# The controller reads the next subgoal and a near-range LiDAR feature (--control-lookahead --control-near-range 0.5);
+# alignment charges a stuck subgoal like a collision and trains the controller on the deployed plans (docs/results.md).
+# CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -12,7 +14,8 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 0.5 --out-dir "$OUT/controller"
+    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 2.0 \
+    --control-lookahead --control-near-range 0.5 --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do
@@ -24,7 +27,8 @@ for task in $TASKS; do
     --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
     --control-checkpoint "$OUT/controller/control_random_goals.pt" \
     --iterations "${ITERATIONS:-60}" --control-batches "${CONTROL_BATCHES:-2}" --planner-updates 2 --planner-batch 128 \
-    --collision-penalty 0.5 \
+    --control-lookahead --control-near-range 0.5 \
+    --collision-penalty 0.5 --stuck-penalty 0.5 --align-on-deployed-plans \
     --out-dir "$OUT/$task"
 done
 
