@@ -64,3 +64,19 @@ def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deplo
     del state["config"]["control_lookahead"], state["config"]["control_near_range"]
     old = config_from_checkpoint(state)
     assert not old.control_lookahead and old.control_near_range == 0.0
+
+
+def test_the_table1_script_passes_only_options_the_recipe_knows():
+    import re
+    import shlex
+    from pathlib import Path
+
+    script = (Path(__file__).parents[1] / "examples" / "reproduce_table1.sh").read_text().replace("\\\n", " ")
+    commands = [line.split("dscrl train", 1)[1] for line in script.splitlines()
+                if "dscrl train" in line and not line.lstrip().startswith("#")]
+    assert len(commands) == 2  # the controller, then the alignment per task
+    for command in commands:
+        # shell defaults stand for their values: "${X:-3}" -> 3, "$OUT/..." -> out/...
+        command = re.sub(r'"?\$\{\w+:-([^}]*)\}"?', r"\1", command).replace("$OUT", "out").replace("$task", "loop")
+        cfg = parse_config(shlex.split(command.replace('"', "")))
+        assert cfg.out_dir.startswith("out/")
