@@ -335,3 +335,10 @@ def test_torchrl_collector_drives_the_env_with_partial_resets(box_pool):
     done = batch["next", "done"].squeeze(-1)[:, :-1]
     moved = (batch["position"][:, 1:] - batch["next", "position"][:, :-1]).norm(dim=-1)
     assert (moved[done] > 0).all() and torch.allclose(moved[~done], torch.zeros(()), atol=1e-6)
+
+
+def test_lidar_block_locates_the_normalised_ranges_in_the_observation():
+    env = TurtleBotEnv(num_envs=3, num_maps=2, seed=0)
+    td = env.reset()
+    block, max_range = env.lidar_block
+    torch.testing.assert_close(td["observation"][:, block] * max_range, env.lidar_ranges())
