@@ -24,6 +24,7 @@ success and an earlier failure scores lower than a later one.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from typing import Callable
 
 import torch
@@ -137,7 +138,6 @@ class PlanFollowTransform(Transform):
         stuck_penalty: float = 0.0,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
-        self.deployed_plans = bool(deployed_plans)
         if subgoal_budget < 1:
             raise ValueError(f"subgoal_budget must be a positive number of steps, got {subgoal_budget}")
         if not collision_penalty >= 0:
@@ -146,6 +146,7 @@ class PlanFollowTransform(Transform):
             raise ValueError(f"stuck_penalty must be >= 0, got {stuck_penalty!r}")
         self.collision_penalty = float(collision_penalty)
         self.stuck_penalty = float(stuck_penalty)
+        self.deployed_plans = bool(deployed_plans)
         self.planner = planner
         self.subgoal_budget = int(subgoal_budget)
         self.robustness_fn = robustness_fn
@@ -198,10 +199,8 @@ class PlanFollowTransform(Transform):
         embedding = self._embedding(tensordict_reset, rows)
         if embedding is not None:
             planner_input.set(("map", "embedding"), embedding)
-        with torch.no_grad():
-            if self.deployed_plans:
-                with set_exploration_type(ExplorationType.DETERMINISTIC):
-                    return self.planner(planner_input), maps
+        mode = set_exploration_type(ExplorationType.DETERMINISTIC) if self.deployed_plans else nullcontext()
+        with torch.no_grad(), mode:
             return self.planner(planner_input), maps
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -218,7 +217,6 @@ class PlanFollowTransform(Transform):
                     "plan_noise": torch.zeros(num_envs, horizon, 2, device=device),
                     "plan_log_prob": torch.zeros(num_envs, device=device),
                     "robustness": torch.zeros(num_envs, device=device),
-                    "plan_sampled": torch.zeros(num_envs, dtype=torch.bool, device=device),
                     "x0": torch.zeros(num_envs, 2, device=device),
                     "map_index": torch.zeros(num_envs, dtype=torch.int64, device=device),
                     "subgoal_index": torch.ones(num_envs, dtype=torch.int64, device=device),
@@ -234,8 +232,6 @@ class PlanFollowTransform(Transform):
         state["plan_noise"][rows] = planned.get("plan_noise").to(device)
         state["plan_log_prob"][rows] = planned.get("plan_log_prob").to(device)
         state["x0"][rows] = plan[:, 0].to(device)
-        # a plan is a sample unless the noise that made it is zero (deterministic mode)
-        state["plan_sampled"][rows] = planned.get("plan_noise").flatten(1).abs().sum(1).to(device) > 0
         if "map_index" in tensordict_reset.keys():
             state["map_index"][rows] = tensordict_reset.get("map_index")[rows]
         if self.robustness_fn is not None:
@@ -319,7 +315,8 @@ class PlanFollowTransform(Transform):
                 "plan_noise": state["plan_noise"][rows],
                 "plan_log_prob": state["plan_log_prob"][rows],
                 "robustness": state["robustness"][rows],
-                "plan_sampled": state["plan_sampled"][rows],
+                # a plan is a sample unless the noise that made it is zero (deterministic mode)
+                "plan_sampled": state["plan_noise"][rows].flatten(1).abs().sum(1) > 0,
                 "map_index": state["map_index"][rows],
                 "env_index": rows,
                 "reward_h": reward_h,

@@ -413,7 +413,7 @@ class PlanningPolicy(TensorDictModuleBase):
         out, rows, best, stalls = loc, None, None, None
         # rows can be set aside when they stay grouped: one map for all, or one map per row
         separable = field.shape[0] in (1, x0.shape[0])
-        for iteration in range(iterations):
+        for _ in range(iterations):
             full = self.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
             if segments:  # read the subgoals and the points inside the segments in one go
