@@ -39,7 +39,16 @@ def _eval(argv):
                                      "mean robustness over one episode per held-out map (paper section 5-B).")
     parser.add_argument("run", help="the run folder (its checkpoint.pt is loaded)")
     parser.add_argument("--episodes", type=int, default=1000, help="number of episodes (default: 1000)")
-    parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000)")
+    parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000; "
+                        "a run's own evaluation used 10000 + its --seed)")
+    parser.add_argument("--plan-segments", type=int, default=None,
+                        help="points inside every segment the deployed plan keeps clear (default: the run's)")
+    parser.add_argument("--plan-preferred-clearance", type=float, default=None,
+                        help="metres beyond the robot radius the deployed plan keeps where the map allows "
+                        "(default: the run's; see PlanningPolicy's preferred_clearance)")
+    parser.add_argument("--unaligned", action="store_true",
+                        help="evaluate the run's pair before alignment (its planner_phi.pt and the random-goal "
+                        "controller it started from) instead of its final checkpoint")
     args = parser.parse_args(argv)
 
     import torch
@@ -51,14 +60,27 @@ def _eval(argv):
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
+    # deployment options: they change how the deterministic plan is projected, not the weights
+    if args.plan_segments is not None:
+        cfg.plan_segments = args.plan_segments
+    if args.plan_preferred_clearance is not None:
+        cfg.plan_preferred_clearance = args.plan_preferred_clearance
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
     env = make_env(cfg, pool, args.episodes, seed=args.seed)
     planner = make_planner(cfg, task)
     actor, _ = make_controller(cfg, env)
-    planner.load_state_dict(state["planner"])
-    actor.load_state_dict(state["actor"])
+    if args.unaligned:
+        control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else Path(args.run) / "control_random_goals.pt"
+        for needed in (Path(args.run) / "planner_phi.pt", control):
+            if not needed.exists():
+                raise SystemExit(f"dscrl eval --unaligned: {needed} is missing (a run writes it before alignment)")
+        planner.load_state_dict(torch.load(Path(args.run) / "planner_phi.pt", weights_only=False))
+        actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
+    else:
+        planner.load_state_dict(state["planner"])
+        actor.load_state_dict(state["actor"])
 
     def robustness_fn(plan, field, extent):
         return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
@@ -66,7 +88,8 @@ def _eval(argv):
     records, _ = run_episodes(env, planner, actor, cfg.subgoal_budget, robustness_fn, progress=True)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
-    print(format_table({cfg.task: {"aligned": EvalResult(**result.as_dict())}}))
+    column = "unaligned" if args.unaligned else "aligned"
+    print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}))
     return result
 
 

@@ -414,6 +414,41 @@ def test_clear_segments_keeps_the_inside_of_a_segment_off_a_corner():
         PlanningPolicy(**kwargs, clear_segments=-1)
 
 
+def test_preferred_clearance_widens_the_margin_where_the_map_allows_and_falls_back_where_not():
+    from dscrl.maps import SignedDistanceField
+
+    kwargs = dict(horizon=12, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2,
+                  min_clearance=0.12, clear_segments=1)
+    narrow, wide = PlanningPolicy(**kwargs), PlanningPolicy(**kwargs, preferred_clearance=0.2)
+    wide.load_state_dict(narrow.state_dict())
+    assert wide.clearance_levels == pytest.approx([0.2, 0.18, 0.16, 0.14, 0.12])
+    assert narrow.clearance_levels == [0.12]
+    with torch.no_grad():  # plans straight along x
+        for planner in (narrow, wide):
+            planner.head.bias.view(-1, 4)[:, 0] = 0.6
+            planner.head.bias.view(-1, 4)[:, 1] = 0.0
+    # an open side of the square: the wide margin holds; a 0.3 m gap between two blocks: it cannot
+    square = _square_map()
+    gap = torch.zeros(1, 224, 224, dtype=torch.bool)
+    gap[0, :98, 90:134] = True                            # blocks above and below y = 0, 0.3 m apart
+    gap[0, 126:, 90:134] = True
+    mask = torch.cat([square.expand(8, -1, -1), gap.expand(8, -1, -1)])
+    x0 = torch.stack([torch.full((16,), -0.9), torch.cat([torch.linspace(0.40, 0.5, 8), torch.linspace(-0.03, 0.03, 8)])], -1)
+    extent = EXTENT[None].expand(16, 4)
+    fields = [SignedDistanceField(m, EXTENT) for m in (square[0], gap[0])]
+
+    def clearance(plan):
+        return torch.stack([fields[row // 8](plan[row, 1:]).min() for row in range(16)])
+
+    c_narrow, c_wide = clearance(narrow.plan(mask, extent, x0)), clearance(wide.plan(mask, extent, x0))
+    assert float(c_narrow[:8].max()) < 0.17 and float(c_wide[:8].min()) > 0.18   # open side: 0.2 m kept
+    assert float(c_wide[8:].min()) > 0.105                                       # the gap: 0.12 m still kept
+    with pytest.raises(ValueError, match="preferred_clearance"):
+        PlanningPolicy(**{**kwargs, "min_clearance": None}, preferred_clearance=0.2)
+    with pytest.raises(ValueError, match="preferred_clearance"):
+        PlanningPolicy(**kwargs, preferred_clearance=0.1)
+
+
 def test_min_clearance_passes_gradients_and_rejects_bad_values():
     kwargs = dict(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2)
     planner = PlanningPolicy(**kwargs, min_clearance=0.12)

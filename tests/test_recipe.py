@@ -27,6 +27,13 @@ def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "episodes_aligned.png").exists()
     assert (tmp_path / "logs" / "scalars" / "train" / "success_rate.csv").exists()
     assert json.loads((tmp_path / "results.json").read_text())["config"]["loss"] == loss
+    if mode == "two-stage":  # `dscrl eval` of both pairs, with another deployment projection
+        from dscrl.cli import _eval
+
+        deployment = ["--episodes", "3", "--plan-segments", "2", "--plan-preferred-clearance", "0.05"]
+        for extra in ([], ["--unaligned"]):
+            result = _eval([str(tmp_path), *deployment, *extra])
+            assert result.episodes == 3 and 0.0 <= result.success_rate <= 1.0
 
 
 def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_path):

@@ -164,6 +164,12 @@ class PlanningPolicy(TensorDictModuleBase):
         clear_segments: with ``min_clearance``, ``K`` evenly spaced points inside every segment
             ``g_{t-1} g_t`` keep it too (``True``: the midpoint, ``K = 1``): a robot driving
             straight between two clear subgoals can still clip a corner.
+        preferred_clearance: with ``min_clearance``, the clearance a deterministic plan keeps where
+            the map allows it (``None``: just ``min_clearance``). The plan is projected to it first;
+            a plan that then falls short of ``min_clearance`` somewhere (a passage too narrow for
+            the wider margin, where pushes from both sides fight) is projected to
+            ``min_clearance`` instead. A controller tracks a plan to within a few centimetres, so
+            the wider margin is what keeps it off the obstacles.
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -197,7 +203,8 @@ class PlanningPolicy(TensorDictModuleBase):
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
-                 clearance_iterations: int = 32, clear_segments: bool | int = False):
+                 clearance_iterations: int = 32, clear_segments: bool | int = False,
+                 preferred_clearance: float | None = None):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -254,6 +261,12 @@ class PlanningPolicy(TensorDictModuleBase):
             raise ValueError(f"clear_segments must be a bool or a number of points >= 0, got {clear_segments!r}")
         self.clear_segments = int(clear_segments)
         self.hparams["clear_segments"] = self.clear_segments
+        if preferred_clearance is not None and not (min_clearance is not None
+                                                    and float(preferred_clearance) >= float(min_clearance)):
+            raise ValueError(f"preferred_clearance needs min_clearance and must be >= it, got "
+                             f"preferred_clearance={preferred_clearance!r}, min_clearance={min_clearance!r}")
+        self.preferred_clearance = None if preferred_clearance is None else float(preferred_clearance)
+        self.hparams["preferred_clearance"] = self.preferred_clearance
         self.hparams["min_clearance"] = self.min_clearance
         self.hparams["clearance_iterations"] = self.clearance_iterations
         if self.refine:
@@ -353,8 +366,51 @@ class PlanningPolicy(TensorDictModuleBase):
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         if project:
-            loc = self.project_clear(x0, loc, field, lo, hi, self.min_clearance, self.clearance_iterations)
+            loc = self._project(x0, loc, field, lo, hi)
         return loc, F.softplus(raw_scale) + self.min_scale
+
+    def _project(self, x0, loc, field, lo, hi) -> torch.Tensor:
+        """The deployed plan's projection (:meth:`project_clear`): to the widest of
+        :attr:`clearance_levels` after which every subgoal and segment point still holds
+        ``min_clearance``; a plan that holds it at no level gets the subgoals-only projection to
+        ``min_clearance`` (a segment's push can drive a subgoal into another obstacle)."""
+        levels = self.clearance_levels
+        if len(levels) == 1 and not self.clear_segments:
+            return self.project_clear(x0, loc, field, lo, hi, levels[0], self.clearance_iterations)
+        out, done = loc, torch.zeros(x0.shape[0], dtype=torch.bool, device=x0.device)
+        for level in levels:
+            candidate = self.project_clear(x0, loc, field, lo, hi, level, self.clearance_iterations)
+            points = self._clearance_points(self.plan_from_pretanh(x0, candidate))
+            clear = _sample_at(field, points, lo, hi)[..., 0].amin(dim=1) >= self.min_clearance
+            take = clear & ~done
+            out = torch.where(take.view(-1, 1, 1), candidate, out)
+            done = done | clear
+            if bool(done.all()):
+                return out
+        fallback = self.project_clear(x0, loc, field, lo, hi, self.min_clearance, self.clearance_iterations, segments=0)
+        return torch.where(done.view(-1, 1, 1), out, fallback)
+
+    @property
+    def clearance_levels(self) -> list[float]:
+        """Clearances the projection tries, widest first: ``preferred_clearance`` down to
+        ``min_clearance`` in steps of at most 2 cm."""
+        if self.preferred_clearance is None or self.preferred_clearance <= self.min_clearance:
+            return [self.min_clearance]
+        steps = max(1, math.ceil((self.preferred_clearance - self.min_clearance) / 0.02 - 1e-9))
+        return [self.preferred_clearance - i * (self.preferred_clearance - self.min_clearance) / steps
+                for i in range(steps + 1)]
+
+    def _clearance_points(self, full: torch.Tensor, segments: int | None = None) -> torch.Tensor:
+        """The points of a plan ``[B, T+1, 2]`` that the projection keeps clear: the subgoals
+        ``g_1..g_T``, then ``segments`` (default ``clear_segments``) points inside each segment
+        (``[B, T (1 + K), 2]``)."""
+        segments = self.clear_segments if segments is None else segments
+        if not segments:
+            return full[:, 1:]
+        fractions = torch.arange(1, segments + 1, dtype=full.dtype, device=full.device)
+        step = (full[:, 1:] - full[:, :-1]).unsqueeze(2)                                  # [B, T, 1, 2]
+        inside = full[:, :-1].unsqueeze(2) + (fractions / (segments + 1)).view(1, 1, -1, 1) * step
+        return torch.cat([full[:, 1:], inside.flatten(1, 2)], dim=1)
 
     @staticmethod
     def _map_sdf(mask: torch.Tensor, extent: torch.Tensor, sdf: torch.Tensor | None, num_maps: int) -> torch.Tensor:
@@ -389,7 +445,7 @@ class PlanningPolicy(TensorDictModuleBase):
 
     def project_clear(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, lo: torch.Tensor,
                       hi: torch.Tensor, clearance: float, iterations: int = 32, tracking_passes: int = 4,
-                      patience: int = 8) -> torch.Tensor:
+                      patience: int = 8, segments: int | None = None) -> torch.Tensor:
         """``loc`` whose deterministic plan keeps ``clearance`` metres of SDF at every subgoal ``g_1..g_T``.
 
         Each iteration moves every subgoal with ``sdf(g_t) < clearance`` along the SDF's gradient by
@@ -408,21 +464,14 @@ class PlanningPolicy(TensorDictModuleBase):
         """
         limit = self.delta_g * (1.0 - 1e-3)   # atanh's slope stays <= 500 at the bound
         start, t = x0.unsqueeze(1), loc.shape[1]
-        segments = self.clear_segments
-        fractions = torch.arange(1, segments + 1, dtype=loc.dtype, device=loc.device) / (segments + 1)
+        segments = self.clear_segments if segments is None else segments
         out, rows, best, stalls = loc, None, None, None
         # rows can be set aside when they stay grouped: one map for all, or one map per row
         separable = field.shape[0] in (1, x0.shape[0])
         for _ in range(iterations):
             full = self.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
-            if segments:  # read the subgoals and the points inside the segments in one go
-                step = (full[:, 1:] - full[:, :-1]).unsqueeze(2)                       # [B, T, 1, 2]
-                inside = full[:, :-1].unsqueeze(2) + fractions.view(1, 1, -1, 1) * step  # [B, T, K, 2]
-                points = torch.cat([plan, inside.flatten(1, 2)], dim=1)
-            else:
-                points = plan
-            read = _sample_at(field, points, lo, hi)                                 # [B, T (1 + K), 3]
+            read = _sample_at(field, self._clearance_points(full, segments), lo, hi)  # [B, T (1 + K), 3]
             shortfall = torch.relu(clearance - read[..., :1])
             total = shortfall.flatten(1).sum(dim=1)
             # a plan goes on while it is short of clearance and its shortfall still shrinks: one

@@ -66,6 +66,7 @@ class Config:
     delta_g: float = 0.2
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
     plan_segments: int = 0  # ... and this many points inside every segment (1: the midpoint)
+    plan_preferred_clearance: float = 0.0  # > plan_clearance: the wider margin kept where the map allows it
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -113,7 +114,8 @@ class Config:
 
 
 # Values of options added after a checkpoint was written: what those runs used.
-_OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0}
+_OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
+                                "plan_preferred_clearance": 0.0}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -147,8 +149,11 @@ def make_planner(cfg: Config, task) -> PlanningPolicy:
     deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal (and
     ``cfg.plan_segments`` points inside every segment)."""
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
+    preferred = (task.robot_radius + cfg.plan_preferred_clearance
+                 if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
-                          init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments)
+                          init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments,
+                          preferred_clearance=preferred)
 
 
 def make_controller(cfg: Config, env):
