@@ -102,7 +102,8 @@ def main():
 
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
-    radius + 1.5 cm) and without: batch-1 latency over 64 held-out maps (each map's own start) and
+    radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
+    and without: batch-1 latency over 64 held-out maps (each map's own start) and
     throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
     projection's early exit makes it cheaper than the worst case of the sweep."""
     from dscrl.tasks import make_task
@@ -117,8 +118,13 @@ def deployed(args, encoder):
     state = torch.load(args.checkpoint, weights_only=True)
     print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}):")
     figures = {}
-    for label, clearance in (("without projection", None), ("with projection 0.12 m", task.robot_radius + 0.015)):
-        planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, min_clearance=clearance).eval()
+    radius = task.robot_radius
+    variants = (("without projection", {}),
+                ("with projection 0.12 m", {"min_clearance": radius + 0.015}),
+                ("0.205 m preferred, K = 3", {"min_clearance": radius + 0.015, "clear_segments": 3,
+                                              "preferred_clearance": radius + 0.1}))
+    for label, projection in variants:
+        planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, **projection).eval()
         planner.load_state_dict(state)
         with torch.inference_mode():
             per_map = [timed(lambda k=k: planner.plan(pool.mask[k:k + 1], pool.extent[k:k + 1], starts[k:k + 1]),
@@ -127,9 +133,9 @@ def deployed(args, encoder):
         figures[label] = (statistics.median(per_map), max(per_map), one)
         print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
               f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
-    (a, _, one_a), (b, _, one_b) = figures.values()
-    print(f"  projection cost: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")
-
+    (a, _, one_a), *projected = figures.values()
+    for label, (b, _, one_b) in zip([v[0] for v in variants[1:]], projected):
+        print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")
 
 if __name__ == "__main__":
     main()

@@ -53,7 +53,7 @@ class Config:
     init_scale: float = 0.1              # initial std of the pre-tanh deviations
     plan_clearance: float = 0.015        # metres beyond the robot radius every deterministic subgoal keeps
                                          # (PlanningPolicy's min_clearance; < 0: off) ...
-    plan_segments: int = 0               # ... and this many points inside every segment (1: the midpoint)
+    plan_segments: int = 3               # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
     train_maps: int = 1024
     val_maps: int = 256                  # early stopping looks at these, never at the test maps
     test_maps: int = 1000

@@ -68,9 +68,12 @@ def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deplo
     actor.load_state_dict(state["actor"])  # same inputs, same shapes
     assert "next_goal_obs" in actor.in_keys
     # a checkpoint written before these options existed is read with the values it was trained with
-    del state["config"]["control_lookahead"], state["config"]["control_near_range"]
+    assert cfg.plan_segments == 3 and cfg.plan_preferred_clearance == 0.1  # today's deployment defaults
+    for option in ("control_lookahead", "control_near_range", "plan_segments", "plan_preferred_clearance"):
+        del state["config"][option]
     old = config_from_checkpoint(state)
     assert not old.control_lookahead and old.control_near_range == 0.0
+    assert old.plan_segments == 0 and old.plan_preferred_clearance == 0.0
 
 
 def test_the_table1_script_passes_only_options_the_recipe_knows():

@@ -65,8 +65,8 @@ class Config:
     horizon: int = 0  # 0: the task's default
     delta_g: float = 0.2
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
-    plan_segments: int = 0  # ... and this many points inside every segment (1: the midpoint)
-    plan_preferred_clearance: float = 0.0  # > plan_clearance: the wider margin kept where the map allows it
+    plan_segments: int = 3  # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
+    plan_preferred_clearance: float = 0.1  # the wider margin kept where the map allows it (<= plan_clearance: off)
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -115,7 +115,7 @@ class Config:
 
 # Values of options added after a checkpoint was written: what those runs used.
 _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
-                                "plan_preferred_clearance": 0.0}
+                                "plan_segments": 0, "plan_preferred_clearance": 0.0}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -146,8 +146,9 @@ def parse_config(argv=None) -> Config:
 # ----------------------------------------------------------------------------- the parts
 def make_planner(cfg: Config, task) -> PlanningPolicy:
     """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder; its
-    deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal (and
-    ``cfg.plan_segments`` points inside every segment)."""
+    deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
+    ``cfg.plan_segments`` points inside every segment, and ``robot radius +
+    cfg.plan_preferred_clearance`` where the map allows it."""
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     preferred = (task.robot_radius + cfg.plan_preferred_clearance
                  if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
