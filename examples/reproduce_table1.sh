@@ -6,6 +6,8 @@
 # Usage: bash examples/reproduce_table1.sh [out_dir]   (results in <out_dir>/<task>/results.json and table.md)
 # The controller reads the next subgoal and a near-range LiDAR feature (--control-lookahead --control-near-range 0.5);
 # alignment charges a stuck subgoal like a collision and trains the controller on the deployed plans (docs/results.md).
+# Deployed plans keep 3 points inside every segment clear and 10 cm beyond the robot radius where the map allows
+# (the recipe's --plan-segments 3 --plan-preferred-clearance 0.1 defaults since session 5).
 # CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
 set -euo pipefail
 OUT=${1:-runs/table1}
