@@ -378,17 +378,27 @@ class PlanningPolicy(TensorDictModuleBase):
         if len(levels) == 1 and not self.clear_segments:
             return self.project_clear(x0, loc, field, lo, hi, levels[0], self.clearance_iterations)
         out, done = loc, torch.zeros(x0.shape[0], dtype=torch.bool, device=x0.device)
+        # a level runs on the plans still open only, when rows can be taken apart (one map for all,
+        # or one per row); rows grouped on several shared maps all run every level
+        separable = field.shape[0] in (1, x0.shape[0])
         for level in levels:
-            candidate = self.project_clear(x0, loc, field, lo, hi, level, self.clearance_iterations)
-            points = self._clearance_points(self.plan_from_pretanh(x0, candidate))
-            clear = _sample_at(field, points, lo, hi)[..., 0].amin(dim=1) >= self.min_clearance
-            take = clear & ~done
-            out = torch.where(take.view(-1, 1, 1), candidate, out)
-            done = done | clear
+            rows = (~done).nonzero().squeeze(-1) if separable else torch.arange(x0.shape[0], device=x0.device)
+            rows_field = field if field.shape[0] == 1 else field[rows]
+            candidate = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], level,
+                                           self.clearance_iterations)
+            points = self._clearance_points(self.plan_from_pretanh(x0[rows], candidate))
+            clear = _sample_at(rows_field, points, lo[rows], hi[rows])[..., 0].amin(dim=1) >= self.min_clearance
+            take = clear & ~done[rows]
+            out = out.index_put((rows[take],), candidate[take])
+            done = done.index_put((rows[clear],), torch.ones_like(clear[clear]))
             if bool(done.all()):
                 return out
-        fallback = self.project_clear(x0, loc, field, lo, hi, self.min_clearance, self.clearance_iterations, segments=0)
-        return torch.where(done.view(-1, 1, 1), out, fallback)
+        rows = (~done).nonzero().squeeze(-1) if separable else torch.arange(x0.shape[0], device=x0.device)
+        rows_field = field if field.shape[0] == 1 else field[rows]
+        fallback = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], self.min_clearance,
+                                      self.clearance_iterations, segments=0)
+        keep = ~done[rows]
+        return out.index_put((rows[keep],), fallback[keep])
 
     @property
     def clearance_levels(self) -> list[float]:
