@@ -137,5 +137,6 @@ def deployed(args, encoder):
     for label, (b, _, one_b) in zip([v[0] for v in variants[1:]], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")
 
+
 if __name__ == "__main__":
     main()

@@ -165,11 +165,12 @@ class PlanningPolicy(TensorDictModuleBase):
             ``g_{t-1} g_t`` keep it too (``True``: the midpoint, ``K = 1``): a robot driving
             straight between two clear subgoals can still clip a corner.
         preferred_clearance: with ``min_clearance``, the clearance a deterministic plan keeps where
-            the map allows it (``None``: just ``min_clearance``). The plan is projected to it first;
-            a plan that then falls short of ``min_clearance`` somewhere (a passage too narrow for
-            the wider margin, where pushes from both sides fight) is projected to
-            ``min_clearance`` instead. A controller tracks a plan to within a few centimetres, so
-            the wider margin is what keeps it off the obstacles.
+            the map allows it (``None``: just ``min_clearance``). The plan is projected to it first,
+            then to :attr:`clearance_levels` 2 cm apart down to ``min_clearance``, and keeps the
+            widest level after which every subgoal and segment point still holds ``min_clearance``
+            (a passage too narrow for the wider margin makes pushes from both sides fight). A
+            controller tracks a plan to within a few centimetres, so the wider margin is what keeps
+            it off the obstacles.
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -381,22 +382,24 @@ class PlanningPolicy(TensorDictModuleBase):
         # a level runs on the plans still open only, when rows can be taken apart (one map for all,
         # or one per row); rows grouped on several shared maps all run every level
         separable = field.shape[0] in (1, x0.shape[0])
-        for level in levels:
+
+        def project_open(clearance, segments=None):
             rows = (~done).nonzero().squeeze(-1) if separable else torch.arange(x0.shape[0], device=x0.device)
             rows_field = field if field.shape[0] == 1 else field[rows]
-            candidate = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], level,
-                                           self.clearance_iterations)
+            candidate = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], clearance,
+                                           self.clearance_iterations, segments=segments)
+            return rows, rows_field, candidate
+
+        for level in levels:
+            rows, rows_field, candidate = project_open(level)
             points = self._clearance_points(self.plan_from_pretanh(x0[rows], candidate))
             clear = _sample_at(rows_field, points, lo[rows], hi[rows])[..., 0].amin(dim=1) >= self.min_clearance
             take = clear & ~done[rows]
             out = out.index_put((rows[take],), candidate[take])
-            done = done.index_put((rows[clear],), torch.ones_like(clear[clear]))
+            done[rows[clear]] = True
             if bool(done.all()):
                 return out
-        rows = (~done).nonzero().squeeze(-1) if separable else torch.arange(x0.shape[0], device=x0.device)
-        rows_field = field if field.shape[0] == 1 else field[rows]
-        fallback = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], self.min_clearance,
-                                      self.clearance_iterations, segments=0)
+        rows, _, fallback = project_open(self.min_clearance, segments=0)
         keep = ~done[rows]
         return out.index_put((rows[keep],), fallback[keep])
 
