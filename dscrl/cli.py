@@ -34,6 +34,20 @@ def _quickstart(argv):
     return main(parse_config(QUICKSTART_ARGS + list(argv)))
 
 
+def _state_dict_from(path: str, key: str) -> dict:
+    """The ``key`` entry of a saved checkpoint, or the file itself when it is a bare state_dict."""
+    import torch
+
+    if not Path(path).exists():
+        raise SystemExit(f"dscrl eval: {path} does not exist")
+    state = torch.load(path, weights_only=False)
+    if isinstance(state, dict) and key in state:
+        return state[key]
+    if key == "planner" and isinstance(state, dict) and "actor" not in state:
+        return state  # a bare PlanningPolicy state_dict (planner_best.pt, planner_phi.pt)
+    raise SystemExit(f"dscrl eval: {path} holds no {key!r} weights (keys: {sorted(state)[:6]})")
+
+
 def _eval(argv):
     parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
                                      "mean robustness over one episode per held-out map (paper section 5-B).")
@@ -46,16 +60,26 @@ def _eval(argv):
     parser.add_argument("--plan-preferred-clearance", type=float, default=None,
                         help="metres beyond the robot radius the deployed plan keeps where the map allows "
                         "(default: the run's; see PlanningPolicy's preferred_clearance)")
+    parser.add_argument("--plan-candidates", type=int, default=None,
+                        help="deploy the most robust of this many plans by exact phi (the deterministic plan "
+                        "and samples, each projected: BestOfNPlans; default: the run's, 1 = the planner alone)")
     parser.add_argument("--unaligned", action="store_true",
                         help="evaluate the run's pair before alignment (its planner_phi.pt and the random-goal "
                         "controller it started from) instead of its final checkpoint")
+    parser.add_argument("--control-checkpoint", default=None,
+                        help="evaluate with this controller instead (a file with an 'actor' state_dict, such as a "
+                        "run's control_random_goals.pt or checkpoint.pt; same control inputs as the run's)")
+    parser.add_argument("--planner-checkpoint", default=None,
+                        help="evaluate with this planner instead (a PlanningPolicy state_dict, such as "
+                        "train_planner_stl.py's planner_best.pt or a run's planner_phi.pt)")
+    parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
     import torch
 
     from dscrl.eval import EvalResult, format_table, run_episodes, summarize
     from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
-    from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env, make_planner
+    from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
@@ -65,6 +89,10 @@ def _eval(argv):
         cfg.plan_segments = args.plan_segments
     if args.plan_preferred_clearance is not None:
         cfg.plan_preferred_clearance = args.plan_preferred_clearance
+    if args.plan_candidates is not None:
+        if args.plan_candidates < 1:
+            raise SystemExit(f"dscrl eval: --plan-candidates must be >= 1, got {args.plan_candidates}")
+        cfg.plan_candidates = args.plan_candidates
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
@@ -81,13 +109,20 @@ def _eval(argv):
     else:
         planner.load_state_dict(state["planner"])
         actor.load_state_dict(state["actor"])
+    if args.planner_checkpoint:
+        planner.load_state_dict(_state_dict_from(args.planner_checkpoint, "planner"))
+    if args.control_checkpoint:
+        actor.load_state_dict(_state_dict_from(args.control_checkpoint, "actor"))
 
     def robustness_fn(plan, field, extent):
         return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
 
-    records, _ = run_episodes(env, planner, actor, cfg.subgoal_budget, robustness_fn, progress=True)
+    records, _ = run_episodes(env, deployed_planner(cfg, planner, robustness_fn, args.seed), actor,
+                              cfg.subgoal_budget, robustness_fn, progress=True)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
     column = "unaligned" if args.unaligned else "aligned"
     print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}))
     return result

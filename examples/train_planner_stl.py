@@ -36,8 +36,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
-from dscrl.planner import MapEncoder, PlanningPolicy  # noqa: E402
+from dscrl.maps import PRESETS, LayoutGenerator, MapPool, SignedDistanceField, pixel_to_world  # noqa: E402
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy  # noqa: E402
 from dscrl.planner.phi_training import phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
@@ -72,6 +72,8 @@ class Config:
     ema_decay: float = 0.995             # > 0: evaluate and keep an exponential moving average of the weights
     eval_every: int = 100
     stop_at: float = 0.998               # stop when this fraction of validation plans satisfy phi
+    test_candidates: int = 0             # > 1: also report the best of this many plans by exact phi
+                                         # (BestOfNPlans: sample and verify), beside the deterministic plan
     seed: int = 0
     threads: int = 2
     out_dir: str = ""                    # default runs/planner_<task>_<preset>
@@ -266,6 +268,14 @@ def main(cfg: Config) -> dict:
 
     # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
     rho, plans = satisfaction(planner, task, test_pool, embed["test"])
+    if cfg.test_candidates > 1:  # reported apart: a search over the planner's samples, not the planner alone
+        def exact(plan, sdf, extent):
+            return task.robustness(plan, SignedDistanceField.from_field(sdf, extent), semantics="exact")
+
+        best_of_n = BestOfNPlans(planner, exact, cfg.test_candidates, generator=torch.Generator().manual_seed(cfg.seed))
+        t_best = time.perf_counter()
+        rho_best, _ = satisfaction(best_of_n, task, test_pool, embed["test"])
+        t_best = time.perf_counter() - t_best
     worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
@@ -273,6 +283,8 @@ def main(cfg: Config) -> dict:
               # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
               "test_fail_obstacle": (worst_clearance <= 0).float().mean().item(),
               "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),
+              **({f"test_satisfaction_best_of_{cfg.test_candidates}": (rho_best > 0).float().mean().item(),
+                  f"test_best_of_{cfg.test_candidates}_s": round(t_best, 1)} if cfg.test_candidates > 1 else {}),
               "val_best": best, "total_wall_s": round(time.perf_counter() - t_script, 1),
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)

@@ -189,3 +189,27 @@ def test_a_stuck_penalty_is_charged_on_the_step_that_spends_the_budget(pool):
     torch.testing.assert_close(reward[:, : budget - 1], torch.zeros(NUM_ENVS, budget - 1))
     with pytest.raises(ValueError, match="stuck_penalty"):
         PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), stuck_penalty=-1.0)
+
+
+def test_proximity_penalty_grows_into_the_band_around_obstacles(pool):
+    full_ahead = TensorDictModule(lambda obs: torch.tensor([[1.0, 0.0]]).expand(obs.shape[0], 2),
+                                  in_keys=["observation"], out_keys=["action"])
+    batches, envs = {}, {}
+    for penalty in (0.0, 0.5):
+        envs[penalty] = make_env(pool)
+        collector = PlanFollowCollector(envs[penalty], FixedOffsetPlanner([0.0, 0.0]), full_ahead,
+                                        frames_per_batch=NUM_ENVS * 150, total_frames=NUM_ENVS * 150,
+                                        subgoal_budget=200, proximity_penalty=penalty, proximity_range=0.05)
+        batches[penalty] = next(iter(collector))[0]
+        collector.shutdown()
+    plain, penalised = batches[0.0], batches[0.5]
+    torch.testing.assert_close(penalised["next", "position"], plain["next", "position"])  # same drive
+    charged = plain["next", "reward"] - penalised["next", "reward"]
+    env = envs[0.0]
+    margin = env.clearance(plain["next", "position"].reshape(-1, 2),
+                           plain["map_index"].reshape(-1)).view(charged.shape) - env.robot_radius
+    expected = 0.5 * (1.0 - margin / 0.05).clamp(0.0, 1.0)
+    torch.testing.assert_close(charged, expected, atol=1e-5, rtol=0)
+    assert (charged == 0).any() and (charged == 0.5).any() and ((charged > 0) & (charged < 0.5)).any()
+    with pytest.raises(ValueError, match="proximity_range"):
+        PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), proximity_penalty=1.0, proximity_range=0.0)

@@ -31,9 +31,26 @@ def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
         from dscrl.cli import _eval
 
         deployment = ["--episodes", "3", "--plan-segments", "2", "--plan-preferred-clearance", "0.05"]
-        for extra in ([], ["--unaligned"]):
-            result = _eval([str(tmp_path), *deployment, *extra])
-            assert result.episodes == 3 and 0.0 <= result.success_rate <= 1.0
+        results = {}
+        for name, extra in (("aligned", []), ("unaligned", ["--unaligned"]),
+                            ("swapped", ["--planner-checkpoint", str(tmp_path / "planner_phi.pt"),
+                                         "--control-checkpoint", str(tmp_path / "control_random_goals.pt"),
+                                         "--json-out", str(tmp_path / "swapped.json")]),
+                            ("best_of_4", ["--plan-candidates", "4"])):
+            results[name] = _eval([str(tmp_path), *deployment, *extra])
+            assert results[name].episodes == 3 and 0.0 <= results[name].success_rate <= 1.0
+        # the final checkpoint with the pre-alignment weights swapped in is the unaligned pair
+        same = [json.dumps(results[name].as_dict(), sort_keys=True) for name in ("swapped", "unaligned")]
+        assert same[0] == same[1]  # (as text: a time to reach with no success is NaN)
+        assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
+        # the best of 4 plans by exact phi satisfies phi at least as often as the deterministic plan
+        assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
+        with pytest.raises(SystemExit, match="--plan-candidates must be >= 1"):
+            _eval([str(tmp_path), "--episodes", "2", "--plan-candidates", "0"])
+        with pytest.raises(SystemExit, match="does not exist"):
+            _eval([str(tmp_path), "--episodes", "2", "--control-checkpoint", str(tmp_path / "nope.pt")])
+        with pytest.raises(SystemExit, match="no 'actor' weights"):
+            _eval([str(tmp_path), "--episodes", "2", "--control-checkpoint", str(tmp_path / "planner_phi.pt")])
 
 
 def test_resume_continues_from_the_same_iteration_with_the_same_pid_state(tmp_path):

@@ -117,6 +117,12 @@ class PlanFollowTransform(Transform):
         stuck_penalty: the same for a step that spends a subgoal's budget (default 0). With a
             collision penalty alone, stalling near an obstacle until the budget runs out costs less
             than trying to pass it; this makes both failures cost alike.
+        proximity_penalty, proximity_range: with ``proximity_penalty > 0``, every step is charged
+            ``proximity_penalty * max(0, 1 - margin / proximity_range)``, ``margin`` the robot's
+            distance beyond its radius to the nearest obstacle (the base env's ``clearance``,
+            exact from the map's SDF; a training signal, not an observation). A collision is
+            charged once, when it is too late; this is charged on the way in, so the controller
+            learns to keep a margin where the plan leaves room (default 0: off; 0.05 m band).
         deployed_plans: plan with the planner's deterministic (deployed) mode instead of the
             exploration mode in force (a collector samples). Settable between batches
             (``transform.deployed_plans = True``); each record says which it got
@@ -136,6 +142,8 @@ class PlanFollowTransform(Transform):
         collision_penalty: float = 0.0,
         deployed_plans: bool = False,
         stuck_penalty: float = 0.0,
+        proximity_penalty: float = 0.0,
+        proximity_range: float = 0.05,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
         if subgoal_budget < 1:
@@ -144,8 +152,12 @@ class PlanFollowTransform(Transform):
             raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}")
         if not stuck_penalty >= 0:
             raise ValueError(f"stuck_penalty must be >= 0, got {stuck_penalty!r}")
+        if not proximity_penalty >= 0 or not proximity_range > 0:
+            raise ValueError(f"need proximity_penalty >= 0 and proximity_range > 0 metres, got "
+                             f"{proximity_penalty!r} and {proximity_range!r}")
         self.collision_penalty = float(collision_penalty)
         self.stuck_penalty = float(stuck_penalty)
+        self.proximity_penalty, self.proximity_range = float(proximity_penalty), float(proximity_range)
         self.deployed_plans = bool(deployed_plans)
         self.planner = planner
         self.subgoal_budget = int(subgoal_budget)
@@ -279,10 +291,12 @@ class PlanFollowTransform(Transform):
         finished = state["subgoal_index"] > horizon
         stuck = (state["subgoal_steps"] >= self.subgoal_budget) & ~finished
         collision = next_tensordict.get("collision").reshape(-1)
-        if self.collision_penalty or self.stuck_penalty:
+        if self.collision_penalty or self.stuck_penalty or self.proximity_penalty:
             reward = next_tensordict.get("reward")
             penalty = (self.collision_penalty * collision.to(reward.dtype)
                        + self.stuck_penalty * (stuck & ~collision).to(reward.dtype))
+            if self.proximity_penalty:
+                penalty = penalty + self.proximity_penalty * self._proximity(next_tensordict).to(reward.dtype)
             next_tensordict.set("reward", reward - penalty.view(reward.shape))
         env_truncated = next_tensordict.get("truncated").reshape(-1)
         ended = finished | stuck | collision | env_truncated
@@ -300,6 +314,16 @@ class PlanFollowTransform(Transform):
             self._write_records(next_tensordict, closing, finished & ~collision, collision)
         self._feed_subgoal(next_tensordict)
         return next_tensordict
+
+    def _proximity(self, next_tensordict: TensorDictBase) -> torch.Tensor:
+        """``max(0, 1 - margin / proximity_range)`` per robot, ``margin`` = clearance - robot radius."""
+        base = self.parent.base_env
+        clearance = getattr(base, "clearance", None)
+        if not callable(clearance) or not hasattr(base, "robot_radius"):
+            raise TypeError(f"proximity_penalty needs a base env with clearance(position) and robot_radius "
+                            f"(TurtleBotEnv has them), got {type(base).__name__}")
+        margin = clearance(next_tensordict.get("position").reshape(-1, 2)) - base.robot_radius
+        return (1.0 - margin / self.proximity_range).clamp(0.0, 1.0)
 
     def _write_records(self, next_tensordict, ended, success, collision) -> None:
         state = self._state
@@ -376,10 +400,13 @@ class PlanFollowCollector:
         exploration_type=None,
         collision_penalty: float = 0.0,
         stuck_penalty: float = 0.0,
+        proximity_penalty: float = 0.0,
+        proximity_range: float = 0.05,
         **collector_kwargs,
     ):
         self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn,
-                                             collision_penalty=collision_penalty, stuck_penalty=stuck_penalty)
+                                             collision_penalty=collision_penalty, stuck_penalty=stuck_penalty,
+                                             proximity_penalty=proximity_penalty, proximity_range=proximity_range)
         # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
         # the plan-level records carry each episode's map.
         has_maps = ("map", "mask") in env.observation_spec.keys(True)

@@ -1,6 +1,7 @@
 """dscrl.planner: the planning policy pi^h (section 4-A-2, figure 2, eq. 6) and control modules (section 4-B).
 
 - :class:`PlanningPolicy`: mask + start -> plan ``tau = (g_0..g_T)``, a TensorDict module.
+- :class:`BestOfNPlans`: deploys the most robust of N plans (sample and verify by exact phi).
 - :class:`MapEncoder`: the frozen map encoder; :mod:`dscrl.planner.pretrain` pre-trains it
   (``python -m dscrl.planner.pretrain``), weights cached in :func:`cache_dir`.
 - :func:`make_control_modules`: goal-conditioned actor / critic for torchrl's ``ClipPPOLoss``.
@@ -9,6 +10,7 @@
 from dscrl.planner.control import GoalConditionedMLP, make_control_modules
 from dscrl.planner.encoder import ENCODER_CACHE_ENV, MapEncoder, cache_dir
 from dscrl.planner.policy import PlanningPolicy, masks_from_images, tanh_deviation_log_prob
+from dscrl.planner.select import BestOfNPlans
 
-__all__ = ["PlanningPolicy", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
+__all__ = ["PlanningPolicy", "BestOfNPlans", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
            "GoalConditionedMLP", "masks_from_images", "tanh_deviation_log_prob"]

@@ -370,6 +370,21 @@ class PlanningPolicy(TensorDictModuleBase):
             loc = self._project(x0, loc, field, lo, hi)
         return loc, F.softplus(raw_scale) + self.min_scale
 
+    def project_deployed(self, x0: torch.Tensor, pre_tanh: torch.Tensor, sdf: torch.Tensor,
+                         extent: torch.Tensor) -> torch.Tensor:
+        """The deployed plan's projection applied to any pre-tanh deviations ``[B, T, 2]``
+        (what the deterministic mode does to ``loc``; the identity without ``min_clearance``).
+
+        ``sdf`` is ``[M, H, W]`` (metres) for M maps the B rows are grouped on, map-major; ``extent``
+        is ``[B, 4]``. How :class:`~dscrl.planner.BestOfNPlans` projects its sampled candidates.
+        """
+        if self.min_clearance is None or x0.shape[0] == 0:
+            return pre_tanh
+        extent = extent.to(torch.float32)
+        lo, hi = extent[:, :2], extent[:, 2:]
+        field = _field_and_slope(sdf.to(torch.float32), x0.shape[0], lo, hi)
+        return self._project(x0, pre_tanh, field, lo, hi)
+
     def _project(self, x0, loc, field, lo, hi) -> torch.Tensor:
         """The deployed plan's projection (:meth:`project_clear`): to the widest of
         :attr:`clearance_levels` after which every subgoal and segment point still holds
@@ -385,7 +400,7 @@ class PlanningPolicy(TensorDictModuleBase):
 
         def project_open(clearance, segments=None):
             rows = (~done).nonzero().squeeze(-1) if separable else torch.arange(x0.shape[0], device=x0.device)
-            rows_field = field if field.shape[0] == 1 else field[rows]
+            rows_field = field[rows] if separable and field.shape[0] > 1 else field
             candidate = self.project_clear(x0[rows], loc[rows], rows_field, lo[rows], hi[rows], clearance,
                                            self.clearance_iterations, segments=segments)
             return rows, rows_field, candidate

@@ -38,7 +38,7 @@ from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import MapEncoder, PlanningPolicy, make_control_modules
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, make_control_modules
 from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
@@ -67,12 +67,16 @@ class Config:
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
     plan_segments: int = 3  # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
     plan_preferred_clearance: float = 0.1  # the wider margin kept where the map allows it (<= plan_clearance: off)
+    plan_candidates: int = 1  # > 1: deploy the most robust of this many plans by exact phi (BestOfNPlans):
+                              # in evaluation, and in alignment's control phase with --align-on-deployed-plans
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
     subgoal_budget: int = 40
     collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
     stuck_penalty: float = 0.0  # charged when a subgoal's budget runs out
+    proximity_penalty: float = 0.0  # charged per step, scaled by how far the robot is into ...
+    proximity_range: float = 0.05  # ... this band (metres beyond its radius) around obstacles
     # control policy inputs beyond the paper's (observation, current subgoal)
     control_lookahead: bool = False  # the controller also sees the subgoal after the current one
     control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
@@ -115,7 +119,7 @@ class Config:
 
 # Values of options added after a checkpoint was written: what those runs used.
 _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
-                                "plan_segments": 0, "plan_preferred_clearance": 0.0}
+                                "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -155,6 +159,14 @@ def make_planner(cfg: Config, task) -> PlanningPolicy:
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
                           init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments,
                           preferred_clearance=preferred)
+
+
+def deployed_planner(cfg: Config, planner: PlanningPolicy, robustness_fn, seed: int = 0):
+    """What evaluation deploys: the planner itself, or with ``cfg.plan_candidates > 1`` the most
+    robust of that many of its plans by ``robustness_fn`` (exact phi: a verified plan)."""
+    if cfg.plan_candidates <= 1:
+        return planner
+    return BestOfNPlans(planner, robustness_fn, cfg.plan_candidates, generator=torch.Generator().manual_seed(seed))
 
 
 def make_controller(cfg: Config, env):
@@ -263,7 +275,7 @@ def main(cfg: Config) -> dict:
 
     def evaluate_pair(label: str) -> dict:
         eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, seed=10_000 + cfg.seed)
-        records, paths = run_episodes(eval_env, planner, actor, cfg.subgoal_budget, robustness_fn,
+        records, paths = run_episodes(eval_env, deployed_planner(cfg, planner, robustness_fn, cfg.seed), actor, cfg.subgoal_budget, robustness_fn,
                                       trajectories=cfg.plot_episodes, progress=True)
         summary = summarize(records, eval_env.control_period)
         episodes = []
@@ -300,7 +312,9 @@ def main(cfg: Config) -> dict:
             collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g, cfg.random_goal_clearance), actor,
                                             frames_per_batch=cfg.frames_per_batch,
                                             total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
-                                            collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty)
+                                            collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
+                                            proximity_penalty=cfg.proximity_penalty,
+                                            proximity_range=cfg.proximity_range)
             for batch, records in tqdm(collector, desc="control on random goals",
                                        total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
@@ -322,9 +336,13 @@ def main(cfg: Config) -> dict:
         if cfg.mode == "two-stage":  # fine-tuning a pre-trained planner: smaller steps
             for group in planner_optim.param_groups:
                 group["lr"] = cfg.lr_align
-        collector = PlanFollowCollector(env, planner, actor, frames_per_batch=cfg.frames_per_batch,
+        # the deployed planner: best-of-N plans (cfg.plan_candidates) in the control phase on deployed
+        # plans, the planner's own samples in the planner phase (BestOfNPlans passes them through)
+        collector = PlanFollowCollector(env, deployed_planner(cfg, planner, robustness_fn, cfg.seed), actor,
+                                        frames_per_batch=cfg.frames_per_batch,
                                         subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn,
-                                        collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty)
+                                        collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
+                                        proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range)
         batches = iter(collector)
         reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
