@@ -61,8 +61,12 @@ def _eval(argv):
                         help="metres beyond the robot radius the deployed plan keeps where the map allows "
                         "(default: the run's; see PlanningPolicy's preferred_clearance)")
     parser.add_argument("--plan-candidates", type=int, default=None,
-                        help="deploy the most robust of this many plans by exact phi (the deterministic plan "
-                        "and samples, each projected: BestOfNPlans; default: the run's, 1 = the planner alone)")
+                        help="deploy the best of this many plans (the deterministic plan and samples, each "
+                        "projected: BestOfNPlans) by min(exact phi, segment clearance); default: the run's, "
+                        "1 = the planner alone")
+    parser.add_argument("--plan-candidate-segments", type=int, default=None,
+                        help="points inside every segment whose clearance the candidates' score reads "
+                        "(default: the run's, 8; 0 = exact phi alone)")
     parser.add_argument("--unaligned", action="store_true",
                         help="evaluate the run's pair before alignment (its planner_phi.pt and the random-goal "
                         "controller it started from) instead of its final checkpoint")
@@ -93,6 +97,8 @@ def _eval(argv):
         if args.plan_candidates < 1:
             raise SystemExit(f"dscrl eval: --plan-candidates must be >= 1, got {args.plan_candidates}")
         cfg.plan_candidates = args.plan_candidates
+    if args.plan_candidate_segments is not None:
+        cfg.plan_candidate_segments = args.plan_candidate_segments
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
@@ -117,7 +123,7 @@ def _eval(argv):
     def robustness_fn(plan, field, extent):
         return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
 
-    records, _ = run_episodes(env, deployed_planner(cfg, planner, robustness_fn, args.seed), actor,
+    records, _ = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
                               cfg.subgoal_budget, robustness_fn, progress=True)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))

@@ -8,6 +8,8 @@
 # alignment charges a stuck subgoal like a collision and trains the controller on the deployed plans (docs/results.md).
 # Deployed plans keep 3 points inside every segment clear and 10 cm beyond the robot radius where the map allows
 # (the recipe's --plan-segments 3 --plan-preferred-clearance 0.1 defaults since session 5).
+# The random goals of the controller's pre-training keep what deployed subgoals keep (robot radius + 1.5 cm, the
+# recipe's default since session 6; 4.5 cm before); 6 M transitions (session 6, runs/ctrl6/c7).
 # CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
 set -euo pipefail
 OUT=${1:-runs/table1}
@@ -16,7 +18,7 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-3000000}" --collision-penalty 2.0 \
+    --control-pretrain-frames "${CONTROL_FRAMES:-6000000}" --collision-penalty 2.0 \
     --control-lookahead --control-near-range 0.5 --out-dir "$OUT/controller"
 fi
 

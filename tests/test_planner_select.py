@@ -123,3 +123,45 @@ def test_candidates_on_several_maps_project_as_they_do_one_map_at_a_time():
                                       generator=torch.Generator().manual_seed(2))(td.clone())
     torch.testing.assert_close(out[1]["plan"], out[3]["plan"], atol=1e-5, rtol=0)
     assert torch.equal(out[1]["plan_candidate"], out[3]["plan_candidate"])
+
+
+def test_the_docstring_examples_run():
+    import doctest
+    import warnings
+
+    from dscrl.collectors import plan_follow
+    from dscrl.planner import select
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for module in (select, plan_follow):
+            result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+            assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_plan_score_reads_the_segments_and_stays_a_lower_bound_of_phi():
+    from dscrl.planner import plan_score
+    from dscrl.tasks import make_task
+
+    class AvoidOnly:  # phi = G avoid at the subgoals (the sequence task's own predicate), no regions
+        avoid_predicate = staticmethod(make_task("sequence", preset="turtlebot3", horizon=4).avoid_predicate)
+
+        def robustness(self, plan, sdf, semantics="exact"):
+            return self.avoid_predicate(sdf)(plan).amin(dim=-1)
+
+    task = AvoidOnly()
+    field = SignedDistanceField(square_maps(1)[0], EXTENT)
+    sdf, extent = field.field.reshape(1, 224, 224).expand(2, -1, -1), EXTENT.expand(2, 4)
+    # two plans with the same subgoals clear of the square (|x| or |y| > 0.45 m): the first hops
+    # over its corner, the second goes around it
+    over = torch.tensor([[-0.6, 0.6], [-0.6, 0.6], [0.6, -0.6], [0.6, -0.6], [0.6, -0.6]])
+    around = torch.tensor([[-0.6, 0.6], [0.6, 0.6], [0.6, -0.6], [0.6, -0.6], [0.6, -0.6]])
+    plans = torch.stack([over, around])
+    phi, path = plan_score(task)(plans, sdf, extent), plan_score(task, segment_points=8)(plans, sdf, extent)
+    torch.testing.assert_close(phi, task.robustness(plans, SignedDistanceField.from_field(sdf, extent)))
+    assert (path <= phi + 1e-6).all()
+    assert (phi > 0.1).all()                                         # every subgoal is clear
+    assert float(path[0]) < -0.2                                     # the hop's inside points are in the square
+    assert 0.1 < float(path[1]) < float(phi[1])                      # the detour's sides pass 0.15 m from the square
+    with pytest.raises(ValueError, match="segment_points"):
+        plan_score(task, segment_points=-1)

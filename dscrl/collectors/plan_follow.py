@@ -381,10 +381,12 @@ class PlanFollowCollector:
         >>> from dscrl.planner import PlanningPolicy, make_control_modules
         >>> env = TurtleBotEnv(num_envs=8, terminate_on_goal=False)
         >>> planner = PlanningPolicy(horizon=10)
-        >>> actor, _ = make_control_modules(env)
+        >>> actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
         >>> collector = PlanFollowCollector(env, planner, actor, frames_per_batch=8 * 50, total_frames=800)
         >>> for control, plans in collector:
-        ...     print(control.batch_size, None if plans is None else plans.batch_size)
+        ...     print(control.batch_size, plans is None or plans.batch_size[0] > 0)
+        torch.Size([8, 50]) True
+        torch.Size([8, 50]) True
         >>> collector.shutdown()
     """
 

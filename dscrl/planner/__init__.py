@@ -10,7 +10,7 @@
 from dscrl.planner.control import GoalConditionedMLP, make_control_modules
 from dscrl.planner.encoder import ENCODER_CACHE_ENV, MapEncoder, cache_dir
 from dscrl.planner.policy import PlanningPolicy, masks_from_images, tanh_deviation_log_prob
-from dscrl.planner.select import BestOfNPlans
+from dscrl.planner.select import BestOfNPlans, plan_score
 
-__all__ = ["PlanningPolicy", "BestOfNPlans", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
+__all__ = ["PlanningPolicy", "BestOfNPlans", "plan_score", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
            "GoalConditionedMLP", "masks_from_images", "tanh_deviation_log_prob"]

@@ -15,7 +15,36 @@ from tensordict.nn import TensorDictModuleBase, interaction_type
 
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
 
-__all__ = ["BestOfNPlans"]
+__all__ = ["BestOfNPlans", "plan_score"]
+
+
+def plan_score(task, segment_points: int = 0):
+    """A ``robustness_fn`` for :class:`BestOfNPlans`: the task's exact phi(tau), and with
+    ``segment_points = K > 0`` the minimum of it and the clearance beyond the robot radius at K
+    evenly spaced points inside every segment.
+
+    Why the segments: phi's ``G avoid`` reads the subgoals only, while the robot drives the straight
+    segments between them; among plans that all satisfy phi, the one whose segments keep the most
+    room is the safer one to follow (measured: best of 8 on Sequence, SR 88.8% by phi alone,
+    89.4% with K = 8; ``docs/results.md``). The score stays a lower bound of phi, so a kept plan
+    with a positive score still satisfies the spec.
+    """
+    from dscrl.maps import SignedDistanceField
+
+    if int(segment_points) != segment_points or segment_points < 0:
+        raise ValueError(f"segment_points must be an integer >= 0, got {segment_points!r}")
+    fractions = torch.arange(1, int(segment_points) + 1, dtype=torch.float32) / (int(segment_points) + 1)
+
+    def score(plan: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+        field = SignedDistanceField.from_field(sdf, extent)
+        rho = task.robustness(plan, field, semantics="exact")
+        if not segment_points:
+            return rho
+        step = (plan[:, 1:] - plan[:, :-1]).unsqueeze(2)                                  # [R, T, 1, 2]
+        inside = plan[:, :-1].unsqueeze(2) + fractions.to(plan).view(1, 1, -1, 1) * step  # [R, T, K, 2]
+        return torch.minimum(rho, task.avoid_predicate(field)(inside.flatten(1, 2)).amin(dim=-1))
+
+    return score
 
 
 class BestOfNPlans(TensorDictModuleBase):

@@ -38,7 +38,7 @@ from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, make_control_modules
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, make_control_modules, plan_score
 from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
@@ -67,8 +67,9 @@ class Config:
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
     plan_segments: int = 3  # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
     plan_preferred_clearance: float = 0.1  # the wider margin kept where the map allows it (<= plan_clearance: off)
-    plan_candidates: int = 1  # > 1: deploy the most robust of this many plans by exact phi (BestOfNPlans):
-                              # in evaluation, and in alignment's control phase with --align-on-deployed-plans
+    plan_candidates: int = 1  # > 1: deploy the most robust of this many plans (BestOfNPlans): in evaluation,
+                              # and in alignment's control phase with --align-on-deployed-plans ...
+    plan_candidate_segments: int = 8  # ... scored by min(exact phi, clearance at this many points per segment)
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -84,7 +85,8 @@ class Config:
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
     control_pretrain_frames: int = 1_500_000
-    random_goal_clearance: float = 0.15  # metres of SDF the random-walk goals of control pre-training keep
+    random_goal_clearance: float = 0.0  # metres of SDF the random-walk goals of control pre-training keep
+                                        # (0: what deployed subgoals keep, robot radius + plan_clearance)
     control_checkpoint: str = ""  # reuse a random-goal controller (it does not depend on the task)
     planner_checkpoint: str = ""  # start from a phi-only planner (examples/train_planner_stl.py's planner_best.pt)
     # alignment
@@ -161,12 +163,14 @@ def make_planner(cfg: Config, task) -> PlanningPolicy:
                           preferred_clearance=preferred)
 
 
-def deployed_planner(cfg: Config, planner: PlanningPolicy, robustness_fn, seed: int = 0):
-    """What evaluation deploys: the planner itself, or with ``cfg.plan_candidates > 1`` the most
-    robust of that many of its plans by ``robustness_fn`` (exact phi: a verified plan)."""
+def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
+    """What is deployed: the planner itself, or with ``cfg.plan_candidates > 1`` the best of that
+    many of its plans by :func:`~dscrl.planner.plan_score` (a kept plan with a positive score
+    satisfies phi: a verified plan)."""
     if cfg.plan_candidates <= 1:
         return planner
-    return BestOfNPlans(planner, robustness_fn, cfg.plan_candidates, generator=torch.Generator().manual_seed(seed))
+    return BestOfNPlans(planner, plan_score(task, cfg.plan_candidate_segments), cfg.plan_candidates,
+                        generator=torch.Generator().manual_seed(seed))
 
 
 def make_controller(cfg: Config, env):
@@ -275,7 +279,8 @@ def main(cfg: Config) -> dict:
 
     def evaluate_pair(label: str) -> dict:
         eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, seed=10_000 + cfg.seed)
-        records, paths = run_episodes(eval_env, deployed_planner(cfg, planner, robustness_fn, cfg.seed), actor, cfg.subgoal_budget, robustness_fn,
+        records, paths = run_episodes(eval_env, deployed_planner(cfg, planner, task, cfg.seed), actor,
+                                      cfg.subgoal_budget, robustness_fn,
                                       trajectories=cfg.plot_episodes, progress=True)
         summary = summarize(records, eval_env.control_period)
         episodes = []
@@ -309,7 +314,10 @@ def main(cfg: Config) -> dict:
             critic.load_state_dict(state["critic"])
         else:
             # Random goals at the spacing of a plan: random walks of subgoals from each start.
-            collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g, cfg.random_goal_clearance), actor,
+            # Why as tight as the deployed plans: a controller trained on goals 4.5 cm clear of
+            # obstacles (0.15 m) collided on 14% of deployed Sequence plans, one trained at 1.5 cm on 7%.
+            goal_clearance = cfg.random_goal_clearance or task.robot_radius + max(cfg.plan_clearance, 0.0)
+            collector = PlanFollowCollector(env, RandomSubgoals(task.horizon, cfg.delta_g, goal_clearance), actor,
                                             frames_per_batch=cfg.frames_per_batch,
                                             total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
                                             collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
@@ -338,7 +346,7 @@ def main(cfg: Config) -> dict:
                 group["lr"] = cfg.lr_align
         # the deployed planner: best-of-N plans (cfg.plan_candidates) in the control phase on deployed
         # plans, the planner's own samples in the planner phase (BestOfNPlans passes them through)
-        collector = PlanFollowCollector(env, deployed_planner(cfg, planner, robustness_fn, cfg.seed), actor,
+        collector = PlanFollowCollector(env, deployed_planner(cfg, planner, task, cfg.seed), actor,
                                         frames_per_batch=cfg.frames_per_batch,
                                         subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn,
                                         collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
