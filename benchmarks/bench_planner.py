@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import MapEncoder, PlanningPolicy
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, plan_score
 
 
 def timed(fn, repeats):
@@ -103,7 +103,7 @@ def main():
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
-    and without: batch-1 latency over 64 held-out maps (each map's own start) and
+    without, and as the best of 8 plans (``--plan-candidates 8``): batch-1 latency over 64 held-out maps (each map's own start) and
     throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
     projection's early exit makes it cheaper than the worst case of the sweep."""
     from dscrl.tasks import make_task
@@ -133,8 +133,31 @@ def deployed(args, encoder):
         figures[label] = (statistics.median(per_map), max(per_map), one)
         print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
               f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
+    # the best of 8 plans (`--plan-candidates 8`): the 0.12 m, K = 3 projection on every candidate,
+    # scored by plan_score with 8 points per segment
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, min_clearance=radius + 0.015,
+                             clear_segments=3).eval()
+    planner.load_state_dict(state)
+    best = BestOfNPlans(planner, plan_score(task, 8), candidates=8, generator=torch.Generator().manual_seed(0))
+
+    def maps(rows, x):
+        return TensorDict({("map", "mask"): pool.mask[rows], ("map", "extent"): pool.extent[rows].float(),
+                           ("map", "sdf"): pool.sdf[rows], "x0": x}, [len(x)])
+
+    label = "best of 8, 0.12 m, K = 3"
+    with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        per_map = [timed(lambda k=k: best(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
+                   for k in range(len(pool.mask))]
+        rows = torch.zeros(1024, dtype=torch.long)
+        one = 1024 / timed(lambda: best(maps(rows, x0)), max(3, args.repeats // 10))[0]
+    figures[label] = (statistics.median(per_map), max(per_map), one)
+    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
+          f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
     (a, _, one_a), *projected = figures.values()
-    for label, (b, _, one_b) in zip([v[0] for v in variants[1:]], projected):
+    for label, (b, _, one_b) in zip(list(figures)[1:], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")
 
 

@@ -107,8 +107,8 @@ def test_exact_robustness_of_a_task_picks_satisfying_plans():
 
 
 def test_candidates_on_several_maps_project_as_they_do_one_map_at_a_time():
-    # chunk=1: one map per projection (rows set aside as they finish); chunk=3: three maps share one
-    # projection (every row runs every clearance level). Same draws, so the same plans.
+    # chunk=1: one map's candidates per projection; chunk=3: three maps' candidates in one. Same
+    # draws, so the same plans.
     masks = torch.zeros(3, 224, 224, dtype=torch.bool)
     for k, lo in enumerate((60, 80, 100)):
         masks[k, lo:lo + 64, 80:144] = True

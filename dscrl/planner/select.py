@@ -123,8 +123,9 @@ class BestOfNPlans(TensorDictModuleBase):
         with torch.no_grad():
             loc, scale = planner.distribution_params(mask, extent, x0, embedding, sdf)  # not projected yet
             b, n = x0.shape[0], self.candidates
+            one_map = planner._is_one_map(mask, extent)
             if sdf is None:  # one distance transform per map (one for all rows when they share it)
-                sdf = planner._map_sdf(mask, extent, None, 1 if planner._is_one_map(mask, extent) else b)
+                sdf = planner._map_sdf(mask, extent, None, 1 if one_map else b)
             maps_of_rows = torch.arange(b, device=x0.device) // max(1, b // sdf.shape[0])
             chosen, score, index = torch.empty_like(loc), x0.new_empty(b), torch.zeros(b, dtype=torch.long)
             for rows in torch.arange(b, device=x0.device).split(self.chunk):
@@ -134,10 +135,16 @@ class BestOfNPlans(TensorDictModuleBase):
                 pre = (loc[rows, None] + scale[rows, None] * noise).flatten(0, 1)          # [c N, T, 2]
                 starts = x0[rows].repeat_interleave(n, 0)
                 ext = extent[rows].repeat_interleave(n, 0)
-                field = sdf[maps_of_rows[rows]].to(torch.float32)                          # [c, H, W]
+                # one field per candidate (or one for all on a shared map): the projection then sets
+                # each candidate aside as soon as it is clear
+                if one_map:
+                    field = sdf[:1].to(torch.float32)
+                    field_rows = field.expand(c * n, *field.shape[1:])
+                else:
+                    field = field_rows = sdf[maps_of_rows[rows]].to(torch.float32).repeat_interleave(n, 0)
                 pre = planner.project_deployed(starts, pre, field, ext)
                 plans = planner.plan_from_pretanh(starts, pre)
-                rho = torch.as_tensor(self.robustness_fn(plans, field.repeat_interleave(n, 0), ext))
+                rho = torch.as_tensor(self.robustness_fn(plans, field_rows, ext))
                 if rho.shape != (c * n,):
                     raise ValueError(f"robustness_fn must return one score per plan, shape ({c * n},), "
                                      f"got {tuple(rho.shape)}")
