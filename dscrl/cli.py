@@ -45,7 +45,8 @@ def _state_dict_from(path: str, key: str) -> dict:
         return state[key]
     if key == "planner" and isinstance(state, dict) and "actor" not in state:
         return state  # a bare PlanningPolicy state_dict (planner_best.pt, planner_phi.pt)
-    raise SystemExit(f"dscrl eval: {path} holds no {key!r} weights (keys: {sorted(state)[:6]})")
+    found = f"keys: {sorted(state)[:6]}" if isinstance(state, dict) else f"a {type(state).__name__}"
+    raise SystemExit(f"dscrl eval: {path} holds no {key!r} weights ({found})")
 
 
 def _eval(argv):

@@ -107,3 +107,15 @@ def test_the_table1_script_passes_only_options_the_recipe_knows():
         command = re.sub(r'"?\$\{\w+:-([^}]*)\}"?', r"\1", command).replace("$OUT", "out").replace("$task", "loop")
         cfg = parse_config(shlex.split(command.replace('"', "")))
         assert cfg.out_dir.startswith("out/")
+
+
+def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path):
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",
+                                       "--out-dir", str(tmp_path)]))
+    assert report["iteration"] == 1
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    before = torch.load(tmp_path / "control_random_goals.pt", weights_only=False)["actor"]
+    for name, value in state["actor"].items():
+        torch.testing.assert_close(value, before[name])
+    phi_only = torch.load(tmp_path / "planner_phi.pt", weights_only=False)
+    assert any(not torch.equal(value, phi_only[name]) for name, value in state["planner"].items())

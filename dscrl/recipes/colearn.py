@@ -91,7 +91,7 @@ class Config:
     planner_checkpoint: str = ""  # start from a phi-only planner (examples/train_planner_stl.py's planner_best.pt)
     # alignment
     iterations: int = 10
-    control_batches: int = 4  # PPO batches per control phase
+    control_batches: int = 4  # PPO batches per control phase (0: align the planner alone, controller frozen)
     planner_updates: int = 2  # planner updates per planner phase
     planner_batch: int = 256  # plans per planner update
     align_on_deployed_plans: bool = False  # the control phase follows the planner's deterministic (deployed) plans
@@ -358,8 +358,8 @@ def main(cfg: Config) -> dict:
             # control phase: the planner is frozen, PPO on goals drawn from its plans
             planner.eval()
             collector.transform.deployed_plans = cfg.align_on_deployed_plans
-            plan_stats = []
-            for _ in range(cfg.control_batches):
+            plan_stats, control_stats = [], None
+            for _ in range(cfg.control_batches):  # 0: the controller stays frozen (planner-only alignment)
                 control, records = next(batches)
                 counters["frames"] += control.numel()
                 control_stats = ppo_update(control, ppo, gae, control_optim, cfg)
@@ -388,7 +388,8 @@ def main(cfg: Config) -> dict:
             logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
             for key in ("lambda", "robustness", "satisfaction", "violation"):
                 logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
-            logger.log_scalar("train/ppo_loss_objective", control_stats["loss_objective"], step=frames)
+            if control_stats is not None:
+                logger.log_scalar("train/ppo_loss_objective", control_stats["loss_objective"], step=frames)
             progress.set_postfix(sr=f"{success:.3f}", lam=f"{loss_stats['lambda']:.2f}", frames=frames)
             counters["iteration"] = iteration + 1
             save_checkpoint()
