@@ -127,7 +127,8 @@ class BestOfNPlans(TensorDictModuleBase):
             if sdf is None:  # one distance transform per map (one for all rows when they share it)
                 sdf = planner._map_sdf(mask, extent, None, 1 if one_map else b)
             maps_of_rows = torch.arange(b, device=x0.device) // max(1, b // sdf.shape[0])
-            chosen, score, index = torch.empty_like(loc), x0.new_empty(b), torch.zeros(b, dtype=torch.long)
+            chosen, score = torch.empty_like(loc), x0.new_empty(b)
+            index = torch.zeros(b, dtype=torch.long, device=x0.device)
             for rows in torch.arange(b, device=x0.device).split(self.chunk):
                 c = rows.numel()
                 noise = torch.randn(c, n, *loc.shape[1:], generator=self.generator).to(loc)
@@ -150,14 +151,14 @@ class BestOfNPlans(TensorDictModuleBase):
                                      f"got {tuple(rho.shape)}")
                 rho = torch.nan_to_num(rho.view(c, n).to(x0), nan=-torch.inf)
                 best = rho.argmax(dim=1)                     # the first of equal scores: candidate 0 wins ties
-                chosen[rows] = pre.view(c, n, *pre.shape[1:])[torch.arange(c), best]
-                score[rows], index[rows] = rho[torch.arange(c), best], best.cpu()
+                chosen[rows] = pre.view(c, n, *pre.shape[1:])[torch.arange(c, device=x0.device), best]
+                score[rows], index[rows] = rho[torch.arange(c, device=x0.device), best], best
         tensordict.set("plan", planner.plan_from_pretanh(x0, chosen))
         tensordict.set("plan_loc", chosen)
         tensordict.set("plan_scale", scale)
         tensordict.set("plan_noise", torch.zeros_like(chosen))
         tensordict.set("plan_pretanh", chosen)
         tensordict.set("plan_log_prob", tanh_deviation_log_prob(chosen, chosen, scale, planner.delta_g))
-        tensordict.set("plan_candidate", index.to(x0.device))
+        tensordict.set("plan_candidate", index)
         tensordict.set("plan_score", score)
         return tensordict
