@@ -36,8 +36,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from dscrl.maps import PRESETS, LayoutGenerator, MapPool, SignedDistanceField, pixel_to_world  # noqa: E402
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy  # noqa: E402
+from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, plan_score  # noqa: E402
 from dscrl.planner.phi_training import phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
@@ -270,10 +270,8 @@ def main(cfg: Config) -> dict:
     # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
     rho, plans = satisfaction(planner, task, test_pool, embed["test"])
     if cfg.test_candidates > 1:  # reported apart: a search over the planner's samples, not the planner alone
-        def exact(plan, sdf, extent):
-            return task.robustness(plan, SignedDistanceField.from_field(sdf, extent), semantics="exact")
-
-        best_of_n = BestOfNPlans(planner, exact, cfg.test_candidates, generator=torch.Generator().manual_seed(cfg.seed))
+        best_of_n = BestOfNPlans(planner, plan_score(task), cfg.test_candidates,
+                                 generator=torch.Generator().manual_seed(cfg.seed))
         t_best = time.perf_counter()
         rho_best, _ = satisfaction(best_of_n, task, test_pool, embed["test"])
         t_best = time.perf_counter() - t_best

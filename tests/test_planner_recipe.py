@@ -39,7 +39,9 @@ def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
     name = next(k for k in best if k.startswith("head."))
     assert not torch.equal(best[name], checkpoint["planner"][name])
     # an interrupted run resumes from its checkpoint and goes on to the new step budget
-    cfg.max_steps = 6
+    cfg.max_steps, cfg.test_candidates = 6, 4
     resumed = recipe.main(cfg)
     assert resumed["steps"] == 6
+    # the best of 4 plans by exact phi, reported beside (never instead of) the deterministic plan's
+    assert resumed["test_satisfaction_best_of_4"] >= resumed["test_satisfaction"]
     assert json.loads((out / "result.json").read_text())["steps"] == 6
