@@ -83,7 +83,8 @@ def _eval(argv):
     import torch
 
     from dscrl.eval import EvalResult, format_table, run_episodes, summarize
-    from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
+    from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.planner import plan_score
     from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
@@ -121,11 +122,8 @@ def _eval(argv):
     if args.control_checkpoint:
         actor.load_state_dict(_state_dict_from(args.control_checkpoint, "actor"))
 
-    def robustness_fn(plan, field, extent):
-        return task.robustness(plan, SignedDistanceField.from_field(field, extent), semantics="exact")
-
     records, _ = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
-                              cfg.subgoal_budget, robustness_fn, progress=True)
+                              cfg.subgoal_budget, plan_score(task), progress=True)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:

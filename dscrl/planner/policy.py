@@ -48,6 +48,15 @@ def tanh_deviation_log_prob(pre_tanh: torch.Tensor, loc: torch.Tensor, scale: to
     return (normal - log_jacobian).sum(dim=(-2, -1))
 
 
+def segment_points(plan: torch.Tensor, points: int) -> torch.Tensor:
+    """``points`` evenly spaced points strictly inside every segment ``g_{t-1} g_t`` of plans
+    ``[B, T+1, 2]`` -> ``[B, T * points, 2]`` (segment-major): where a robot driving straight
+    between subgoals passes."""
+    fractions = torch.arange(1, points + 1, dtype=plan.dtype, device=plan.device) / (points + 1)
+    step = (plan[:, 1:] - plan[:, :-1]).unsqueeze(2)                                     # [B, T, 1, 2]
+    return (plan[:, :-1].unsqueeze(2) + fractions.view(1, 1, -1, 1) * step).flatten(1, 2)
+
+
 def masks_from_images(images, **kwargs) -> torch.Tensor:
     """Map images ``[B, H, W, 3]`` (or a list of them) -> obstacle masks ``[B, H, W]`` bool, via
     ``dscrl.maps.extract_obstacle_mask`` (figure 2's mask extraction); kwargs go to it."""
@@ -435,10 +444,7 @@ class PlanningPolicy(TensorDictModuleBase):
         segments = self.clear_segments if segments is None else segments
         if not segments:
             return full[:, 1:]
-        fractions = torch.arange(1, segments + 1, dtype=full.dtype, device=full.device)
-        step = (full[:, 1:] - full[:, :-1]).unsqueeze(2)                                  # [B, T, 1, 2]
-        inside = full[:, :-1].unsqueeze(2) + (fractions / (segments + 1)).view(1, 1, -1, 1) * step
-        return torch.cat([full[:, 1:], inside.flatten(1, 2)], dim=1)
+        return torch.cat([full[:, 1:], segment_points(full, segments)], dim=1)
 
     @staticmethod
     def _map_sdf(mask: torch.Tensor, extent: torch.Tensor, sdf: torch.Tensor | None, num_maps: int) -> torch.Tensor:

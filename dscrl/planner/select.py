@@ -14,6 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, interaction_type
 
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
+from dscrl.planner.policy import segment_points as segment_points_of
 
 __all__ = ["BestOfNPlans", "plan_score"]
 
@@ -33,16 +34,13 @@ def plan_score(task, segment_points: int = 0):
 
     if int(segment_points) != segment_points or segment_points < 0:
         raise ValueError(f"segment_points must be an integer >= 0, got {segment_points!r}")
-    fractions = torch.arange(1, int(segment_points) + 1, dtype=torch.float32) / (int(segment_points) + 1)
-
     def score(plan: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
         field = SignedDistanceField.from_field(sdf, extent)
         rho = task.robustness(plan, field, semantics="exact")
         if not segment_points:
             return rho
-        step = (plan[:, 1:] - plan[:, :-1]).unsqueeze(2)                                  # [R, T, 1, 2]
-        inside = plan[:, :-1].unsqueeze(2) + fractions.to(plan).view(1, 1, -1, 1) * step  # [R, T, K, 2]
-        return torch.minimum(rho, task.avoid_predicate(field)(inside.flatten(1, 2)).amin(dim=-1))
+        inside = segment_points_of(plan, int(segment_points))                            # [R, T K, 2]
+        return torch.minimum(rho, task.avoid_predicate(field)(inside).amin(dim=-1))
 
     return score
 

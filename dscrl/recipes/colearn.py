@@ -225,10 +225,7 @@ def main(cfg: Config) -> dict:
     eval_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution, seed=10_000 + cfg.seed)
     clearance = task.robot_radius + 0.02
 
-    def robustness_fn(plan, sdf_field, extent):
-        from dscrl.maps import SignedDistanceField
-
-        return task.robustness(plan, SignedDistanceField.from_field(sdf_field, extent), semantics="exact")
+    robustness_fn = plan_score(task)  # exact phi(tau), written to every plan record
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     planner = make_planner(cfg, task)
