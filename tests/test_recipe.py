@@ -40,8 +40,11 @@ def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
             results[name] = _eval([str(tmp_path), *deployment, *extra])
             assert results[name].episodes == 3 and 0.0 <= results[name].success_rate <= 1.0
         # the final checkpoint with the pre-alignment weights swapped in is the unaligned pair
-        same = [json.dumps(results[name].as_dict(), sort_keys=True) for name in ("swapped", "unaligned")]
-        assert same[0] == same[1]  # (as text: a time to reach with no success is NaN)
+        swapped, unaligned = (results[name].as_dict() for name in ("swapped", "unaligned"))
+        assert swapped.keys() == unaligned.keys()
+        for key, value in swapped.items():  # a time to reach with no success is NaN in both
+            # float32 sums may round differently from one process to the next (CI saw 2e-8)
+            assert value == pytest.approx(unaligned[key], rel=1e-6, abs=1e-6, nan_ok=True), key
         assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
         # the best of 4 plans by exact phi satisfies phi at least as often as the deterministic plan
         assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
