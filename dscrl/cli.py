@@ -77,6 +77,8 @@ def _eval(argv):
     parser.add_argument("--planner-checkpoint", default=None,
                         help="evaluate with this planner instead (a PlanningPolicy state_dict, such as "
                         "train_planner_stl.py's planner_best.pt or a run's planner_phi.pt)")
+    parser.add_argument("--collision-monitor", choices=("on", "off"), default=None,
+                        help="run the TurtleBot3 with or without the LiDAR collision monitor (default: as trained)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -101,6 +103,8 @@ def _eval(argv):
         cfg.plan_candidates = args.plan_candidates
     if args.plan_candidate_segments is not None:
         cfg.plan_candidate_segments = args.plan_candidate_segments
+    if args.collision_monitor is not None:
+        cfg.collision_monitor = args.collision_monitor == "on"
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)

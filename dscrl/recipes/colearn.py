@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
@@ -35,6 +36,7 @@ from tqdm.auto import tqdm
 
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
+from dscrl.envs.collision_monitor import CollisionMonitor
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
@@ -78,6 +80,8 @@ class Config:
     stuck_penalty: float = 0.0  # charged when a subgoal's budget runs out
     proximity_penalty: float = 0.0  # charged per step, scaled by how far the robot is into ...
     proximity_range: float = 0.05  # ... this band (metres beyond its radius) around obstacles
+    collision_monitor: bool = False  # TurtleBot3: a LiDAR safety filter cuts the forward speed that would bring ...
+    collision_monitor_margin: float = 0.02  # ... a hit point within the robot radius + this (metres)
     # control policy inputs beyond the paper's (observation, current subgoal)
     control_lookahead: bool = False  # the controller also sees the subgoal after the current one
     control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
@@ -121,7 +125,8 @@ class Config:
 
 # Values of options added after a checkpoint was written: what those runs used.
 _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
-                                "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1}
+                                "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1,
+                                "collision_monitor": False}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -188,8 +193,14 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
     radius = {"goal_radius": cfg.goal_radius} if cfg.goal_radius > 0 else {}
-    return Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
-               include_map=False, seed=seed, device=cfg.device, **radius)
+    env = Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+              include_map=False, seed=seed, device=cfg.device, **radius)
+    if cfg.collision_monitor:
+        if cfg.robot != "turtlebot3":
+            raise ValueError("--collision-monitor scales a differential-drive robot's forward speed; "
+                             f"{cfg.robot}'s actions are joint commands")
+        env = TransformedEnv(env, CollisionMonitor(margin=cfg.collision_monitor_margin))
+    return env
 
 
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
