@@ -79,6 +79,8 @@ def _eval(argv):
                         "train_planner_stl.py's planner_best.pt or a run's planner_phi.pt)")
     parser.add_argument("--collision-monitor", choices=("on", "off"), default=None,
                         help="run the TurtleBot3 with or without the LiDAR collision monitor (default: as trained)")
+    parser.add_argument("--collision-monitor-margin", type=float, default=None,
+                        help="metres beyond the robot radius the monitor keeps LiDAR hit points (default: the run's)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -105,6 +107,8 @@ def _eval(argv):
         cfg.plan_candidate_segments = args.plan_candidate_segments
     if args.collision_monitor is not None:
         cfg.collision_monitor = args.collision_monitor == "on"
+    if args.collision_monitor_margin is not None:
+        cfg.collision_monitor_margin = args.collision_monitor_margin
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)

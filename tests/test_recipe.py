@@ -36,7 +36,8 @@ def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
                             ("swapped", ["--planner-checkpoint", str(tmp_path / "planner_phi.pt"),
                                          "--control-checkpoint", str(tmp_path / "control_random_goals.pt"),
                                          "--json-out", str(tmp_path / "swapped.json")]),
-                            ("best_of_4", ["--plan-candidates", "4"])):
+                            ("best_of_4", ["--plan-candidates", "4"]),
+                            ("monitored", ["--collision-monitor", "on", "--collision-monitor-margin", "0.03"])):
             results[name] = _eval([str(tmp_path), *deployment, *extra])
             assert results[name].episodes == 3 and 0.0 <= results[name].success_rate <= 1.0
         # the final checkpoint with the pre-alignment weights swapped in is the unaligned pair
