@@ -69,6 +69,7 @@ class Config:
     margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
     avoid_weight: float = 3.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training) ...
     avoid_margin: float = 0.07           # ... asking this clearance beyond the robot radius (< 0: margin)
+    avoid_segments: int = 0              # ... also at this many points inside every segment (0: subgoals only)
     ema_decay: float = 0.995             # > 0: evaluate and keep an exponential moving average of the weights
     eval_every: int = 100
     stop_at: float = 0.0                 # > 0: stop once this fraction of validation plans satisfy phi (0: use
@@ -238,7 +239,8 @@ def main(cfg: Config) -> dict:
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
         loss, rho = phi_hinge_step(planner, optimizer, task, train_pool, embed["train"], map_idx, x0,
                                    temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
-                                   avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None)
+                                   avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None,
+                                   avoid_segments=cfg.avoid_segments)
         if ema is not None:
             ema.update_parameters(planner)
         step += 1

@@ -13,16 +13,24 @@ is fixed one subgoal per step, and the planner learns detours slowly (on the Tur
 region windows were met by 95-98% of plans while only 55-78% kept clear of obstacles). The same
 hinge applied to every subgoal, ``mean_t relu(margin - avoid(g_t))``, is zero exactly when the
 ``G avoid`` conjunct holds with the margin, and pushes all offending subgoals at once.
+
+Why segment points too (``avoid_segments``). phi reads the subgoals only, so a plan may put two
+subgoals on either side of a gap narrower than the robot needs and still satisfy phi; the robot
+then drives through a gap it cannot pass (the co-learning evaluation's collisions and stalls end
+1-2 cm beyond the robot radius). The same hinge at K points inside every segment makes the planner
+prefer routes with room along the way, not only at the subgoals.
 """
 
 from __future__ import annotations
 
 import torch
 
+from dscrl.planner.policy import segment_points
+
 
 def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_index: torch.Tensor,
                    x0: torch.Tensor, temperature: float, margin: float = 0.03, max_grad_norm: float = 1.0,
-                   avoid_weight: float = 0.0, avoid_margin: float | None = None):
+                   avoid_weight: float = 0.0, avoid_margin: float | None = None, avoid_segments: int = 0):
     """One step on ``mean(relu(margin - phi_sound(tau))) + avoid_weight * mean_{b,t} relu(avoid_margin - avoid(g_t))``;
     returns ``(loss, rho)`` (``rho`` detached).
 
@@ -40,6 +48,8 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
         avoid_margin: metres of clearance (beyond the robot radius) the per-subgoal hinge asks of
             every subgoal; default ``margin``. A margin above phi's keeps a buffer on held-out maps,
             where the plan's clearance is off by a few centimetres.
+        avoid_segments: the hinge also at this many evenly spaced points inside every segment
+            (0: at the subgoals only).
     """
     avoid_margin = margin if avoid_margin is None else float(avoid_margin)
     starts_per_map = x0.shape[0] // map_index.shape[0]
@@ -52,8 +62,11 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
     rho = task.robustness(plans["plan"], sdf, semantics="sound", temperature=temperature)
     loss = torch.relu(margin - rho).mean()
     if avoid_weight:
-        clearance = task.avoid_predicate(sdf)(plans["plan"])          # [B, T+1]: SDF minus the robot radius
-        loss = loss + avoid_weight * torch.relu(avoid_margin - clearance[:, 1:]).mean()  # g_0 = x0 is fixed
+        avoid = task.avoid_predicate(sdf)
+        clearance = avoid(plans["plan"])[:, 1:]  # [B, T]: SDF minus the robot radius; g_0 = x0 is fixed
+        if avoid_segments:
+            clearance = torch.cat([clearance, avoid(segment_points(plans["plan"], avoid_segments))], dim=1)
+        loss = loss + avoid_weight * torch.relu(avoid_margin - clearance).mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), max_grad_norm)
