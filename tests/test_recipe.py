@@ -1,6 +1,7 @@
 """Two-iteration smoke runs of the co-learning recipe, the loss swap, and resuming."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,7 +15,7 @@ TINY = ("--task sequence --horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 
 
 
 @pytest.mark.parametrize("loss,mode", [("stl", "two-stage"), ("rs", "colearn"), ("rm", "colearn")])
-def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
+def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
     report = main(parse_config(TINY + ["--mode", mode, "--loss", loss, "--iterations", "2",
                                        "--out-dir", str(tmp_path)]))
     if mode == "two-stage":  # the unaligned pair is evaluated before alignment
@@ -49,6 +50,16 @@ def test_two_iterations_of_each_planner_loss(tmp_path, loss, mode):
         assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
         # the best of 4 plans by exact phi satisfies phi at least as often as the deterministic plan
         assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
+        # the failure report of examples/ reads the same run
+        import runpy
+        import sys
+
+        argv, sys.argv = sys.argv, ["plan_margin_report.py", str(tmp_path), "--episodes", "3"]
+        try:
+            runpy.run_path(str(Path(__file__).parents[1] / "examples" / "plan_margin_report.py"), run_name="__main__")
+        finally:
+            sys.argv = argv
+        assert "failures of 3" in capsys.readouterr().out
         with pytest.raises(SystemExit, match="--plan-candidates must be >= 1"):
             _eval([str(tmp_path), "--episodes", "2", "--plan-candidates", "0"])
         with pytest.raises(SystemExit, match="does not exist"):

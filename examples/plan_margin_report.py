@@ -1,0 +1,83 @@
+"""Where a run's failures come from: the deployed plan's tightest point against the outcome.
+
+phi reads the subgoals only, so a plan can satisfy it while a straight segment between two
+subgoals passes a corner with no room for the robot. This script evaluates a run's pair (the
+unaligned one by default, as `dscrl eval --unaligned`) on held-out episodes and splits the episodes
+by the plan's smallest clearance beyond the robot radius, at the subgoals and at points inside
+every segment; it also prints where the failed episodes ended.
+
+    python examples/plan_margin_report.py runs/s7/sequence --episodes 1000
+    python examples/plan_margin_report.py RUN --planner-checkpoint runs/x/planner_best.pt --aligned
+"""
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from dscrl.eval import run_episodes, summarize
+from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.planner import plan_score
+from dscrl.planner.policy import segment_points
+from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, make_controller, make_env, make_planner
+from dscrl.tasks import make_task
+
+# ----------------------------------------------------------------------------- config
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("run", help="a run folder of `dscrl train` (checkpoint.pt, planner_phi.pt)")
+parser.add_argument("--episodes", type=int, default=1000)
+parser.add_argument("--seed", type=int, default=10_000, help="held-out maps (10000: the run's own evaluation)")
+parser.add_argument("--aligned", action="store_true", help="the final checkpoint instead of the unaligned pair")
+parser.add_argument("--planner-checkpoint", default=None, help="another planner's state_dict")
+parser.add_argument("--segment-points", type=int, default=8, help="points inside every segment that are checked")
+parser.add_argument("--bands", default="0.02,0.04,0.06", help="clearance thresholds (metres beyond the radius)")
+args = parser.parse_args()
+
+run = Path(args.run)
+state = torch.load(run / "checkpoint.pt", weights_only=False)
+cfg = config_from_checkpoint(state)
+task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
+pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
+                        num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
+env = make_env(cfg, pool, args.episodes, seed=args.seed)
+robot = getattr(env, "base_env", env)  # behind the collision monitor when the run used it
+planner = make_planner(cfg, task)
+actor, _ = make_controller(cfg, env)
+if args.aligned:
+    planner.load_state_dict(state["planner"])
+    actor.load_state_dict(state["actor"])
+else:
+    planner.load_state_dict(torch.load(run / "planner_phi.pt", weights_only=False))
+    control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else run / "control_random_goals.pt"
+    actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
+if args.planner_checkpoint:
+    planner.load_state_dict(torch.load(args.planner_checkpoint, weights_only=False))
+
+# ----------------------------------------------------------------------------- episodes
+records, paths = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor, cfg.subgoal_budget,
+                              plan_score(task), trajectories=args.episodes, progress=True)
+print(summarize(records, robot.control_period))
+
+n, plan = args.episodes, records["plan"]
+map_index = robot.maps.map_index.clone()  # one episode per robot: the maps they ran on
+points = torch.cat([plan[:, 1:], segment_points(plan, args.segment_points)], dim=1)
+clearance = robot.clearance(points.reshape(-1, 2), map_index.repeat_interleave(points.shape[1]))
+tightest = (clearance.reshape(n, -1) - robot.robot_radius).amin(1)
+success = records["success"].bool() & (records["robustness"] > 0)
+last = paths[records["steps"].long().clamp(max=paths.shape[0] - 1), torch.arange(n)]
+ended = robot.clearance(last, map_index) - robot.robot_radius
+
+# ----------------------------------------------------------------------------- report
+quantiles = torch.tensor([0.1, 0.5, 0.9])
+print(f"\n{int((~success).sum())} failures of {n}; the plan's tightest point = min clearance beyond the robot radius "
+      f"at the subgoals and {args.segment_points} points inside every segment")
+print("| plans whose tightest point is | plans | failed | failures among the other plans |")
+print("|---|---|---|---|")
+for band in (float(b) for b in args.bands.split(",")):
+    tight = tightest < band
+    print(f"| < {100 * band:.0f} cm | {int(tight.sum())} | {int((tight & ~success).sum())} | {int((~tight & ~success).sum())} |")
+for label, rows in (("failed", ~success), ("succeeded", success)):
+    if rows.any():
+        print(f"episodes that {label}: tightest plan point {[round(v, 3) for v in tightest[rows].quantile(quantiles).tolist()]} m, "
+              f"last position {[round(v, 3) for v in ended[rows].quantile(quantiles).tolist()]} m beyond the radius "
+              "(10/50/90 %)")
