@@ -56,6 +56,8 @@ def _eval(argv):
     parser.add_argument("--episodes", type=int, default=1000, help="number of episodes (default: 1000)")
     parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000; "
                         "a run's own evaluation used 10000 + its --seed)")
+    parser.add_argument("--plan-clearance", type=float, default=None,
+                        help="metres beyond the robot radius every deployed subgoal keeps (default: the run's)")
     parser.add_argument("--plan-segments", type=int, default=None,
                         help="points inside every segment the deployed plan keeps clear (default: the run's)")
     parser.add_argument("--plan-preferred-clearance", type=float, default=None,
@@ -95,6 +97,8 @@ def _eval(argv):
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
     # deployment options: they change how the deterministic plan is projected, not the weights
+    if args.plan_clearance is not None:
+        cfg.plan_clearance = args.plan_clearance
     if args.plan_segments is not None:
         cfg.plan_segments = args.plan_segments
     if args.plan_preferred_clearance is not None:

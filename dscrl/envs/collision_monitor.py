@@ -30,12 +30,21 @@ def safe_speed_scale(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.
     the exact unicycle arc, whose chord is ``v dt sinc(w dt / 2)`` along half the turn.
     Returns ``[N]`` scales; ``s = 0`` (turning in place) is always admissible.
     """
+    turn = angular * dt
+    full_chord = (linear * dt * torch.sinc(turn / (2.0 * math.pi))).abs()
+    # a robot whose nearest hit point stays beyond `keep` after a full-length step needs no check
+    near = (ranges.amin(-1) < keep + full_chord + 1e-4).nonzero().squeeze(-1)
+    out = torch.ones_like(linear)
+    if near.numel() == 0:
+        return out
+    if near.numel() < linear.numel():
+        out[near] = safe_speed_scale(ranges[near], linear[near], angular[near], dt, keep, max_range, levels)
+        return out
     num_beams = ranges.shape[-1]
     beam = torch.arange(num_beams, device=ranges.device, dtype=ranges.dtype) * (2.0 * math.pi / num_beams)
     hits = torch.stack((ranges * torch.cos(beam), ranges * torch.sin(beam)), dim=-1)  # [N, K, 2], robot frame
     hit = ranges < max_range * (1.0 - 1e-4)
     scale = torch.linspace(0.0, 1.0, levels, device=ranges.device, dtype=ranges.dtype)  # [S]
-    turn = angular * dt
     chord = (linear * dt * torch.sinc(turn / (2.0 * math.pi))).unsqueeze(-1) * scale  # [N, S]
     direction = torch.stack((torch.cos(0.5 * turn), torch.sin(0.5 * turn)), dim=-1)  # [N, 2]
     moved = chord.unsqueeze(-1) * direction.unsqueeze(1)  # [N, S, 2]
