@@ -35,23 +35,33 @@ def test_starts_must_split_evenly_over_the_maps():
                        encode_pool_maps(planner, pool.mask), torch.tensor([0, 1]), torch.zeros(3, 2), 10.0)
 
 
-def test_avoid_weight_adds_the_per_subgoal_obstacle_hinge():
+def one_map_hinge(init_scale: float):
+    """A Cover task on one 64 x 64 map, an untrained planner, and ``step(**hinge)``: the loss of one
+    phi_hinge_step with the same weights and noise at a zero learning rate (only the loss differs)."""
     task = make_task("cover", horizon=6)
     pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free),
                             num_maps=1, resolution=64, seed=0, progress=False)
-    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=0.1)
+    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=init_scale)
     embedding = encode_pool_maps(planner, pool.mask)
     maps, x0 = torch.tensor([0]), pool.starts[:1].float().repeat(2, 1)
 
-    def step(avoid_weight, avoid_margin=None):  # same weights and noise, a zero learning rate: only the loss differs
+    def step(**hinge):
         torch.manual_seed(0)
         optimizer = torch.optim.SGD(planner.decoder_parameters(), lr=0.0)
-        return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0, margin=0.03,
-                              avoid_weight=avoid_weight, avoid_margin=avoid_margin)[0]
+        return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0, margin=0.03, **hinge)[0]
 
     torch.manual_seed(0)
     plan = planner.sample(pool.mask[[0, 0]], pool.extent[[0, 0]].float(), x0, embedding=embedding[[0, 0]])["plan"]
-    clearance = task.avoid_predicate(pool.sdf_at(torch.tensor([0, 0])))(plan)
+    return step, plan, task.avoid_predicate(pool.sdf_at(torch.tensor([0, 0])))
+
+
+def test_avoid_weight_adds_the_per_subgoal_obstacle_hinge():
+    hinge, plan, avoid = one_map_hinge(init_scale=0.1)
+
+    def step(avoid_weight, avoid_margin=None):
+        return hinge(avoid_weight=avoid_weight, avoid_margin=avoid_margin)
+
+    clearance = avoid(plan)
     clearance = clearance[:, 1:]                       # g_0 = x0 is fixed: not part of the hinge
     expected = torch.relu(0.03 - clearance).mean()
     torch.testing.assert_close(step(2.0) - step(0.0), 2.0 * expected, rtol=1e-5, atol=1e-6)
@@ -64,22 +74,11 @@ def test_avoid_weight_adds_the_per_subgoal_obstacle_hinge():
 def test_avoid_segments_puts_the_same_hinge_on_points_inside_every_segment():
     from dscrl.planner.policy import segment_points
 
-    task = make_task("cover", horizon=6)
-    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free),
-                            num_maps=1, resolution=64, seed=0, progress=False)
-    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=0.3)
-    embedding = encode_pool_maps(planner, pool.mask)
-    maps, x0 = torch.tensor([0]), pool.starts[:1].float().repeat(2, 1)
+    hinge, plan, avoid = one_map_hinge(init_scale=0.3)
 
     def step(avoid_segments):
-        torch.manual_seed(0)
-        optimizer = torch.optim.SGD(planner.decoder_parameters(), lr=0.0)
-        return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0, margin=0.03,
-                              avoid_weight=1.0, avoid_margin=0.5, avoid_segments=avoid_segments)[0]
+        return hinge(avoid_weight=1.0, avoid_margin=0.5, avoid_segments=avoid_segments)
 
-    torch.manual_seed(0)
-    plan = planner.sample(pool.mask[[0, 0]], pool.extent[[0, 0]].float(), x0, embedding=embedding[[0, 0]])["plan"]
-    avoid = task.avoid_predicate(pool.sdf_at(torch.tensor([0, 0])))
     at_subgoals, inside = avoid(plan)[:, 1:], avoid(segment_points(plan, 2))
     # one mean over the subgoals and the 2 points of every segment (a 0.5 m ask: every point pays)
     expected = torch.relu(0.5 - torch.cat([at_subgoals, inside], dim=1)).mean() - torch.relu(0.5 - at_subgoals).mean()
