@@ -16,6 +16,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Transform
 
+from dscrl.envs.turtlebot import unicycle_step
+
 __all__ = ["CollisionMonitor", "safe_speed_scale"]
 
 
@@ -30,8 +32,7 @@ def safe_speed_scale(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.
     the exact unicycle arc, whose chord is ``v dt sinc(w dt / 2)`` along half the turn.
     Returns ``[N]`` scales; ``s = 0`` (turning in place) is always admissible.
     """
-    turn = angular * dt
-    full_chord = (linear * dt * torch.sinc(turn / (2.0 * math.pi))).abs()
+    full_chord = (linear * dt).abs()  # the arc's chord is never longer than v dt
     # a robot whose nearest hit point stays beyond `keep` after a full-length step needs no check
     near = (ranges.amin(-1) < keep + full_chord + 1e-4).nonzero().squeeze(-1)
     out = torch.ones_like(linear)
@@ -45,9 +46,10 @@ def safe_speed_scale(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.
     hits = torch.stack((ranges * torch.cos(beam), ranges * torch.sin(beam)), dim=-1)  # [N, K, 2], robot frame
     hit = ranges < max_range * (1.0 - 1e-4)
     scale = torch.linspace(0.0, 1.0, levels, device=ranges.device, dtype=ranges.dtype)  # [S]
-    chord = (linear * dt * torch.sinc(turn / (2.0 * math.pi))).unsqueeze(-1) * scale  # [N, S]
-    direction = torch.stack((torch.cos(0.5 * turn), torch.sin(0.5 * turn)), dim=-1)  # [N, 2]
-    moved = chord.unsqueeze(-1) * direction.unsqueeze(1)  # [N, S, 2]
+    # where each speed level takes the robot, in its own frame (the env's unicycle integration)
+    speeds = (linear.unsqueeze(-1) * scale).reshape(-1)  # [N * S]
+    start = torch.zeros(speeds.shape[0], 3, device=ranges.device, dtype=ranges.dtype)
+    moved = unicycle_step(start, speeds, angular.repeat_interleave(levels), dt)[:, :2].reshape(-1, levels, 2)
     gap = torch.linalg.vector_norm(hits.unsqueeze(1) - moved.unsqueeze(2), dim=-1)  # [N, S, K]
     nearest = gap.masked_fill(~hit.unsqueeze(1), math.inf).amin(-1)  # [N, S]
     admissible = nearest >= torch.minimum(nearest[:, :1], torch.full_like(nearest[:, :1], keep)) - 1e-6
