@@ -89,10 +89,8 @@ def _eval(argv):
     import torch
 
     from dscrl.eval import EvalResult, format_table, run_episodes, summarize
-    from dscrl.maps import LayoutGenerator, MapPool
     from dscrl.planner import plan_score
-    from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, make_controller, make_env, make_planner
-    from dscrl.tasks import make_task
+    from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
@@ -113,22 +111,10 @@ def _eval(argv):
         cfg.collision_monitor = args.collision_monitor == "on"
     if args.collision_monitor_margin is not None:
         cfg.collision_monitor_margin = args.collision_monitor_margin
-    task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
-    pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
-                            num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
-    env = make_env(cfg, pool, args.episodes, seed=args.seed)
-    planner = make_planner(cfg, task)
-    actor, _ = make_controller(cfg, env)
-    if args.unaligned:
-        control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else Path(args.run) / "control_random_goals.pt"
-        for needed in (Path(args.run) / "planner_phi.pt", control):
-            if not needed.exists():
-                raise SystemExit(f"dscrl eval --unaligned: {needed} is missing (a run writes it before alignment)")
-        planner.load_state_dict(torch.load(Path(args.run) / "planner_phi.pt", weights_only=False))
-        actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
-    else:
-        planner.load_state_dict(state["planner"])
-        actor.load_state_dict(state["actor"])
+    try:
+        task, env, planner, actor = held_out_pair(args.run, cfg, state, args.episodes, args.seed, args.unaligned)
+    except FileNotFoundError as missing:
+        raise SystemExit(f"dscrl eval --unaligned: {missing}") from None
     if args.planner_checkpoint:
         planner.load_state_dict(_state_dict_from(args.planner_checkpoint, "planner"))
     if args.control_checkpoint:

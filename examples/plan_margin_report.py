@@ -16,11 +16,9 @@ from pathlib import Path
 import torch
 
 from dscrl.eval import run_episodes, summarize
-from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.policy import segment_points
-from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, make_controller, make_env, make_planner
-from dscrl.tasks import make_task
+from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
 
 # ----------------------------------------------------------------------------- config
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -36,20 +34,8 @@ args = parser.parse_args()
 run = Path(args.run)
 state = torch.load(run / "checkpoint.pt", weights_only=False)
 cfg = config_from_checkpoint(state)
-task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
-pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
-                        num_maps=args.episodes, resolution=cfg.resolution, seed=args.seed)
-env = make_env(cfg, pool, args.episodes, seed=args.seed)
+task, env, planner, actor = held_out_pair(run, cfg, state, args.episodes, args.seed, unaligned=not args.aligned)
 robot = getattr(env, "base_env", env)  # behind the collision monitor when the run used it
-planner = make_planner(cfg, task)
-actor, _ = make_controller(cfg, env)
-if args.aligned:
-    planner.load_state_dict(state["planner"])
-    actor.load_state_dict(state["actor"])
-else:
-    planner.load_state_dict(torch.load(run / "planner_phi.pt", weights_only=False))
-    control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else run / "control_random_goals.pt"
-    actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
 if args.planner_checkpoint:
     planner.load_state_dict(torch.load(args.planner_checkpoint, weights_only=False))
 

@@ -40,6 +40,10 @@ def test_open_space_turning_and_backing_away_are_never_cut():
     assert scale_for(ahead, 0.0, 2.84) == 1.0  # turning in place keeps the footprint
     behind = ranges_with({BEAMS // 2: 0.11})
     assert scale_for(behind, 0.22) == 1.0  # the obstacle is behind the robot
+    # a batch in which only some robots are near an obstacle: each gets its own scale
+    batch = torch.cat([ranges_with({}), ahead, ranges_with({0: 0.13})])
+    scales = safe_speed_scale(batch, torch.full((3,), 0.22), torch.zeros(3), DT, KEEP, MAX_RANGE)
+    assert scales.tolist() == [1.0, 0.0, 0.125]
 
 
 def test_a_hit_point_beside_the_arc_is_checked_where_the_arc_ends():

@@ -29,24 +29,26 @@ def safe_speed_scale(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.
 
     ``ranges [N, K]`` are metric ranges of beams at ``2 pi k / K`` from the heading (a beam at
     ``max_range`` hit nothing); ``linear``, ``angular [N]`` in m/s and rad/s. The robot moves along
-    the exact unicycle arc, whose chord is ``v dt sinc(w dt / 2)`` along half the turn.
+    the env's exact unicycle arc (:func:`~dscrl.envs.turtlebot.unicycle_step`).
     Returns ``[N]`` scales; ``s = 0`` (turning in place) is always admissible.
     """
-    full_chord = (linear * dt).abs()  # the arc's chord is never longer than v dt
-    # a robot whose nearest hit point stays beyond `keep` after a full-length step needs no check
-    near = (ranges.amin(-1) < keep + full_chord + 1e-4).nonzero().squeeze(-1)
+    # a robot whose nearest hit point stays beyond `keep` after a full-length step (the arc's chord
+    # is never longer than |v| dt) keeps its speed: only the others are checked
+    near = (ranges.amin(-1) < keep + (linear * dt).abs() + 1e-4).nonzero().squeeze(-1)
     out = torch.ones_like(linear)
-    if near.numel() == 0:
-        return out
-    if near.numel() < linear.numel():
-        out[near] = safe_speed_scale(ranges[near], linear[near], angular[near], dt, keep, max_range, levels)
-        return out
+    if near.numel():
+        out[near] = _checked_speed_scale(ranges[near], linear[near], angular[near], dt, keep, max_range, levels)
+    return out
+
+
+def _checked_speed_scale(ranges, linear, angular, dt, keep, max_range, levels) -> torch.Tensor:
+    """:func:`safe_speed_scale` for robots that all need the check: every level against every hit point."""
     num_beams = ranges.shape[-1]
     beam = torch.arange(num_beams, device=ranges.device, dtype=ranges.dtype) * (2.0 * math.pi / num_beams)
     hits = torch.stack((ranges * torch.cos(beam), ranges * torch.sin(beam)), dim=-1)  # [N, K, 2], robot frame
     hit = ranges < max_range * (1.0 - 1e-4)
     scale = torch.linspace(0.0, 1.0, levels, device=ranges.device, dtype=ranges.dtype)  # [S]
-    # where each speed level takes the robot, in its own frame (the env's unicycle integration)
+    # where each speed level takes the robot, in its own frame
     speeds = (linear.unsqueeze(-1) * scale).reshape(-1)  # [N * S]
     start = torch.zeros(speeds.shape[0], 3, device=ranges.device, dtype=ranges.dtype)
     moved = unicycle_step(start, speeds, angular.repeat_interleave(levels), dt)[:, :2].reshape(-1, levels, 2)

@@ -28,7 +28,6 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs import TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
@@ -36,7 +35,6 @@ from tqdm.auto import tqdm
 
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
-from dscrl.envs.collision_monitor import CollisionMonitor
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
@@ -199,8 +197,36 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
         if cfg.robot != "turtlebot3":
             raise ValueError("--collision-monitor scales a differential-drive robot's forward speed; "
                              f"{cfg.robot}'s actions are joint commands")
+        from torchrl.envs import TransformedEnv
+
+        from dscrl.envs.collision_monitor import CollisionMonitor
+
         env = TransformedEnv(env, CollisionMonitor(margin=cfg.collision_monitor_margin))
     return env
+
+
+def held_out_pair(run_dir, cfg: Config, state: dict, episodes: int, seed: int, unaligned: bool = False):
+    """``(task, env, planner, actor)`` for evaluating a run: ``episodes`` robots, one per held-out
+    map of ``seed``, and the run's weights: its final checkpoint ``state``, or with ``unaligned``
+    the pair it started alignment from (``planner_phi.pt`` and its random-goal controller)."""
+    run_dir = Path(run_dir)
+    task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
+    pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
+                            num_maps=episodes, resolution=cfg.resolution, seed=seed)
+    env = make_env(cfg, pool, episodes, seed=seed)
+    planner = make_planner(cfg, task)
+    actor, _ = make_controller(cfg, env)
+    if unaligned:
+        control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else run_dir / "control_random_goals.pt"
+        for needed in (run_dir / "planner_phi.pt", control):
+            if not needed.exists():
+                raise FileNotFoundError(f"{needed} is missing (a run writes it before alignment)")
+        planner.load_state_dict(torch.load(run_dir / "planner_phi.pt", weights_only=False))
+        actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
+    else:
+        planner.load_state_dict(state["planner"])
+        actor.load_state_dict(state["actor"])
+    return task, env, planner, actor
 
 
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
