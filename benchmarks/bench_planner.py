@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, plan_score
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score
 
 
 def timed(fn, repeats):
@@ -103,7 +103,8 @@ def main():
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
-    without, and as the best of 8 plans (``--plan-candidates 8``): batch-1 latency over 64 held-out maps (each map's own start) and
+    without, as the best of 8 plans (``--plan-candidates 8``) and refined on phi
+    (``--plan-refine-steps 200``): batch-1 latency over 64 held-out maps (each map's own start) and
     throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
     projection's early exit makes it cheaper than the worst case of the sweep."""
     from dscrl.tasks import make_task
@@ -156,6 +157,18 @@ def deployed(args, encoder):
     figures[label] = (statistics.median(per_map), max(per_map), one)
     print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
           f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
+    # test-time refinement (`--plan-refine-steps 200`): the deterministic plans (0.12 m, K = 3) whose
+    # exact phi is below 3 cm get 200 Adam steps on phi; autograd, so no inference mode
+    label = "refined, 200 steps"
+    refined = RefinedPlans(planner, task, steps=200)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        per_map = [timed(lambda k=k: refined(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
+                   for k in range(len(pool.mask))]
+        one = 1024 / timed(lambda: refined(maps(rows, x0)), max(3, args.repeats // 10))[0]
+        share = float(refined(maps(torch.arange(len(pool.mask)), starts))["plan_refined"].float().mean())
+    figures[label] = (statistics.median(per_map), max(per_map), one)
+    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
+          f"over 64 maps ({100 * share:.0f}% of their plans refined); 1024 starts on one map {one:,.0f} plans/s")
     (a, _, one_a), *projected = figures.values()
     for label, (b, _, one_b) in zip(list(figures)[1:], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")

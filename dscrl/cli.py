@@ -83,6 +83,12 @@ def _eval(argv):
                         help="run the TurtleBot3 with or without the LiDAR collision monitor (default: as trained)")
     parser.add_argument("--collision-monitor-margin", type=float, default=None,
                         help="metres beyond the robot radius the monitor keeps LiDAR hit points (default: the run's)")
+    parser.add_argument("--forward-only", choices=("on", "off"), default=None,
+                        help="bound the TurtleBot3's forward speed to [0, max] (default: as trained; a controller "
+                        "is best evaluated as it was trained)")
+    parser.add_argument("--plan-refine-steps", type=int, default=None,
+                        help="refine deployed plans whose exact phi is below the margin by this many Adam steps "
+                        "on phi (RefinedPlans; 0: off; default: the run's)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -107,6 +113,12 @@ def _eval(argv):
         cfg.plan_candidates = args.plan_candidates
     if args.plan_candidate_segments is not None:
         cfg.plan_candidate_segments = args.plan_candidate_segments
+    if args.plan_refine_steps is not None:
+        if args.plan_refine_steps < 0:
+            raise SystemExit(f"dscrl eval: --plan-refine-steps must be >= 0, got {args.plan_refine_steps}")
+        cfg.plan_refine_steps = args.plan_refine_steps
+    if args.forward_only is not None:
+        cfg.forward_only = args.forward_only == "on"
     if args.collision_monitor is not None:
         cfg.collision_monitor = args.collision_monitor == "on"
     if args.collision_monitor_margin is not None:

@@ -37,7 +37,7 @@ from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, plan_score  # noqa: E402
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score  # noqa: E402
 from dscrl.planner.phi_training import phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
@@ -76,6 +76,8 @@ class Config:
                                          # the whole budget; Branch stopped at 100% of 256 maps held 97.3% on the test)
     test_candidates: int = 0             # > 1: also report the best of this many plans by exact phi
                                          # (BestOfNPlans: sample and verify), beside the deterministic plan
+    test_refine_steps: int = 200         # > 0: also report the deterministic plans refined by this many Adam
+                                         # steps on phi where they fall short of the margin (RefinedPlans)
     seed: int = 0
     threads: int = 2
     out_dir: str = ""                    # default runs/planner_<task>_<preset>
@@ -277,6 +279,11 @@ def main(cfg: Config) -> dict:
         t_best = time.perf_counter()
         rho_best, _ = satisfaction(best_of_n, task, test_pool, embed["test"])
         t_best = time.perf_counter() - t_best
+    if cfg.test_refine_steps > 0:  # reported apart too: a test-time optimisation of the planner's plans
+        t_refined = time.perf_counter()
+        rho_refined, _ = satisfaction(RefinedPlans(planner, task, steps=cfg.test_refine_steps, margin=cfg.margin),
+                                      task, test_pool, embed["test"])
+        t_refined = time.perf_counter() - t_refined
     worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
@@ -286,6 +293,8 @@ def main(cfg: Config) -> dict:
               "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),
               **({f"test_satisfaction_best_of_{cfg.test_candidates}": (rho_best > 0).float().mean().item(),
                   f"test_best_of_{cfg.test_candidates}_s": round(t_best, 1)} if cfg.test_candidates > 1 else {}),
+              **({"test_satisfaction_refined": (rho_refined > 0).float().mean().item(),
+                  "test_refined_s": round(t_refined, 1)} if cfg.test_refine_steps > 0 else {}),
               "val_best": best, "total_wall_s": round(time.perf_counter() - t_script, 1),
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)

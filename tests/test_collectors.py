@@ -83,6 +83,23 @@ def test_a_stuck_subgoal_ends_the_episode_after_its_budget_with_a_penalty(pool):
     assert (records["subgoals_reached"] == 0).all()
 
 
+def test_the_share_of_the_subgoal_budget_spent_counts_up_and_restarts_on_each_subgoal(pool):
+    budget = 7
+    collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([1.0, 0.0]), zero_action_policy(),
+                                    frames_per_batch=NUM_ENVS * budget, total_frames=NUM_ENVS * budget,
+                                    subgoal_budget=budget)
+    control, _ = next(iter(collector))
+    collector.shutdown()
+    spent = torch.arange(budget, dtype=torch.float32) / budget  # the robot never moves: stuck on subgoal 1
+    torch.testing.assert_close(control["subgoal_time"].squeeze(-1), spent.expand(NUM_ENVS, -1))
+    torch.testing.assert_close(control["next", "subgoal_time"][:, -1].squeeze(-1), torch.ones(NUM_ENVS))
+    standing = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([0.0, 0.0]), zero_action_policy(),
+                                   frames_per_batch=NUM_ENVS * 4, total_frames=NUM_ENVS * 4, subgoal_budget=3)
+    control, _ = next(iter(standing))  # a subgoal reached every step: the clock restarts every step
+    standing.shutdown()
+    assert (control["next", "subgoal_time"] == 0).all()
+
+
 def test_the_env_is_fed_the_current_subgoal(pool):
     transform = PlanFollowTransform(FixedOffsetPlanner([0.05, 0.0]), subgoal_budget=50)
     env = TransformedEnv(make_env(pool), transform)

@@ -103,5 +103,10 @@ def test_the_recipe_wraps_the_turtlebot_only_and_old_checkpoints_run_without_it(
     assert not isinstance(make_env(Config(), pool, 2, seed=0), TransformedEnv)
     with pytest.raises(ValueError, match="forward speed"):
         make_env(Config(robot="doggo", collision_monitor=True), pool, 2, seed=0)
-    old = {key: value for key, value in vars(Config()).items() if key != "collision_monitor"}
-    assert config_from_checkpoint({"config": old}).collision_monitor is False
+    forward = make_env(Config(collision_monitor=True, forward_only=True), pool, 2, seed=0)
+    assert forward.base_env.forward_only and forward.action_spec.space.low[0, 0] == 0.0
+    with pytest.raises(ValueError, match="forward speed"):
+        make_env(Config(robot="doggo", forward_only=True), pool, 2, seed=0)
+    new = ("collision_monitor", "forward_only")
+    old = {key: value for key, value in vars(Config()).items() if key not in new}
+    assert not any(getattr(config_from_checkpoint({"config": old}), key) for key in new)

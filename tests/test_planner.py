@@ -308,6 +308,20 @@ def test_control_modules_read_the_next_subgoal_and_the_near_range_lidar():
         NearRangeLidar(slice(0, 2), 3.5, 0.0)
 
 
+def test_control_modules_read_the_share_of_the_subgoal_budget_spent():
+    from torchrl.data import Bounded
+
+    actor, critic = make_control_modules(40, Bounded(-1.0, 1.0, shape=(2,)), time_key="subgoal_time")
+    assert actor.in_keys[-1] == "subgoal_time" and critic.in_keys[-1] == "subgoal_time"
+    td = TensorDict({"observation": torch.rand(3, 40), "goal_obs": torch.randn(3, 2),
+                     "subgoal_time": torch.zeros(3, 1)}, [3])
+    with torch.no_grad():
+        early = actor(td.clone())["loc"]
+        late = td.clone()
+        late["subgoal_time"] = torch.full((3, 1), 0.9)
+        assert not torch.allclose(actor(late)["loc"], early)  # a still robot's input changes with the clock
+
+
 def test_grouped_embedding_matches_per_row_encoding(encoder):
     planner = make_planner(encoder, 10)
     td = batch(4)

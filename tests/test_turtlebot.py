@@ -128,6 +128,23 @@ def test_actions_are_clipped_to_the_model_limits(empty_pool):
     assert torch.allclose(turned, torch.tensor(-0.182), atol=1e-5)
 
 
+def test_a_forward_only_robot_never_reverses_and_its_policy_never_asks_to(empty_pool):
+    from dscrl.planner import make_control_modules
+
+    env = small_env(empty_pool, 3, forward_only=True)
+    check_env_specs(env)
+    assert env.action_spec.space.low[0].tolist() == [0.0, -1.0]
+    td = env.reset()
+    before = env.pose.clone()
+    env.step(td.set("action", torch.tensor([[-1.0, 0.0], [-1.0, 1.0], [1.0, 0.0]])))
+    moved = (env.pose[:, :2] - before[:, :2]).norm(dim=-1)
+    assert moved[:2].tolist() == [0.0, 0.0] and moved[2] == pytest.approx(0.022, abs=1e-5)  # a reverse command stops
+    assert env.pose[1, 2] != before[1, 2]  # ... and still turns
+    actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
+    samples = torch.cat([actor(env.reset())["action"] for _ in range(20)])
+    assert bool((samples[:, 0] >= 0).all()) and bool((samples[:, 0] < 0.5).any())  # forward speeds span [0, 1]
+
+
 def box_disc_distance(points, box=BOX):
     dx = np.maximum(np.maximum(box[0] - points[:, 0], points[:, 0] - box[2]), 0)
     dy = np.maximum(np.maximum(box[1] - points[:, 1], points[:, 1] - box[3]), 0)

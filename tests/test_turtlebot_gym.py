@@ -33,6 +33,12 @@ def test_gym_episode_observations_rewards_and_info(gym_env):
     assert np.array_equal(again["observation"], obs["observation"])
 
 
+def test_a_forward_only_gym_env_declares_its_bounds_and_passes_the_checker():
+    env = TurtleBotGymEnv(num_maps=2, lidar_resolution=56, forward_only=True)
+    assert env.action_space.low.tolist() == [0.0, -1.0] and env.action_space.high.tolist() == [1.0, 1.0]
+    check_env(env, skip_render_check=True)
+
+
 def test_gym_reset_takes_a_goal_option():
     env = TurtleBotGymEnv(num_maps=2, lidar_resolution=56)
     obs, _ = env.reset(seed=0, options={"goal": [0.5, -0.5]})

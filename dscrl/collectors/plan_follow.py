@@ -30,7 +30,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.data import Unbounded
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs import Compose, EnvBase, ExcludeTransform, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -174,6 +174,8 @@ class PlanFollowTransform(Transform):
             shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
         )
         observation_spec["next_goal_obs"] = observation_spec["goal_obs"].clone()
+        observation_spec["subgoal_time"] = Bounded(low=0.0, high=1.0, shape=(*observation_spec.shape, 1),
+                                                   dtype=torch.float32, device=observation_spec.device)
         return observation_spec
 
     # ------------------------------------------------------------ env hooks
@@ -272,6 +274,9 @@ class PlanFollowTransform(Transform):
         tensordict.set("goal_obs", relative_goal(goal).to(tensordict.device))
         tensordict.set("next_goal_obs", relative_goal(self._current_subgoal(ahead=1)).to(tensordict.device))
         tensordict.set("subgoal_index", self._state["subgoal_index"].clone())
+        # the share of the current subgoal's budget spent: part of the state under a per-subgoal time limit
+        spent = self._state["subgoal_steps"].to(torch.float32) / self.subgoal_budget
+        tensordict.set("subgoal_time", spent.unsqueeze(-1).to(tensordict.device))
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # The env always steps toward the transform's current subgoal, whatever the input carried.

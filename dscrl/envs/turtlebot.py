@@ -123,6 +123,9 @@ class TurtleBotEnv(EnvBase):
         max_episode_steps: truncation after this many steps (``None``: never).
         terminate_on_goal: reaching the goal terminates (default ``True``; a plan-following
             collector sets ``False`` and moves ``"goal"`` between steps).
+        forward_only: the forward speed is bounded to ``[0, max]`` (the action spec's low is ``(0, -1)``), as
+            TurtleBot3's Nav2 configuration sets ``min_vel_x: 0``: a robot that may reverse can back into
+            an obstacle it is not facing (default ``False``: ``[-max, max]``).
         actuation_noise: std of the executed velocities, as a fraction of the top speeds.
         odometry_noise: std (metres / radians) of the pose entries of ``"observation"``.
         range_noise: std (metres) of the LiDAR ranges.
@@ -163,6 +166,7 @@ class TurtleBotEnv(EnvBase):
         goal_radius: float = 0.1,
         max_episode_steps: int | None = 300,
         terminate_on_goal: bool = True,
+        forward_only: bool = False,
         actuation_noise: float = 0.0,
         odometry_noise: float = 0.0,
         range_noise: float = 0.0,
@@ -193,6 +197,7 @@ class TurtleBotEnv(EnvBase):
         self.goal_radius = check_positive("goal_radius", goal_radius)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.terminate_on_goal = bool(terminate_on_goal)
+        self.forward_only = bool(forward_only)
         self.actuation_noise = check_positive("actuation_noise", actuation_noise, allow_zero=True)
         self.odometry_noise = check_positive("odometry_noise", odometry_noise, allow_zero=True)
         self.range_noise = check_positive("range_noise", range_noise, allow_zero=True)
@@ -225,7 +230,8 @@ class TurtleBotEnv(EnvBase):
         observation["observation"] = Unbounded(shape=(n, OBSERVATION_POSE_DIM + self.num_beams), dtype=torch.float32, device=device)
         self.observation_spec = observation
         self.state_spec = goal_state_spec(n, device)
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 2), dtype=torch.float32, device=device)
+        low = torch.tensor([0.0 if self.forward_only else -1.0, -1.0], device=device).expand(n, 2).clone()
+        self.action_spec = Bounded(low=low, high=torch.ones_like(low), shape=(n, 2), dtype=torch.float32, device=device)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=device)
         self.done_spec = Composite(
             done=Unbounded(shape=(n, 1), dtype=torch.bool, device=device),
@@ -367,6 +373,8 @@ class TurtleBotEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").clamp(-1.0, 1.0)
+        if self.forward_only:
+            action = torch.stack((action[:, 0].clamp(min=0.0), action[:, 1]), dim=-1)
         goal = tensordict.get("goal", None)
         if goal is not None:
             if goal.shape != (self.num_envs, 2):
@@ -420,7 +428,8 @@ class TurtleBotGymEnv(SingleRobotGymEnv):
 
     Observation: a ``Dict`` with ``"observation"`` (40: x, y, sin, cos, 36 ranges / max_range),
     ``"goal_obs"`` (goal in the robot frame, metres) and ``"goal"`` (world frame). Action: ``Box(-1, 1, (2,))``
-    = (linear, angular) velocity as fractions of the model's top speeds. ``info`` carries
+    = (linear, angular) velocity as fractions of the model's top speeds (``forward_only=True``: the
+    linear one's low is 0). ``info`` carries
     ``goal_reached``, ``collision`` and ``position``. Keyword arguments go to :class:`TurtleBotEnv`
     (``num_envs`` is 1, ``include_map`` is off). ``render()`` returns the top-down RGB array.
 
@@ -446,7 +455,8 @@ class TurtleBotGymEnv(SingleRobotGymEnv):
         self.observation_space = gymnasium.spaces.Dict(
             {"observation": gymnasium.spaces.Box(low, high, dtype=np.float32), "goal_obs": box(2 * reach), "goal": box(reach)}
         )
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        low = self.env.action_spec.space.low[0].cpu().numpy()  # (0, -1) for a forward-only robot
+        self.action_space = gymnasium.spaces.Box(low, np.ones(2, dtype=np.float32), dtype=np.float32)
 
     def _obs(self, td) -> dict:
         obs = super()._obs(td)

@@ -65,7 +65,8 @@ class GoalConditionedMLP(nn.Module):
 def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs", observation_key="observation",
                          goal_dim: int = 2, num_cells=(256, 256), activation=nn.Tanh,
                          scale_lb: float = 1e-4, next_goal_key: str | None = None,
-                         lidar: tuple[slice, float] | None = None, near_range: float = 0.0):
+                         lidar: tuple[slice, float] | None = None, near_range: float = 0.0,
+                         time_key: str | None = None):
     """Build the goal-conditioned actor and critic of the control policy (section 4-B).
 
     Args:
@@ -81,6 +82,11 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
         lidar, near_range: ``(slice, max_range)`` of the normalised LiDAR ranges in the
             observation (``env.lidar_block``); with ``near_range > 0`` both networks also see
             :class:`NearRangeLidar` of them.
+        time_key: also read the share of the current subgoal's step budget already spent
+            (``"subgoal_time"`` ``[..., 1]``, written by the plan-following transform). With a
+            per-subgoal budget the elapsed time is part of the state (Pardo et al., "Time limits in
+            reinforcement learning", 2018), and a deterministic policy held still by a safety
+            filter sees the same input every step without it: it cannot learn to try something else.
 
     Returns:
         ``(actor, critic)``: a ``ProbabilisticActor`` writing ``"action"`` and ``"action_log_prob"``
@@ -102,6 +108,8 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
     action_dim = int(shape[-1])
     in_keys = [observation_key, goal_key] + ([next_goal_key] if next_goal_key else [])
     in_features = int(observation_dim) + int(goal_dim) * (len(in_keys) - 1)
+    if time_key:
+        in_keys, in_features = in_keys + [time_key], in_features + 1
     features = None
     if near_range:
         if lidar is None:
@@ -109,6 +117,11 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
         features = NearRangeLidar(lidar[0], lidar[1], near_range)
         in_features += features.extra_features(int(observation_dim))
 
+    # one bound per action dimension: a batched env's spec repeats it per robot, and the minibatches
+    # PPO draws are not the env's batch
+    low, high = (bound.reshape(-1, action_dim) for bound in (action_spec.space.low, action_spec.space.high))
+    if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
+        raise ValueError("action_spec must bound every robot's action alike")
     policy_net = GoalConditionedMLP(in_features, 2 * action_dim, num_cells, activation,
                                     output_module=NormalParamExtractor(scale_lb=scale_lb), features=features)
     actor = ProbabilisticActor(
@@ -116,7 +129,7 @@ def make_control_modules(observation_dim: int, action_spec, goal_key="goal_obs",
         spec=action_spec,
         in_keys=["loc", "scale"],
         distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        distribution_kwargs={"low": low[0], "high": high[0]},
         return_log_prob=True,
     )
     critic = ValueOperator(GoalConditionedMLP(in_features, 1, num_cells, activation, features=features), in_keys=in_keys)

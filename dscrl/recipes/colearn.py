@@ -38,7 +38,7 @@ from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, make_control_modules, plan_score
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, make_control_modules, plan_score
 from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
@@ -70,6 +70,7 @@ class Config:
     plan_candidates: int = 1  # > 1: deploy the most robust of this many plans (BestOfNPlans): in evaluation,
                               # and in alignment's control phase with --align-on-deployed-plans ...
     plan_candidate_segments: int = 8  # ... scored by min(exact phi, clearance at this many points per segment)
+    plan_refine_steps: int = 0  # > 0: deployed plans with exact phi below 3 cm get this many Adam steps on phi (RefinedPlans)
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -78,11 +79,13 @@ class Config:
     stuck_penalty: float = 0.0  # charged when a subgoal's budget runs out
     proximity_penalty: float = 0.0  # charged per step, scaled by how far the robot is into ...
     proximity_range: float = 0.05  # ... this band (metres beyond its radius) around obstacles
+    forward_only: bool = False  # TurtleBot3: forward speed in [0, max] (Nav2's min_vel_x: 0); off: it may reverse
     collision_monitor: bool = False  # TurtleBot3: a LiDAR safety filter cuts the forward speed that would bring ...
     collision_monitor_margin: float = 0.02  # ... a hit point within the robot radius + this (metres)
     # control policy inputs beyond the paper's (observation, current subgoal)
     control_lookahead: bool = False  # the controller also sees the subgoal after the current one
     control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
+    control_subgoal_time: bool = False  # the controller also sees the share of the subgoal's step budget spent
     # pre-training (two-stage / unaligned)
     planner_pretrain_steps: int = 600
     planner_pretrain_batch: int = 256
@@ -124,7 +127,8 @@ class Config:
 # Values of options added after a checkpoint was written: what those runs used.
 _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
                                 "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1,
-                                "collision_monitor": False}
+                                "collision_monitor": False, "forward_only": False,
+                                "plan_refine_steps": 0, "control_subgoal_time": False}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -169,17 +173,22 @@ def make_planner(cfg: Config, task) -> PlanningPolicy:
 def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
     """What is deployed: the planner itself, or with ``cfg.plan_candidates > 1`` the best of that
     many of its plans by :func:`~dscrl.planner.plan_score` (a kept plan with a positive score
-    satisfies phi: a verified plan)."""
-    if cfg.plan_candidates <= 1:
-        return planner
-    return BestOfNPlans(planner, plan_score(task, cfg.plan_candidate_segments), cfg.plan_candidates,
-                        generator=torch.Generator().manual_seed(seed))
+    satisfies phi: a verified plan); with ``cfg.plan_refine_steps > 0`` the plans that fall short of
+    phi's margin are then refined by gradient ascent on phi (:class:`~dscrl.planner.RefinedPlans`)."""
+    deployed = planner
+    if cfg.plan_candidates > 1:
+        deployed = BestOfNPlans(planner, plan_score(task, cfg.plan_candidate_segments), cfg.plan_candidates,
+                                generator=torch.Generator().manual_seed(seed))
+    if cfg.plan_refine_steps > 0:
+        deployed = RefinedPlans(deployed, task, steps=cfg.plan_refine_steps, margin=cfg.phi_margin)
+    return deployed
 
 
 def make_controller(cfg: Config, env):
     """The goal-conditioned actor and critic (section 4-B) for ``env``, with the inputs ``cfg`` asks for."""
     return make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec,
                                 next_goal_key="next_goal_obs" if cfg.control_lookahead else None,
+                                time_key="subgoal_time" if cfg.control_subgoal_time else None,
                                 lidar=env.lidar_block, near_range=cfg.control_near_range)
 
 
@@ -190,9 +199,14 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
-    radius = {"goal_radius": cfg.goal_radius} if cfg.goal_radius > 0 else {}
+    options = {"goal_radius": cfg.goal_radius} if cfg.goal_radius > 0 else {}
+    if cfg.forward_only:
+        if cfg.robot != "turtlebot3":
+            raise ValueError(f"--forward-only bounds a differential-drive robot's forward speed; {cfg.robot}'s "
+                             "actions are joint commands")
+        options["forward_only"] = True
     env = Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
-              include_map=False, seed=seed, device=cfg.device, **radius)
+              include_map=False, seed=seed, device=cfg.device, **options)
     if cfg.collision_monitor:
         if cfg.robot != "turtlebot3":
             raise ValueError("--collision-monitor scales a differential-drive robot's forward speed; "

@@ -1,0 +1,140 @@
+"""Test-time refinement: gradient ascent on phi(tau) of the deployed plans that fall short.
+
+The planning policy is trained to put phi(tau) past a margin on random maps, and on a held-out
+map some of its deterministic plans fall just short (most failures are a subgoal a few centimetres
+inside an obstacle's band, ``docs/results/planner.md``). phi is differentiable in the plan and needs
+only the map's SDF, which deployment has, so those plans can be repaired where they are: a few
+Adam steps on the plan's pre-tanh deviations (eq. 6's parameters, so every refined plan still keeps
+consecutive subgoals within ``delta_g``) against the same hinge the planner trained on,
+``relu(margin - phi_sound)``, then the deployed clearance projection. A refined plan is kept only
+where its *exact* phi is higher than the original's, so refinement never lowers the deployed
+robustness, and a kept plan with phi > 0 is still a verified one.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, interaction_type
+
+from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
+
+__all__ = ["RefinedPlans"]
+
+
+class RefinedPlans(TensorDictModuleBase):
+    """Deploys a planner's plans, refined by gradient ascent on phi where they fall short of ``margin``.
+
+    In deterministic mode (how plans are deployed and evaluated) it runs ``deployed`` (a
+    :class:`~dscrl.planner.PlanningPolicy` or a :class:`~dscrl.planner.BestOfNPlans` around one),
+    takes the plans whose exact phi is below ``margin``, runs ``steps`` Adam steps of size ``lr``
+    on their pre-tanh deviations to lower ``relu(margin - phi_sound)`` (the planner's training
+    hinge), projects them as deployed plans are, and keeps a refined plan where its exact phi is
+    higher than before. In any other mode it *is* ``deployed``: training samples and their
+    log-probabilities are unchanged.
+
+    Args:
+        deployed: the planner (or best-of-N wrapper) whose plans are refined.
+        task: the :class:`dscrl.tasks.Task` whose phi is refined.
+        steps: Adam steps per plan (>= 1).
+        lr: Adam's step size on the pre-tanh deviations.
+        margin: metres of exact phi a plan needs to be left alone (the planner's training margin, 0.03).
+        temperature: of the sound semantics the steps follow.
+
+    Out keys: ``deployed``'s, with the kept plans' deviations as ``"plan_loc"`` / ``"plan_pretanh"``
+    (noise zero), plus ``"plan_refined"`` ``[B]`` (bool: the plan was replaced).
+
+    Example:
+        >>> import warnings; warnings.simplefilter("ignore")
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from dscrl.tasks import make_task
+        >>> task = make_task("sequence", "turtlebot3", horizon=20)
+        >>> refined = RefinedPlans(PlanningPolicy(horizon=20, delta_g=0.2), task, steps=5)
+        >>> td = TensorDict({("map", "mask"): torch.zeros(2, 64, 64, dtype=torch.bool),
+        ...                  ("map", "extent"): torch.tensor([[-1.5, -1.5, 1.5, 1.5]]).expand(2, 4),
+        ...                  "x0": torch.zeros(2, 2)}, [2])
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     out = refined(td)
+        >>> out["plan"].shape, out["plan_refined"].dtype
+        (torch.Size([2, 21, 2]), torch.bool)
+    """
+
+    def __init__(self, deployed, task, steps: int = 30, lr: float = 0.05, margin: float = 0.03,
+                 temperature: float = 100.0):
+        super().__init__()
+        if int(steps) != steps or steps < 1:
+            raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+        if not lr > 0:
+            raise ValueError(f"lr must be > 0, got {lr!r}")
+        planner = getattr(deployed, "planner", deployed)
+        if not isinstance(planner, PlanningPolicy):
+            raise TypeError(f"deployed must be a PlanningPolicy or wrap one as .planner, got {type(deployed).__name__}")
+        self.deployed, self.planner, self.task = deployed, planner, task
+        self.steps, self.lr, self.margin, self.temperature = int(steps), float(lr), float(margin), float(temperature)
+        self.in_keys = list(deployed.in_keys)
+        self.out_keys = list(deployed.out_keys) + ["plan_refined"]
+
+    # what a collector reads off a planner (the frozen encoder, map embeddings, the horizon)
+    @property
+    def encoder(self):
+        return self.planner.encoder
+
+    @property
+    def horizon(self) -> int:
+        return self.planner.horizon
+
+    def encode_maps(self, *args, **kwargs):
+        return self.planner.encode_maps(*args, **kwargs)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.deployed(tensordict)
+        if interaction_type() not in _DETERMINISTIC:
+            return tensordict
+        from dscrl.maps import SignedDistanceField
+
+        planner = self.planner
+        mask, extent, x0, _, sdf = planner._read(tensordict)
+        b = x0.shape[0]
+        if sdf is None or sdf.shape[0] != b:
+            one_map = sdf is None and planner._is_one_map(mask, extent)
+            sdf = planner._map_sdf(mask, extent, sdf, 1 if one_map else b)
+            sdf = sdf.expand(b, *sdf.shape[1:]) if sdf.shape[0] == 1 else sdf
+        sdf = sdf.to(torch.float32)
+        pre = tensordict.get("plan_pretanh").detach()
+        with torch.no_grad():
+            before = self.task.robustness(planner.plan_from_pretanh(x0, pre),
+                                          SignedDistanceField.from_field(sdf, extent), semantics="exact")
+        rows = (before < self.margin).nonzero().squeeze(-1)
+        refined = torch.zeros(b, dtype=torch.bool, device=x0.device)
+        if rows.numel():
+            if torch.is_inference_mode_enabled():
+                raise RuntimeError("RefinedPlans takes gradient steps on phi: call it under torch.no_grad(), "
+                                   "not torch.inference_mode()")
+            field = SignedDistanceField.from_field(sdf[rows], extent[rows])
+            start, kept = x0[rows], pre[rows].clone().requires_grad_(True)
+            optimizer = torch.optim.Adam([kept], lr=self.lr)
+            with torch.enable_grad():
+                for _ in range(self.steps):
+                    rho = self.task.robustness(planner.plan_from_pretanh(start, kept), field, semantics="sound",
+                                               temperature=self.temperature)
+                    loss = torch.relu(self.margin - rho).sum()
+                    if not bool(loss > 0):
+                        break
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+            with torch.no_grad():
+                candidate = planner.project_deployed(start, kept.detach(), sdf[rows], extent[rows])
+                after = self.task.robustness(planner.plan_from_pretanh(start, candidate), field, semantics="exact")
+                better = torch.nan_to_num(after, nan=-torch.inf) > before[rows]
+                pre = pre.index_put((rows[better],), candidate[better])
+                refined[rows[better]] = True
+        scale = tensordict.get("plan_scale")
+        tensordict.set("plan", planner.plan_from_pretanh(x0, pre))
+        tensordict.set("plan_loc", pre)
+        tensordict.set("plan_noise", torch.zeros_like(pre))
+        tensordict.set("plan_pretanh", pre)
+        tensordict.set("plan_log_prob", tanh_deviation_log_prob(pre, pre, scale, planner.delta_g))
+        tensordict.set("plan_refined", refined)
+        return tensordict

@@ -1,0 +1,75 @@
+"""Tests of dscrl.planner.RefinedPlans: deployed plans refined by gradient ascent on phi."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from dscrl.maps import SignedDistanceField
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score
+from dscrl.tasks import make_task
+
+EXTENT = torch.tensor([-1.21, -1.21, 1.21, 1.21])
+TASK = make_task("sequence", "turtlebot3", horizon=12)
+
+
+def planner():
+    torch.manual_seed(0)
+    return PlanningPolicy(horizon=12, delta_g=0.2, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16,
+                          nhead=2, init_scale=0.3, min_clearance=TASK.robot_radius + 0.015)
+
+
+def batch(b=6):
+    mask = torch.zeros(1, 224, 224, dtype=torch.bool)
+    mask[0, 100:124, 100:124] = True  # a small box in the middle
+    x0 = torch.stack([torch.full((b,), -0.9), torch.linspace(-0.9, 0.9, b)], dim=-1)
+    return TensorDict({("map", "mask"): mask.expand(b, -1, -1), ("map", "extent"): EXTENT.expand(b, 4).clone(),
+                       "x0": x0}, [b])
+
+
+@torch.no_grad()
+def exact_phi(plan, td):
+    return TASK.robustness(plan, SignedDistanceField.from_field(
+        PlanningPolicy._map_sdf(td["map", "mask"], td["map", "extent"], None, td.batch_size[0]), td["map", "extent"]))
+
+
+def test_refinement_raises_phi_of_plans_that_fall_short_and_never_lowers_it():
+    policy, td = planner(), batch()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        plain = policy(td.clone())
+        refined = RefinedPlans(policy, TASK, steps=150)(td.clone())
+    before, after = exact_phi(plain["plan"], td), exact_phi(refined["plan"], td)
+    assert (before < 0).all()  # an untrained planner visits no region
+    assert (after >= before - 1e-6).all()
+    assert refined["plan_refined"].any() and (after[refined["plan_refined"]] > before[refined["plan_refined"]]).all()
+    assert float(after.mean()) > float(before.mean()) + 0.1
+    torch.testing.assert_close(refined["plan"][~refined["plan_refined"]], plain["plan"][~refined["plan_refined"]])
+    # still a plan of eq. 6 from x0, read back from its deviations
+    torch.testing.assert_close(refined["plan"][:, 0], td["x0"])
+    assert float((refined["plan"][:, 1:] - refined["plan"][:, :-1]).abs().max()) <= policy.delta_g + 1e-5
+    torch.testing.assert_close(refined["plan"], policy.plan_from_pretanh(td["x0"], refined["plan_pretanh"]))
+
+
+def test_refinement_composes_with_best_of_n_and_leaves_sampling_alone():
+    policy, td = planner(), batch(4)
+    best = BestOfNPlans(policy, plan_score(TASK), candidates=4, generator=torch.Generator().manual_seed(0))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = RefinedPlans(best, TASK, steps=20)(td.clone())
+    assert out["plan_candidate"].shape == (4,) and out["plan_refined"].shape == (4,)
+    torch.manual_seed(1)
+    with set_exploration_type(ExplorationType.RANDOM):
+        sampled = RefinedPlans(policy, TASK)(td.clone())
+    torch.manual_seed(1)
+    with set_exploration_type(ExplorationType.RANDOM):
+        plain = policy(td.clone())
+    assert "plan_refined" not in sampled.keys()
+    torch.testing.assert_close(sampled["plan"], plain["plan"])
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="steps"):
+        RefinedPlans(planner(), TASK, steps=0)
+    with pytest.raises(ValueError, match="lr"):
+        RefinedPlans(planner(), TASK, lr=0.0)
+    with pytest.raises(TypeError, match="PlanningPolicy"):
+        RefinedPlans(torch.nn.Linear(2, 2), TASK)
