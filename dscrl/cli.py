@@ -89,6 +89,9 @@ def _eval(argv):
     parser.add_argument("--plan-refine-steps", type=int, default=None,
                         help="refine deployed plans whose exact phi is below the margin by this many Adam steps "
                         "on phi (RefinedPlans; 0: off; default: the run's)")
+    parser.add_argument("--plan-refine-segments", type=int, default=None,
+                        help="refine min(phi, clearance at this many points inside every segment) instead of "
+                        "phi alone (0: phi alone; default: the run's)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -117,6 +120,10 @@ def _eval(argv):
         if args.plan_refine_steps < 0:
             raise SystemExit(f"dscrl eval: --plan-refine-steps must be >= 0, got {args.plan_refine_steps}")
         cfg.plan_refine_steps = args.plan_refine_steps
+    if args.plan_refine_segments is not None:
+        if args.plan_refine_segments < 0:
+            raise SystemExit(f"dscrl eval: --plan-refine-segments must be >= 0, got {args.plan_refine_segments}")
+        cfg.plan_refine_segments = args.plan_refine_segments
     if args.forward_only is not None:
         cfg.forward_only = args.forward_only == "on"
     if args.collision_monitor is not None:

@@ -50,6 +50,25 @@ def test_refinement_raises_phi_of_plans_that_fall_short_and_never_lowers_it():
     torch.testing.assert_close(refined["plan"], policy.plan_from_pretanh(td["x0"], refined["plan_pretanh"]))
 
 
+def test_with_segment_points_the_score_rises_and_phi_keeps_its_margin():
+    policy, td = planner(), batch()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        plain = policy(td.clone())
+        refined = RefinedPlans(policy, TASK, steps=100, segment_points=8)(td.clone())
+    field = SignedDistanceField.from_field(
+        PlanningPolicy._map_sdf(td["map", "mask"], td["map", "extent"], None, td.batch_size[0]), td["map", "extent"])
+    score = plan_score(TASK, segment_points=8)
+    with torch.no_grad():
+        before, after = score(plain["plan"], field.field, td["map", "extent"]), score(refined["plan"], field.field,
+                                                                                    td["map", "extent"])
+    kept = refined["plan_refined"]
+    assert kept.any() and (after[kept] > before[kept]).all() and (after >= before - 1e-6).all()
+    phi_before, phi_after = exact_phi(plain["plan"], td), exact_phi(refined["plan"], td)
+    assert (phi_after >= torch.clamp(phi_before, max=0.03) - 1e-6).all()
+    with pytest.raises(ValueError, match="segment_points"):
+        RefinedPlans(policy, TASK, segment_points=-1)
+
+
 def test_refinement_composes_with_best_of_n_and_leaves_sampling_alone():
     policy, td = planner(), batch(4)
     best = BestOfNPlans(policy, plan_score(TASK), candidates=4, generator=torch.Generator().manual_seed(0))

@@ -38,7 +38,9 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
                                          "--control-checkpoint", str(tmp_path / "control_random_goals.pt"),
                                          "--json-out", str(tmp_path / "swapped.json")]),
                             ("best_of_4", ["--plan-candidates", "4"]),
-                            ("monitored", ["--collision-monitor", "on", "--collision-monitor-margin", "0.03"])):
+                            ("refined", ["--plan-refine-steps", "20", "--plan-refine-segments", "4"]),
+                            ("monitored", ["--collision-monitor", "on", "--collision-monitor-margin", "0.03",
+                                           "--forward-only", "on"])):
             results[name] = _eval([str(tmp_path), *deployment, *extra])
             assert results[name].episodes == 3 and 0.0 <= results[name].success_rate <= 1.0
         # the final checkpoint with the pre-alignment weights swapped in is the unaligned pair
@@ -50,6 +52,8 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
         assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
         # the best of 4 plans by exact phi satisfies phi at least as often as the deterministic plan
         assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
+        # refinement never turns a plan that satisfies phi into one that does not
+        assert results["refined"].plan_satisfaction >= results["aligned"].plan_satisfaction
         # the failure report of examples/ reads the same run
         import runpy
         import sys
@@ -88,7 +92,7 @@ def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deplo
     from dscrl.maps import LayoutGenerator, MapPool
 
     args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-lookahead", "--control-near-range", "0.5",
-                   "--align-on-deployed-plans",
+                   "--align-on-deployed-plans", "--control-subgoal-time", "--plan-refine-steps", "10",
                    "--out-dir", str(tmp_path)]
     report = main(parse_config(args))
     assert report["iteration"] == 1
@@ -98,13 +102,15 @@ def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deplo
     pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=2, resolution=64, seed=0, progress=False)
     actor, _ = make_controller(cfg, make_env(cfg, pool, 2, seed=0))
     actor.load_state_dict(state["actor"])  # same inputs, same shapes
-    assert "next_goal_obs" in actor.in_keys
+    assert "next_goal_obs" in actor.in_keys and "subgoal_time" in actor.in_keys
     # a checkpoint written before these options existed is read with the values it was trained with
     assert cfg.plan_segments == 3 and cfg.plan_preferred_clearance == 0.1  # today's deployment defaults
-    for option in ("control_lookahead", "control_near_range", "plan_segments", "plan_preferred_clearance"):
+    for option in ("control_lookahead", "control_near_range", "plan_segments", "plan_preferred_clearance",
+                   "control_subgoal_time", "plan_refine_steps"):
         del state["config"][option]
     old = config_from_checkpoint(state)
     assert not old.control_lookahead and old.control_near_range == 0.0
+    assert not old.control_subgoal_time and old.plan_refine_steps == 0
     assert old.plan_segments == 0 and old.plan_preferred_clearance == 0.0
 
 

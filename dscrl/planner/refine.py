@@ -9,6 +9,15 @@ consecutive subgoals within ``delta_g``) against the same hinge the planner trai
 ``relu(margin - phi_sound)``, then the deployed clearance projection. A refined plan is kept only
 where its *exact* phi is higher than the original's, so refinement never lowers the deployed
 robustness, and a kept plan with phi > 0 is still a verified one.
+
+Why segment points too (``segment_points = K``). phi's ``G avoid`` reads the subgoals only, while
+the robot drives the straight segments between them. On the co-learning evaluation every plan
+whose segment passed within the robot radius of an obstacle failed (6 of 8 failures of 100
+Sequence episodes, none of the 92 successes): the controller drives at a subgoal behind a corner
+and the collision monitor holds it there. With K > 0 the score refined (and the one a refined plan
+must raise to be kept) is :func:`~dscrl.planner.plan_score`'s ``min(phi, clearance at K points
+inside every segment)``, the hinge gets the same margin on the segment points, and phi may not
+fall below ``min(phi before, margin)``.
 """
 
 from __future__ import annotations
@@ -17,7 +26,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, interaction_type
 
-from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
+from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, segment_points, tanh_deviation_log_prob
 
 __all__ = ["RefinedPlans"]
 
@@ -40,6 +49,8 @@ class RefinedPlans(TensorDictModuleBase):
         lr: Adam's step size on the pre-tanh deviations.
         margin: metres of exact phi a plan needs to be left alone (the planner's training margin, 0.03).
         temperature: of the sound semantics the steps follow.
+        segment_points: K > 0: also refine and score the clearance beyond the robot radius at K
+            evenly spaced points inside every segment (0: phi alone).
 
     Out keys: ``deployed``'s, with the kept plans' deviations as ``"plan_loc"`` / ``"plan_pretanh"``
     (noise zero), plus ``"plan_refined"`` ``[B]`` (bool: the plan was replaced).
@@ -61,8 +72,10 @@ class RefinedPlans(TensorDictModuleBase):
     """
 
     def __init__(self, deployed, task, steps: int = 30, lr: float = 0.05, margin: float = 0.03,
-                 temperature: float = 100.0):
+                 temperature: float = 100.0, segment_points: int = 0):
         super().__init__()
+        if int(segment_points) != segment_points or segment_points < 0:
+            raise ValueError(f"segment_points must be an integer >= 0, got {segment_points!r}")
         if int(steps) != steps or steps < 1:
             raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
         if not lr > 0:
@@ -72,6 +85,7 @@ class RefinedPlans(TensorDictModuleBase):
             raise TypeError(f"deployed must be a PlanningPolicy or wrap one as .planner, got {type(deployed).__name__}")
         self.deployed, self.planner, self.task = deployed, planner, task
         self.steps, self.lr, self.margin, self.temperature = int(steps), float(lr), float(margin), float(temperature)
+        self.segment_points = int(segment_points)
         self.in_keys = list(deployed.in_keys)
         self.out_keys = list(deployed.out_keys) + ["plan_refined"]
 
@@ -86,6 +100,15 @@ class RefinedPlans(TensorDictModuleBase):
 
     def encode_maps(self, *args, **kwargs):
         return self.planner.encode_maps(*args, **kwargs)
+
+    def _phi_and_score(self, plan: torch.Tensor, field) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact phi ``[R]`` and the score a refined plan must raise: phi, or with segment points
+        its minimum with the clearance beyond the robot radius inside the segments."""
+        phi = self.task.robustness(plan, field, semantics="exact")
+        if not self.segment_points:
+            return phi, phi
+        inside = self.task.avoid_predicate(field)(segment_points(plan, self.segment_points)).amin(dim=-1)
+        return phi, torch.minimum(phi, inside)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.deployed(tensordict)
@@ -103,22 +126,25 @@ class RefinedPlans(TensorDictModuleBase):
         sdf = sdf.to(torch.float32)
         pre = tensordict.get("plan_pretanh").detach()
         with torch.no_grad():
-            before = self.task.robustness(planner.plan_from_pretanh(x0, pre),
-                                          SignedDistanceField.from_field(sdf, extent), semantics="exact")
-        rows = (before < self.margin).nonzero().squeeze(-1)
+            phi, score = self._phi_and_score(planner.plan_from_pretanh(x0, pre),
+                                             SignedDistanceField.from_field(sdf, extent))
+        rows = (score < self.margin).nonzero().squeeze(-1)
         refined = torch.zeros(b, dtype=torch.bool, device=x0.device)
         if rows.numel():
             if torch.is_inference_mode_enabled():
                 raise RuntimeError("RefinedPlans takes gradient steps on phi: call it under torch.no_grad(), "
                                    "not torch.inference_mode()")
             field = SignedDistanceField.from_field(sdf[rows], extent[rows])
+            avoid = self.task.avoid_predicate(field)
             start, kept = x0[rows], pre[rows].clone().requires_grad_(True)
             optimizer = torch.optim.Adam([kept], lr=self.lr)
             with torch.enable_grad():
                 for _ in range(self.steps):
-                    rho = self.task.robustness(planner.plan_from_pretanh(start, kept), field, semantics="sound",
-                                               temperature=self.temperature)
+                    plan = planner.plan_from_pretanh(start, kept)
+                    rho = self.task.robustness(plan, field, semantics="sound", temperature=self.temperature)
                     loss = torch.relu(self.margin - rho).sum()
+                    if self.segment_points:
+                        loss = loss + torch.relu(self.margin - avoid(segment_points(plan, self.segment_points))).sum()
                     if not bool(loss > 0):
                         break
                     optimizer.zero_grad(set_to_none=True)
@@ -126,8 +152,9 @@ class RefinedPlans(TensorDictModuleBase):
                     optimizer.step()
             with torch.no_grad():
                 candidate = planner.project_deployed(start, kept.detach(), sdf[rows], extent[rows])
-                after = self.task.robustness(planner.plan_from_pretanh(start, candidate), field, semantics="exact")
-                better = torch.nan_to_num(after, nan=-torch.inf) > before[rows]
+                phi_after, score_after = self._phi_and_score(planner.plan_from_pretanh(start, candidate), field)
+                better = (torch.nan_to_num(score_after, nan=-torch.inf) > score[rows]) \
+                    & (torch.nan_to_num(phi_after, nan=-torch.inf) >= torch.clamp(phi[rows], max=self.margin))
                 pre = pre.index_put((rows[better],), candidate[better])
                 refined[rows[better]] = True
         scale = tensordict.get("plan_scale")

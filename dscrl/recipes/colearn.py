@@ -70,7 +70,8 @@ class Config:
     plan_candidates: int = 1  # > 1: deploy the most robust of this many plans (BestOfNPlans): in evaluation,
                               # and in alignment's control phase with --align-on-deployed-plans ...
     plan_candidate_segments: int = 8  # ... scored by min(exact phi, clearance at this many points per segment)
-    plan_refine_steps: int = 0  # > 0: deployed plans with exact phi below 3 cm get this many Adam steps on phi (RefinedPlans)
+    plan_refine_steps: int = 0  # > 0: deployed plans with exact phi below 3 cm get this many Adam steps on phi (RefinedPlans) ...
+    plan_refine_segments: int = 0  # ... on min(phi, clearance at this many points inside every segment) when > 0
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -128,7 +129,8 @@ class Config:
 _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range": 0.0,
                                 "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1,
                                 "collision_monitor": False, "forward_only": False,
-                                "plan_refine_steps": 0, "control_subgoal_time": False}
+                                "plan_refine_steps": 0, "plan_refine_segments": 0,
+                                "control_subgoal_time": False}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -180,7 +182,8 @@ def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
         deployed = BestOfNPlans(planner, plan_score(task, cfg.plan_candidate_segments), cfg.plan_candidates,
                                 generator=torch.Generator().manual_seed(seed))
     if cfg.plan_refine_steps > 0:
-        deployed = RefinedPlans(deployed, task, steps=cfg.plan_refine_steps, margin=cfg.phi_margin)
+        deployed = RefinedPlans(deployed, task, steps=cfg.plan_refine_steps, margin=cfg.phi_margin,
+                                segment_points=cfg.plan_refine_segments)
     return deployed
 
 
