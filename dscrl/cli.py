@@ -103,33 +103,19 @@ def _eval(argv):
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
-    # deployment options: they change how the deterministic plan is projected, not the weights
-    if args.plan_clearance is not None:
-        cfg.plan_clearance = args.plan_clearance
-    if args.plan_segments is not None:
-        cfg.plan_segments = args.plan_segments
-    if args.plan_preferred_clearance is not None:
-        cfg.plan_preferred_clearance = args.plan_preferred_clearance
-    if args.plan_candidates is not None:
-        if args.plan_candidates < 1:
-            raise SystemExit(f"dscrl eval: --plan-candidates must be >= 1, got {args.plan_candidates}")
-        cfg.plan_candidates = args.plan_candidates
-    if args.plan_candidate_segments is not None:
-        cfg.plan_candidate_segments = args.plan_candidate_segments
-    if args.plan_refine_steps is not None:
-        if args.plan_refine_steps < 0:
-            raise SystemExit(f"dscrl eval: --plan-refine-steps must be >= 0, got {args.plan_refine_steps}")
-        cfg.plan_refine_steps = args.plan_refine_steps
-    if args.plan_refine_segments is not None:
-        if args.plan_refine_segments < 0:
-            raise SystemExit(f"dscrl eval: --plan-refine-segments must be >= 0, got {args.plan_refine_segments}")
-        cfg.plan_refine_segments = args.plan_refine_segments
-    if args.forward_only is not None:
-        cfg.forward_only = args.forward_only == "on"
-    if args.collision_monitor is not None:
-        cfg.collision_monitor = args.collision_monitor == "on"
-    if args.collision_monitor_margin is not None:
-        cfg.collision_monitor_margin = args.collision_monitor_margin
+    # deployment options: they change how plans are deployed and the robot is driven, not the weights
+    lowest = {"plan_candidates": 1, "plan_refine_steps": 0, "plan_refine_segments": 0}
+    for name in ("plan_clearance", "plan_segments", "plan_preferred_clearance", "plan_candidates",
+                 "plan_candidate_segments", "plan_refine_steps", "plan_refine_segments", "collision_monitor_margin"):
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if name in lowest and value < lowest[name]:
+            raise SystemExit(f"dscrl eval: --{name.replace('_', '-')} must be >= {lowest[name]}, got {value}")
+        setattr(cfg, name, value)
+    for name in ("forward_only", "collision_monitor"):  # on | off
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name) == "on")
     try:
         task, env, planner, actor = held_out_pair(args.run, cfg, state, args.episodes, args.seed, args.unaligned)
     except FileNotFoundError as missing:

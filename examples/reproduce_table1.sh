@@ -10,6 +10,11 @@
 # (the recipe's --plan-segments 3 --plan-preferred-clearance 0.1 defaults since session 5).
 # The random goals of the controller's pre-training keep what deployed subgoals keep (robot radius + 1.5 cm, the
 # recipe's default since session 6; 4.5 cm before); 6 M transitions (session 6, runs/ctrl6/c7).
+# Session 8: the robot runs behind the LiDAR collision monitor (2 cm margin in pre-training, 1 cm after);
+# the controller also reads the share of the subgoal's step budget spent (--control-subgoal-time); stuck and
+# collision penalties are 2.0 in both stages; deployed plans that fall short of phi's margin, or pass closer
+# than it to an obstacle between subgoals, get 200 Adam steps on min(phi, segment clearance)
+# (--plan-refine-steps 200 --plan-refine-segments 8). Loop and Cover planners train on 4,096 maps.
 # CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
 set -euo pipefail
 OUT=${1:-runs/table1}
@@ -18,21 +23,24 @@ mkdir -p "$OUT"
 
 if [ ! -f "$OUT/controller/control_random_goals.pt" ]; then
   dscrl train --task sequence --mode unaligned --planner-pretrain-steps 0 --eval-episodes 200 --eval-maps 200 \
-    --control-pretrain-frames "${CONTROL_FRAMES:-6000000}" --collision-penalty 2.0 \
+    --control-pretrain-frames "${CONTROL_FRAMES:-6000000}" --collision-penalty 2.0 --stuck-penalty 2.0 \
+    --collision-monitor --control-subgoal-time \
     --control-lookahead --control-near-range 0.5 --out-dir "$OUT/controller"
 fi
 
 for task in $TASKS; do
   if [ ! -f "$OUT/planner_$task/planner_best.pt" ]; then
+    maps=$([ "$task" = cover ] || [ "$task" = loop ] && echo 4096 || echo 1024)
     python examples/train_planner_stl.py --task "$task" --threads 1 --time-budget-s 840 --max-steps 100000 \
-      --out-dir "$OUT/planner_$task"
+      --lr-end 0.0003 --train-maps "$maps" --out-dir "$OUT/planner_$task"
   fi
   dscrl train --task "$task" --mode two-stage --loss stl \
     --planner-checkpoint "$OUT/planner_$task/planner_best.pt" \
     --control-checkpoint "$OUT/controller/control_random_goals.pt" \
-    --iterations "${ITERATIONS:-60}" --control-batches "${CONTROL_BATCHES:-2}" --planner-updates 2 --planner-batch 128 \
-    --control-lookahead --control-near-range 0.5 \
-    --collision-penalty 0.5 --stuck-penalty 0.5 --align-on-deployed-plans \
+    --iterations "${ITERATIONS:-12}" --control-batches "${CONTROL_BATCHES:-2}" --planner-updates 2 --planner-batch 128 \
+    --control-lookahead --control-near-range 0.5 --control-subgoal-time \
+    --collision-penalty 2.0 --stuck-penalty 2.0 --align-on-deployed-plans \
+    --collision-monitor --collision-monitor-margin 0.01 --plan-refine-steps 200 --plan-refine-segments 8 \
     --out-dir "$OUT/$task"
 done
 

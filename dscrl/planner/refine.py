@@ -24,14 +24,15 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, interaction_type
+from tensordict.nn import interaction_type
 
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, segment_points, tanh_deviation_log_prob
+from dscrl.planner.select import PlannerWrapper
 
 __all__ = ["RefinedPlans"]
 
 
-class RefinedPlans(TensorDictModuleBase):
+class RefinedPlans(PlannerWrapper):
     """Deploys a planner's plans, refined by gradient ascent on phi where they fall short of ``margin``.
 
     In deterministic mode (how plans are deployed and evaluated) it runs ``deployed`` (a
@@ -88,18 +89,6 @@ class RefinedPlans(TensorDictModuleBase):
         self.segment_points = int(segment_points)
         self.in_keys = list(deployed.in_keys)
         self.out_keys = list(deployed.out_keys) + ["plan_refined"]
-
-    # what a collector reads off a planner (the frozen encoder, map embeddings, the horizon)
-    @property
-    def encoder(self):
-        return self.planner.encoder
-
-    @property
-    def horizon(self) -> int:
-        return self.planner.horizon
-
-    def encode_maps(self, *args, **kwargs):
-        return self.planner.encode_maps(*args, **kwargs)
 
     def _phi_and_score(self, plan: torch.Tensor, field) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact phi ``[R]`` and the score a refined plan must raise: phi, or with segment points

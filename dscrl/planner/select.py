@@ -16,7 +16,25 @@ from tensordict.nn import TensorDictModuleBase, interaction_type
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
 from dscrl.planner.policy import segment_points as segment_points_of
 
-__all__ = ["BestOfNPlans", "plan_score"]
+__all__ = ["BestOfNPlans", "PlannerWrapper", "plan_score"]
+
+
+class PlannerWrapper(TensorDictModuleBase):
+    """A deployment wrapper around a :class:`PlanningPolicy` (``self.planner``): it answers what a
+    collector reads off a planner (the frozen encoder, map embeddings, the horizon) like the planner."""
+
+    planner: PlanningPolicy
+
+    @property
+    def encoder(self):
+        return self.planner.encoder
+
+    @property
+    def horizon(self) -> int:
+        return self.planner.horizon
+
+    def encode_maps(self, *args, **kwargs):
+        return self.planner.encode_maps(*args, **kwargs)
 
 
 def plan_score(task, segment_points: int = 0):
@@ -45,7 +63,7 @@ def plan_score(task, segment_points: int = 0):
     return score
 
 
-class BestOfNPlans(TensorDictModuleBase):
+class BestOfNPlans(PlannerWrapper):
     """Deploys the most robust of ``candidates`` plans of a :class:`PlanningPolicy`.
 
     In deterministic mode (``set_exploration_type(ExplorationType.DETERMINISTIC)``, how plans are
@@ -100,18 +118,6 @@ class BestOfNPlans(TensorDictModuleBase):
         self.candidates, self.chunk, self.generator = int(candidates), int(chunk), generator
         self.in_keys = list(planner.in_keys)
         self.out_keys = list(planner.out_keys) + ["plan_candidate", "plan_score"]
-
-    # what a collector reads off a planner (the frozen encoder, map embeddings, the horizon)
-    @property
-    def encoder(self):
-        return self.planner.encoder
-
-    @property
-    def horizon(self) -> int:
-        return self.planner.horizon
-
-    def encode_maps(self, *args, **kwargs):
-        return self.planner.encode_maps(*args, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if interaction_type() not in _DETERMINISTIC:
