@@ -17,7 +17,9 @@ Sequence episodes, none of the 92 successes): the controller drives at a subgoal
 and the collision monitor holds it there. With K > 0 the score refined (and the one a refined plan
 must raise to be kept) is :func:`~dscrl.planner.plan_score`'s ``min(phi, clearance at K points
 inside every segment)``, the hinge gets the same margin on the segment points, and phi may not
-fall below ``min(phi before, margin)``.
+fall below ``min(phi before, margin)``. A plan that violates phi is refined and scored on phi
+alone: satisfying the spec comes first (with both hinges at once, 2% of Loop's plans stayed
+violated that phi alone repairs).
 """
 
 from __future__ import annotations
@@ -97,7 +99,7 @@ class RefinedPlans(PlannerWrapper):
         if not self.segment_points:
             return phi, phi
         inside = self.task.avoid_predicate(field)(segment_points(plan, self.segment_points)).amin(dim=-1)
-        return phi, torch.minimum(phi, inside)
+        return phi, torch.where(phi > 0, torch.minimum(phi, inside), phi)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.deployed(tensordict)
@@ -126,6 +128,7 @@ class RefinedPlans(PlannerWrapper):
             field = SignedDistanceField.from_field(sdf[rows], extent[rows])
             avoid = self.task.avoid_predicate(field)
             start, kept = x0[rows], pre[rows].clone().requires_grad_(True)
+            satisfied = (phi[rows] > 0).unsqueeze(-1)  # only these also refine their segments
             optimizer = torch.optim.Adam([kept], lr=self.lr)
             with torch.enable_grad():
                 for _ in range(self.steps):
@@ -133,7 +136,8 @@ class RefinedPlans(PlannerWrapper):
                     rho = self.task.robustness(plan, field, semantics="sound", temperature=self.temperature)
                     loss = torch.relu(self.margin - rho).sum()
                     if self.segment_points:
-                        loss = loss + torch.relu(self.margin - avoid(segment_points(plan, self.segment_points))).sum()
+                        room = torch.relu(self.margin - avoid(segment_points(plan, self.segment_points)))
+                        loss = loss + (room * satisfied).sum()
                     if not bool(loss > 0):
                         break
                     optimizer.zero_grad(set_to_none=True)
@@ -142,6 +146,8 @@ class RefinedPlans(PlannerWrapper):
             with torch.no_grad():
                 candidate = planner.project_deployed(start, kept.detach(), sdf[rows], extent[rows])
                 phi_after, score_after = self._phi_and_score(planner.plan_from_pretanh(start, candidate), field)
+                # a plan that violated phi is compared on phi alone
+                score_after = torch.where(satisfied.squeeze(-1), score_after, phi_after)
                 better = (torch.nan_to_num(score_after, nan=-torch.inf) > score[rows]) \
                     & (torch.nan_to_num(phi_after, nan=-torch.inf) >= torch.clamp(phi[rows], max=self.margin))
                 pre = pre.index_put((rows[better],), candidate[better])
