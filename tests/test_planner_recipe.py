@@ -44,4 +44,6 @@ def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
     assert resumed["steps"] == 6
     # the best of 4 plans by exact phi, reported beside (never instead of) the deterministic plan's
     assert resumed["test_satisfaction_best_of_4"] >= resumed["test_satisfaction"]
+    # ... and the plans refined on phi (the default 200 steps), which never satisfy phi less often
+    assert resumed["test_satisfaction_refined"] >= resumed["test_satisfaction"] and resumed["test_refined_s"] >= 0
     assert json.loads((out / "result.json").read_text())["steps"] == 6
