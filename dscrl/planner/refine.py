@@ -18,7 +18,7 @@ and the collision monitor holds it there. With K > 0 the score refined (and the 
 must raise to be kept) is :func:`~dscrl.planner.plan_score`'s ``min(phi, clearance at K points
 inside every segment)``, the hinge gets the same margin on the segment points, and phi may not
 fall below ``min(phi before, margin)``. A plan that violates phi is refined and scored on phi
-alone: satisfying the spec comes first (with both hinges at once, 2% of Loop's plans stayed
+alone: satisfying the spec comes first (with both hinges at once, 0.5% of Loop's test plans stayed
 violated that phi alone repairs).
 """
 
