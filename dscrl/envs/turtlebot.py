@@ -230,7 +230,10 @@ class TurtleBotEnv(EnvBase):
         observation["observation"] = Unbounded(shape=(n, OBSERVATION_POSE_DIM + self.num_beams), dtype=torch.float32, device=device)
         self.observation_spec = observation
         self.state_spec = goal_state_spec(n, device)
-        low = torch.tensor([0.0 if self.forward_only else -1.0, -1.0], device=device).expand(n, 2).clone()
+        # one (linear, angular) bound for every robot: the spec repeats it, the step clips to it
+        self._action_low = torch.tensor([0.0 if self.forward_only else -1.0, -1.0], device=device)
+        self._action_high = torch.ones_like(self._action_low)
+        low = self._action_low.expand(n, 2).clone()
         self.action_spec = Bounded(low=low, high=torch.ones_like(low), shape=(n, 2), dtype=torch.float32, device=device)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=device)
         self.done_spec = Composite(
@@ -372,9 +375,7 @@ class TurtleBotEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").clamp(-1.0, 1.0)
-        if self.forward_only:
-            action = torch.stack((action[:, 0].clamp(min=0.0), action[:, 1]), dim=-1)
+        action = tensordict.get("action").clamp(self._action_low, self._action_high)
         goal = tensordict.get("goal", None)
         if goal is not None:
             if goal.shape != (self.num_envs, 2):

@@ -202,18 +202,17 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
         from dscrl.envs.doggo import DoggoEnv as Env
+    wheeled = [flag for flag, on in (("--forward-only", cfg.forward_only), ("--collision-monitor", cfg.collision_monitor))
+               if on]
+    if wheeled and cfg.robot != "turtlebot3":
+        raise ValueError(f"{' and '.join(wheeled)} act on a differential-drive robot's forward speed; {cfg.robot}'s "
+                         "actions are joint commands")
     options = {"goal_radius": cfg.goal_radius} if cfg.goal_radius > 0 else {}
     if cfg.forward_only:
-        if cfg.robot != "turtlebot3":
-            raise ValueError(f"--forward-only bounds a differential-drive robot's forward speed; {cfg.robot}'s "
-                             "actions are joint commands")
         options["forward_only"] = True
     env = Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
               include_map=False, seed=seed, device=cfg.device, **options)
     if cfg.collision_monitor:
-        if cfg.robot != "turtlebot3":
-            raise ValueError("--collision-monitor scales a differential-drive robot's forward speed; "
-                             f"{cfg.robot}'s actions are joint commands")
         from torchrl.envs import TransformedEnv
 
         from dscrl.envs.collision_monitor import CollisionMonitor
