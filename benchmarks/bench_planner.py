@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans, plan_score
 
 
 def timed(fn, repeats):
@@ -103,8 +103,8 @@ def main():
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
-    without, as the best of 8 plans (``--plan-candidates 8``) and refined on phi
-    (``--plan-refine-steps 200``): batch-1 latency over 64 held-out maps (each map's own start) and
+    without, as the best of 8 plans (``--plan-candidates 8``), refined on phi
+    (``--plan-refine-steps 200``) and then replanned round tight passages (``--plan-min-room 0.02``): batch-1 latency over 64 held-out maps (each map's own start) and
     throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
     projection's early exit makes it cheaper than the worst case of the sweep."""
     from dscrl.tasks import make_task
@@ -169,6 +169,18 @@ def deployed(args, encoder):
     figures[label] = (statistics.median(per_map), max(per_map), one)
     print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
           f"over 64 maps ({100 * share:.0f}% of their plans refined); 1024 starts on one map {one:,.0f} plans/s")
+    # replanning round tight passages (`--plan-min-room 0.02`) on top of the refined plans: plans
+    # passing within 2 cm of an obstacle (beyond the robot radius) get up to 2 more planner passes
+    label = "+ wide passages, 2 cm"
+    wide = WidePassagePlans(refined, task, min_room=0.02)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        per_map = [timed(lambda k=k: wide(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
+                   for k in range(len(pool.mask))]
+        one = 1024 / timed(lambda: wide(maps(rows, x0)), max(3, args.repeats // 10))[0]
+        share = float(wide(maps(torch.arange(len(pool.mask)), starts))["plan_replans"].gt(0).float().mean())
+    figures[label] = (statistics.median(per_map), max(per_map), one)
+    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
+          f"over 64 maps ({100 * share:.0f}% of their plans replanned); 1024 starts on one map {one:,.0f} plans/s")
     (a, _, one_a), *projected = figures.values()
     for label, (b, _, one_b) in zip(list(figures)[1:], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")

@@ -92,6 +92,15 @@ def _eval(argv):
     parser.add_argument("--plan-refine-segments", type=int, default=None,
                         help="refine min(phi, clearance at this many points inside every segment) instead of "
                         "phi alone (0: phi alone; default: the run's)")
+    parser.add_argument("--plan-min-room", type=float, default=None,
+                        help="replan a deployed plan that passes closer than this to an obstacle (metres beyond the "
+                        "robot radius) on the map with that passage closed (WidePassagePlans; 0: off; default: "
+                        "the run's)")
+    parser.add_argument("--plan-replan-rounds", type=int, default=None,
+                        help="passages closed one after the other per plan (default: the run's, 2)")
+    parser.add_argument("--control-actions", choices=("mean", "sample"), default=None,
+                        help="drive the robot with the controller's mean action or a sample from its distribution "
+                        "(a sampling controller is not held in place by the collision monitor; default: the run's)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -104,15 +113,19 @@ def _eval(argv):
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
     # deployment options: they change how plans are deployed and the robot is driven, not the weights
-    lowest = {"plan_candidates": 1, "plan_refine_steps": 0, "plan_refine_segments": 0}
+    lowest = {"plan_candidates": 1, "plan_refine_steps": 0, "plan_refine_segments": 0, "plan_min_room": 0,
+              "plan_replan_rounds": 1}
     for name in ("plan_clearance", "plan_segments", "plan_preferred_clearance", "plan_candidates",
-                 "plan_candidate_segments", "plan_refine_steps", "plan_refine_segments", "collision_monitor_margin"):
+                 "plan_candidate_segments", "plan_refine_steps", "plan_refine_segments", "plan_min_room",
+                 "plan_replan_rounds", "collision_monitor_margin"):
         value = getattr(args, name)
         if value is None:
             continue
         if name in lowest and value < lowest[name]:
             raise SystemExit(f"dscrl eval: --{name.replace('_', '-')} must be >= {lowest[name]}, got {value}")
         setattr(cfg, name, value)
+    if args.control_actions is not None:
+        cfg.control_actions = args.control_actions
     for name in ("forward_only", "collision_monitor"):  # on | off
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name) == "on")
@@ -126,7 +139,8 @@ def _eval(argv):
         actor.load_state_dict(_state_dict_from(args.control_checkpoint, "actor"))
 
     records, _ = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
-                              cfg.subgoal_budget, plan_score(task), progress=True)
+                              cfg.subgoal_budget, plan_score(task), progress=True,
+                              sample_actions=cfg.control_actions == "sample", seed=args.seed)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:

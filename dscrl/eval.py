@@ -13,6 +13,7 @@ alignment) as Markdown.
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -75,8 +76,16 @@ def run_episodes(
     max_steps: int | None = None,
     trajectories: int = 0,
     progress: bool = False,
+    sample_actions: bool = False,
+    seed: int = 0,
 ) -> tuple[TensorDict, torch.Tensor | None]:
-    """Runs exactly one plan-following episode per robot of ``env`` with deterministic policies.
+    """Runs exactly one plan-following episode per robot of ``env``.
+
+    The planner is deterministic (the deployed plan). The control policy is too, unless
+    ``sample_actions``: then its actions are drawn from its distribution (the PPO policy itself),
+    from torch's generator seeded with ``seed`` inside :func:`torch.random.fork_rng` (the caller's
+    random state is left as it was). Why sampling: a deterministic controller held still by the
+    collision monitor sees the same input every step, so it repeats the action that is held.
 
     Returns the plan-level records (one row per robot, in robot order) and, when
     ``trajectories > 0``, the executed positions of the first ``trajectories`` robots as a
@@ -87,13 +96,20 @@ def run_episodes(
     num_envs = env.batch_size[0]
     done = torch.zeros(num_envs, dtype=torch.bool)
     first: list[TensorDict] = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    control_mode = ExplorationType.RANDOM if sample_actions else ExplorationType.DETERMINISTIC
+    # only a sampling controller draws from torch's generator: give it its own seeded stream
+    own_stream = torch.random.fork_rng(devices=[]) if sample_actions else nullcontext()
+    with own_stream, set_exploration_type(ExplorationType.DETERMINISTIC):
+        if sample_actions:
+            torch.manual_seed(seed)
         td = tenv.reset()
         horizon = transform._state["plan"].shape[1] - 1
         limit = max_steps or (horizon + 1) * subgoal_budget + 1
         path = [td["position"][:trajectories].clone()] if trajectories else None
         for _ in tqdm(range(limit), disable=not progress, desc="evaluating", leave=False):
-            td = tenv.step(actor(td))
+            with set_exploration_type(control_mode):
+                td = actor(td)
+            td = tenv.step(td)
             if path is not None:
                 position = td["next", "position"][:trajectories].clone()
                 still = done[:trajectories]

@@ -70,6 +70,10 @@ class Config:
     avoid_weight: float = 3.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training) ...
     avoid_margin: float = 0.07           # ... asking this clearance beyond the robot radius (< 0: margin)
     avoid_segments: int = 0              # ... also at this many points inside every segment (0: subgoals only)
+    avoid_inflation: float = 0.0         # > 0: train on phi with every obstacle grown by this (metres), so plans
+                                         # take routes with that much room for the controller (the deployed
+                                         # projection keeps it too); phi is still reported on the real map
+    init_from: str = ""                  # start from these PlanningPolicy weights (e.g. a planner_best.pt)
     ema_decay: float = 0.995             # > 0: evaluate and keep an exponential moving average of the weights
     eval_every: int = 100
     stop_at: float = 0.0                 # > 0: stop once this fraction of validation plans satisfy phi (0: use
@@ -182,6 +186,10 @@ def main(cfg: Config) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     task = make_task(cfg.task, preset=cfg.preset, **({"horizon": cfg.horizon} if cfg.horizon else {}))
     clearance = PRESETS[cfg.preset].robot_radius
+    if cfg.avoid_inflation < 0:
+        raise ValueError(f"--avoid-inflation must be >= 0 metres, got {cfg.avoid_inflation}")
+    # the spec trained on: the task with obstacles grown (avoid reads sdf - (radius + inflation))
+    train_task = dataclasses.replace(task, robot_radius=task.robot_radius + cfg.avoid_inflation)
 
     # --- maps: disjoint seeds for train / validation / test pools, regions kept free by the generator
     gen = LayoutGenerator.from_preset(cfg.preset, keep_free=task.keep_free)
@@ -204,8 +212,11 @@ def main(cfg: Config) -> dict:
     encoder = MapEncoder.pretrained(on_missing="pretrain")
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
                              d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale,
-                             min_clearance=clearance + cfg.plan_clearance if cfg.plan_clearance >= 0 else None,
+                             min_clearance=(clearance + cfg.avoid_inflation + cfg.plan_clearance
+                                            if cfg.plan_clearance >= 0 else None),
                              clear_segments=cfg.plan_segments)
+    if cfg.init_from:
+        planner.load_state_dict(torch.load(cfg.init_from, weights_only=True))
     embed = {name: torch.cat([planner.encode_maps(p.mask[i:i + 256]) for i in range(0, len(p.mask), 256)])
              for name, p in (("train", train_pool), ("val", val_pool), ("test", test_pool))}
     bank = 64
@@ -239,7 +250,7 @@ def main(cfg: Config) -> dict:
         idx = map_idx.repeat_interleave(cfg.starts_per_map)
         x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
-        loss, rho = phi_hinge_step(planner, optimizer, task, train_pool, embed["train"], map_idx, x0,
+        loss, rho = phi_hinge_step(planner, optimizer, train_task, train_pool, embed["train"], map_idx, x0,
                                    temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
                                    avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None,
                                    avoid_segments=cfg.avoid_segments)
@@ -252,7 +263,8 @@ def main(cfg: Config) -> dict:
             logger.log_scalar("sound_satisfaction", (rho > 0).float().mean().item(), step)
             logger.log_scalar("temperature", temperature, step)
         if step % cfg.eval_every == 0:
-            val_rho, _ = satisfaction(evaluated, task, val_pool, embed["val"])
+            # kept weights: the spec trained on (with --avoid-inflation, the grown obstacles')
+            val_rho, _ = satisfaction(evaluated, train_task, val_pool, embed["val"])
             val_sat = (val_rho > 0).float().mean().item()
             elapsed = time.perf_counter() - t_start
             logger.log_scalar("val_satisfaction", val_sat, step)
@@ -288,6 +300,9 @@ def main(cfg: Config) -> dict:
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
               "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
+              **({"avoid_inflation": cfg.avoid_inflation, "test_satisfaction_inflated": (train_task.robustness(
+                  plans, test_pool.sdf_at(torch.arange(len(test_pool.mask))), semantics="exact") > 0).float().mean().item()}
+                 if cfg.avoid_inflation > 0 else {}),
               # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
               "test_fail_obstacle": (worst_clearance <= 0).float().mean().item(),
               "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),

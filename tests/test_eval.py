@@ -61,3 +61,44 @@ def test_samples_to_converge_is_the_first_point_that_stays_within_the_band():
     assert samples_to_converge(samples, scores) == 50
     assert samples_to_converge([1, 2], [0.9, 0.9]) == 1
     assert math.isnan(samples_to_converge([], []))
+
+
+class _StraightPlanner(torch.nn.Module):
+    """A stand-in planning policy: five subgoals 5 cm apart along +x from the start."""
+
+    def forward(self, td):
+        x0 = td["x0"]
+        steps = torch.arange(6, dtype=torch.float32).view(1, -1, 1)
+        td["plan"] = x0.unsqueeze(1) + steps * torch.tensor([0.05, 0.0])
+        td["plan_noise"] = torch.zeros(x0.shape[0], 5, 2)
+        td["plan_log_prob"] = torch.zeros(x0.shape[0])
+        return td
+
+
+def test_sampled_controller_actions_are_seeded_and_leave_the_callers_random_state_alone():
+    from dscrl.envs.turtlebot import TurtleBotEnv
+    from dscrl.eval import run_episodes
+    from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.planner import make_control_modules
+
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=3, resolution=112, seed=0)
+
+    def episodes(**kwargs):
+        env = TurtleBotEnv(num_envs=6, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+                           include_map=False, seed=0)
+        torch.manual_seed(0)
+        actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
+        before = torch.get_rng_state()
+        records, path = run_episodes(env, _StraightPlanner(), actor, subgoal_budget=4, trajectories=6, **kwargs)
+        assert torch.equal(torch.get_rng_state(), before)  # the evaluation drew from its own stream
+        return records, path
+
+    _, mean_path = episodes()
+    _, again = episodes()
+    assert torch.equal(mean_path, again)
+    _, sampled = episodes(sample_actions=True, seed=3)
+    _, sampled_again = episodes(sample_actions=True, seed=3)
+    _, other_seed = episodes(sample_actions=True, seed=4)
+    assert torch.equal(sampled, sampled_again)
+    assert not torch.equal(sampled, mean_path)
+    assert not torch.equal(sampled, other_seed)

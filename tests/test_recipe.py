@@ -39,6 +39,8 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
                                          "--json-out", str(tmp_path / "swapped.json")]),
                             ("best_of_4", ["--plan-candidates", "4"]),
                             ("refined", ["--plan-refine-steps", "20", "--plan-refine-segments", "4"]),
+                            ("wide", ["--plan-min-room", "0.05", "--plan-replan-rounds", "1"]),
+                            ("sampled", ["--control-actions", "sample"]),
                             ("monitored", ["--collision-monitor", "on", "--collision-monitor-margin", "0.03",
                                            "--forward-only", "on"])):
             results[name] = _eval([str(tmp_path), *deployment, *extra])
@@ -54,6 +56,10 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
         assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
         # refinement never turns a plan that satisfies phi into one that does not
         assert results["refined"].plan_satisfaction >= results["aligned"].plan_satisfaction
+        # ... nor does replanning round tight passages
+        assert results["wide"].plan_satisfaction >= results["aligned"].plan_satisfaction
+        # the controller's actions drawn instead of its mean: same plans, so the same phi
+        assert results["sampled"].plan_satisfaction == results["aligned"].plan_satisfaction
         # the failure report of examples/ reads the same run
         import runpy
         import sys
@@ -66,6 +72,8 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
         assert "failures of 3" in capsys.readouterr().out
         with pytest.raises(SystemExit, match="--plan-candidates must be >= 1"):
             _eval([str(tmp_path), "--episodes", "2", "--plan-candidates", "0"])
+        with pytest.raises(SystemExit, match="--plan-replan-rounds must be >= 1"):
+            _eval([str(tmp_path), "--episodes", "2", "--plan-replan-rounds", "0"])
         with pytest.raises(SystemExit, match="does not exist"):
             _eval([str(tmp_path), "--episodes", "2", "--control-checkpoint", str(tmp_path / "nope.pt")])
         with pytest.raises(SystemExit, match="no 'actor' weights"):

@@ -2,6 +2,7 @@
 
 - :class:`PlanningPolicy`: mask + start -> plan ``tau = (g_0..g_T)``, a TensorDict module.
 - :class:`BestOfNPlans`: deploys the most robust of N plans (sample and verify by exact phi).
+- :class:`WidePassagePlans`: closes the tight passage a plan squeezes through and plans again.
 - :class:`RefinedPlans`: refines deployed plans that fall short of phi's margin by gradient ascent on phi.
 - :class:`MapEncoder`: the frozen map encoder; :mod:`dscrl.planner.pretrain` pre-trains it
   (``python -m dscrl.planner.pretrain``), weights cached in :func:`cache_dir`.
@@ -10,9 +11,10 @@
 
 from dscrl.planner.control import GoalConditionedMLP, make_control_modules
 from dscrl.planner.encoder import ENCODER_CACHE_ENV, MapEncoder, cache_dir
+from dscrl.planner.passages import WidePassagePlans
 from dscrl.planner.policy import PlanningPolicy, masks_from_images, tanh_deviation_log_prob
 from dscrl.planner.refine import RefinedPlans
 from dscrl.planner.select import BestOfNPlans, plan_score
 
-__all__ = ["PlanningPolicy", "BestOfNPlans", "RefinedPlans", "plan_score", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
+__all__ = ["PlanningPolicy", "BestOfNPlans", "RefinedPlans", "WidePassagePlans", "plan_score", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
            "GoalConditionedMLP", "masks_from_images", "tanh_deviation_log_prob"]

@@ -110,11 +110,7 @@ class RefinedPlans(PlannerWrapper):
         planner = self.planner
         mask, extent, x0, _, sdf = planner._read(tensordict)
         b = x0.shape[0]
-        if sdf is None or sdf.shape[0] != b:
-            one_map = sdf is None and planner._is_one_map(mask, extent)
-            sdf = planner._map_sdf(mask, extent, sdf, 1 if one_map else b)
-            sdf = sdf.expand(b, *sdf.shape[1:]) if sdf.shape[0] == 1 else sdf
-        sdf = sdf.to(torch.float32)
+        sdf = self._row_sdf(mask, extent, sdf, b)
         pre = tensordict.get("plan_pretanh").detach()
         with torch.no_grad():
             phi, score = self._phi_and_score(planner.plan_from_pretanh(x0, pre),

@@ -36,6 +36,16 @@ class PlannerWrapper(TensorDictModuleBase):
     def encode_maps(self, *args, **kwargs):
         return self.planner.encode_maps(*args, **kwargs)
 
+    def _row_sdf(self, mask: torch.Tensor, extent: torch.Tensor, sdf: torch.Tensor | None, rows: int) -> torch.Tensor:
+        """Signed distances ``[rows, H, W]`` (metres, float32), one per row: the input's
+        ``("map", "sdf")`` when it has one per row, else one distance transform per map."""
+        planner = self.planner
+        if sdf is None or sdf.shape[0] != rows:
+            one_map = sdf is None and planner._is_one_map(mask, extent)
+            sdf = planner._map_sdf(mask, extent, sdf, 1 if one_map else rows)
+            sdf = sdf.expand(rows, *sdf.shape[1:]) if sdf.shape[0] == 1 else sdf
+        return sdf.to(torch.float32)
+
 
 def plan_score(task, segment_points: int = 0):
     """A ``robustness_fn`` for :class:`BestOfNPlans`: the task's exact phi(tau), and with

@@ -38,7 +38,8 @@ from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, make_control_modules, plan_score
+from dscrl.planner import (BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans,
+                           make_control_modules, plan_score)
 from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
@@ -72,6 +73,9 @@ class Config:
     plan_candidate_segments: int = 8  # ... scored by min(exact phi, clearance at this many points per segment)
     plan_refine_steps: int = 0  # > 0: deployed plans with exact phi below 3 cm get this many Adam steps on phi (RefinedPlans) ...
     plan_refine_segments: int = 0  # ... on min(phi, clearance at this many points inside every segment) when > 0
+    plan_min_room: float = 0.0  # > 0: a deployed plan passing closer than this (metres beyond the robot radius) is
+                                # replanned with that passage closed (WidePassagePlans) ...
+    plan_replan_rounds: int = 2  # ... for up to this many rounds
     # envs
     num_envs: int = 256
     goal_radius: float = 0.0  # a subgoal counts as reached within this distance (metres; 0: the env's, 0.1 TurtleBot3)
@@ -121,6 +125,8 @@ class Config:
     lambda_init: float = 1.0
     phi_margin: float = 0.03  # phi-only pre-training pushes every plan to phi >= this (metres)
     # evaluation
+    control_actions: str = "mean"  # mean | sample: the controller's deterministic action, or a draw from its
+                                   # distribution (unsticks a robot the collision monitor holds; evaluation only)
     eval_episodes: int = 1000
     plot_episodes: int = 8
 
@@ -130,7 +136,8 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "plan_segments": 0, "plan_preferred_clearance": 0.0, "plan_candidates": 1,
                                 "collision_monitor": False, "forward_only": False,
                                 "plan_refine_steps": 0, "plan_refine_segments": 0,
-                                "control_subgoal_time": False}
+                                "control_subgoal_time": False, "control_actions": "mean",
+                                "plan_min_room": 0.0, "plan_replan_rounds": 2}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -152,7 +159,8 @@ def parse_config(argv=None) -> Config:
             caster = {"int": int, "float": float, "str": str}[field.type]
             choices = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"),
                        "mode": ("two-stage", "colearn", "unaligned"), "loss": tuple(PLANNER_LOSSES),
-                       "logger": ("csv", "tensorboard"), "semantics": ("sound", "logsumexp", "exact")}.get(field.name)
+                       "logger": ("csv", "tensorboard"), "control_actions": ("mean", "sample"),
+                       "semantics": ("sound", "logsumexp", "exact")}.get(field.name)
             parser.add_argument(flag, type=caster, default=field.default, choices=choices,
                                 help=f"(default: {field.default})")
     return Config(**vars(parser.parse_args(argv)))
@@ -176,7 +184,9 @@ def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
     """What is deployed: the planner itself, or with ``cfg.plan_candidates > 1`` the best of that
     many of its plans by :func:`~dscrl.planner.plan_score` (a kept plan with a positive score
     satisfies phi: a verified plan); with ``cfg.plan_refine_steps > 0`` the plans that fall short of
-    phi's margin are then refined by gradient ascent on phi (:class:`~dscrl.planner.RefinedPlans`)."""
+    phi's margin are then refined by gradient ascent on phi (:class:`~dscrl.planner.RefinedPlans`);
+    with ``cfg.plan_min_room > 0`` a plan that passes closer than that to an obstacle is planned
+    again with the passage closed (:class:`~dscrl.planner.WidePassagePlans`)."""
     deployed = planner
     if cfg.plan_candidates > 1:
         deployed = BestOfNPlans(planner, plan_score(task, cfg.plan_candidate_segments), cfg.plan_candidates,
@@ -184,6 +194,8 @@ def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
     if cfg.plan_refine_steps > 0:
         deployed = RefinedPlans(deployed, task, steps=cfg.plan_refine_steps, margin=cfg.phi_margin,
                                 segment_points=cfg.plan_refine_segments)
+    if cfg.plan_min_room > 0:
+        deployed = WidePassagePlans(deployed, task, min_room=cfg.plan_min_room, rounds=cfg.plan_replan_rounds)
     return deployed
 
 
@@ -331,7 +343,8 @@ def main(cfg: Config) -> dict:
         eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, seed=10_000 + cfg.seed)
         records, paths = run_episodes(eval_env, deployed_planner(cfg, planner, task, cfg.seed), actor,
                                       cfg.subgoal_budget, robustness_fn,
-                                      trajectories=cfg.plot_episodes, progress=True)
+                                      trajectories=cfg.plot_episodes, progress=True,
+                                      sample_actions=cfg.control_actions == "sample", seed=10_000 + cfg.seed)
         summary = summarize(records, eval_env.control_period)
         episodes = []
         for i in range(cfg.plot_episodes):
