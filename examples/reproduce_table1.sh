@@ -16,6 +16,8 @@
 # than it to an obstacle between subgoals, get 200 Adam steps on min(phi, segment clearance)
 # (--plan-refine-steps 200 --plan-refine-segments 8). Loop and Cover planners train on 4,096 maps.
 # CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
+# Session 9: both pairs are then evaluated with plans replanned round passages that leave the robot less than
+# 2 cm beyond its radius (dscrl eval --plan-min-room 0.02, WidePassagePlans); the table is those evaluations.
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -44,6 +46,13 @@ for task in $TASKS; do
     --out-dir "$OUT/$task"
 done
 
+for task in $TASKS; do
+  for column in unaligned aligned; do
+    flag=$([ "$column" = unaligned ] && echo --unaligned || echo)
+    dscrl eval "$OUT/$task" $flag --seed 10000 --plan-min-room 0.02 --json-out "$OUT/$task/eval_wide_$column.json"
+  done
+done
+
 python - "$OUT" $TASKS <<'PY'
 import json, sys
 from pathlib import Path
@@ -52,7 +61,8 @@ out, tasks = Path(sys.argv[1]), sys.argv[2:]
 rows = {}
 for task in tasks:
     report = json.loads((out / task / "results.json").read_text())
-    rows[task] = {k: EvalResult(**v) for k, v in report["results"].items()}
+    rows[task] = {column: EvalResult(**json.loads((out / task / f"eval_wide_{column}.json").read_text()))
+                  for column in ("unaligned", "aligned")}
     print(f"{task}: {report['frames']:,} frames, {report['wall_clock_s']:.0f} s")
 print(format_table(rows))
 PY

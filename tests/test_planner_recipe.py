@@ -5,6 +5,7 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 RECIPE = Path(__file__).resolve().parents[1] / "examples" / "train_planner_stl.py"
@@ -47,3 +48,25 @@ def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
     # ... and the plans refined on phi (the default 200 steps), which never satisfy phi less often
     assert resumed["test_satisfaction_refined"] >= resumed["test_satisfaction"] and resumed["test_refined_s"] >= 0
     assert json.loads((out / "result.json").read_text())["steps"] == 6
+
+
+def test_planner_recipe_starts_from_given_weights_and_trains_on_grown_obstacles(tmp_path):
+    recipe = _recipe()
+    small = dict(task="sequence", train_maps=6, val_maps=4, test_maps=4, maps_per_batch=3, starts_per_map=2,
+                 eval_every=2, threads=1, test_refine_steps=0, pool_cache=str(tmp_path / "pools"))
+    first = recipe.Config(max_steps=2, out_dir=str(tmp_path / "first"), **small)
+    recipe.main(first)
+    weights = tmp_path / "first" / "planner_best.pt"
+    # no steps: the loaded weights are the ones tested, so the test figure is the first run's
+    again = recipe.Config(max_steps=0, init_from=str(weights), out_dir=str(tmp_path / "again"), **small)
+    assert recipe.main(again)["test_satisfaction"] == json.loads(
+        (tmp_path / "first" / "result.json").read_text())["test_satisfaction"]
+    grown = recipe.Config(max_steps=2, init_from=str(weights), avoid_inflation=0.05, out_dir=str(tmp_path / "grown"),
+                          **small)
+    result = recipe.main(grown)
+    # phi with every obstacle grown by 5 cm is harder than the real map's: never satisfied more often
+    assert result["avoid_inflation"] == 0.05
+    assert result["test_satisfaction_inflated"] <= result["test_satisfaction"]
+    bad = recipe.Config(max_steps=1, avoid_inflation=-0.01, out_dir=str(tmp_path / "bad"), **small)
+    with pytest.raises(ValueError, match="--avoid-inflation must be >= 0"):
+        recipe.main(bad)

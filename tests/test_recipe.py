@@ -31,7 +31,9 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
     if mode == "two-stage":  # `dscrl eval` of both pairs, with another deployment projection
         from dscrl.cli import _eval
 
-        deployment = ["--episodes", "3", "--plan-segments", "2", "--plan-preferred-clearance", "0.05"]
+        # replanning off unless asked (it is on by default): the comparisons below are against the plain plan
+        deployment = ["--episodes", "3", "--plan-segments", "2", "--plan-preferred-clearance", "0.05",
+                      "--plan-min-room", "0"]
         results = {}
         for name, extra in (("aligned", []), ("unaligned", ["--unaligned"]),
                             ("swapped", ["--planner-checkpoint", str(tmp_path / "planner_phi.pt"),
@@ -114,9 +116,10 @@ def test_a_controller_with_the_next_subgoal_and_near_range_lidar_aligns_on_deplo
     # a checkpoint written before these options existed is read with the values it was trained with
     assert cfg.plan_segments == 3 and cfg.plan_preferred_clearance == 0.1  # today's deployment defaults
     for option in ("control_lookahead", "control_near_range", "plan_segments", "plan_preferred_clearance",
-                   "control_subgoal_time", "plan_refine_steps"):
+                   "control_subgoal_time", "plan_refine_steps", "plan_min_room", "control_actions"):
         del state["config"][option]
     old = config_from_checkpoint(state)
+    assert old.plan_min_room == 0.0 and old.control_actions == "mean"  # what those runs were evaluated with
     assert not old.control_lookahead and old.control_near_range == 0.0
     assert not old.control_subgoal_time and old.plan_refine_steps == 0
     assert old.plan_segments == 0 and old.plan_preferred_clearance == 0.0

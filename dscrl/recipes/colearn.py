@@ -73,8 +73,8 @@ class Config:
     plan_candidate_segments: int = 8  # ... scored by min(exact phi, clearance at this many points per segment)
     plan_refine_steps: int = 0  # > 0: deployed plans with exact phi below 3 cm get this many Adam steps on phi (RefinedPlans) ...
     plan_refine_segments: int = 0  # ... on min(phi, clearance at this many points inside every segment) when > 0
-    plan_min_room: float = 0.0  # > 0: a deployed plan passing closer than this (metres beyond the robot radius) is
-                                # replanned with that passage closed (WidePassagePlans) ...
+    plan_min_room: float = 0.02  # > 0: a deployed plan passing closer than this (metres beyond the robot radius) is
+                                 # replanned with that passage closed (WidePassagePlans; 0: off) ...
     plan_replan_rounds: int = 2  # ... for up to this many rounds
     # envs
     num_envs: int = 256
