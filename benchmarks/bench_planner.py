@@ -148,39 +148,31 @@ def deployed(args, encoder):
         return TensorDict({("map", "mask"): pool.mask[rows], ("map", "extent"): pool.extent[rows].float(),
                            ("map", "sdf"): pool.sdf[rows], "x0": x}, [len(x)])
 
-    label = "best of 8, 0.12 m, K = 3"
-    with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        per_map = [timed(lambda k=k: best(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
-                   for k in range(len(pool.mask))]
-        rows = torch.zeros(1024, dtype=torch.long)
-        one = 1024 / timed(lambda: best(maps(rows, x0)), max(3, args.repeats // 10))[0]
-    figures[label] = (statistics.median(per_map), max(per_map), one)
-    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
-          f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
+    rows = torch.zeros(1024, dtype=torch.long)
+
+    def time_wrapper(label, deployed, grad_free, share_key=None, share_what=""):
+        """Batch-1 latency over the 64 maps and one-map throughput of a deployment wrapper."""
+        mode = torch.inference_mode() if grad_free else torch.no_grad()  # refinement needs autograd
+        with mode, set_exploration_type(ExplorationType.DETERMINISTIC):
+            per_map = [timed(lambda k=k: deployed(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
+                       for k in range(len(pool.mask))]
+            one = 1024 / timed(lambda: deployed(maps(rows, x0)), max(3, args.repeats // 10))[0]
+            share = "" if share_key is None else (
+                f" ({100 * float(deployed(maps(torch.arange(len(pool.mask)), starts))[share_key].gt(0).float().mean()):.0f}%"
+                f" of their plans {share_what})")
+        figures[label] = (statistics.median(per_map), max(per_map), one)
+        print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
+              f"over 64 maps{share}; 1024 starts on one map {one:,.0f} plans/s")
+
+    time_wrapper("best of 8, 0.12 m, K = 3", best, grad_free=True)
     # test-time refinement (`--plan-refine-steps 200`): the deterministic plans (0.12 m, K = 3) whose
-    # exact phi is below 3 cm get 200 Adam steps on phi; autograd, so no inference mode
-    label = "refined, 200 steps"
+    # exact phi is below 3 cm get 200 Adam steps on phi
     refined = RefinedPlans(planner, task, steps=200)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        per_map = [timed(lambda k=k: refined(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
-                   for k in range(len(pool.mask))]
-        one = 1024 / timed(lambda: refined(maps(rows, x0)), max(3, args.repeats // 10))[0]
-        share = float(refined(maps(torch.arange(len(pool.mask)), starts))["plan_refined"].float().mean())
-    figures[label] = (statistics.median(per_map), max(per_map), one)
-    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
-          f"over 64 maps ({100 * share:.0f}% of their plans refined); 1024 starts on one map {one:,.0f} plans/s")
+    time_wrapper("refined, 200 steps", refined, grad_free=False, share_key="plan_refined", share_what="refined")
     # replanning round tight passages (`--plan-min-room 0.02`) on top of the refined plans: plans
     # passing within 2 cm of an obstacle (beyond the robot radius) get up to 2 more planner passes
-    label = "+ wide passages, 2 cm"
-    wide = WidePassagePlans(refined, task, min_room=0.02)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        per_map = [timed(lambda k=k: wide(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
-                   for k in range(len(pool.mask))]
-        one = 1024 / timed(lambda: wide(maps(rows, x0)), max(3, args.repeats // 10))[0]
-        share = float(wide(maps(torch.arange(len(pool.mask)), starts))["plan_replans"].gt(0).float().mean())
-    figures[label] = (statistics.median(per_map), max(per_map), one)
-    print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
-          f"over 64 maps ({100 * share:.0f}% of their plans replanned); 1024 starts on one map {one:,.0f} plans/s")
+    time_wrapper("+ wide passages, 2 cm", WidePassagePlans(refined, task, min_room=0.02), grad_free=False,
+                 share_key="plan_replans", share_what="replanned")
     (a, _, one_a), *projected = figures.values()
     for label, (b, _, one_b) in zip(list(figures)[1:], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")

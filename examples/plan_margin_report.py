@@ -13,6 +13,8 @@ every segment; it also prints where the failed episodes ended.
 import argparse
 from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 
 from dscrl.eval import run_episodes, summarize
@@ -29,6 +31,9 @@ parser.add_argument("--aligned", action="store_true", help="the final checkpoint
 parser.add_argument("--planner-checkpoint", default=None, help="another planner's state_dict")
 parser.add_argument("--segment-points", type=int, default=8, help="points inside every segment that are checked")
 parser.add_argument("--bands", default="0.02,0.04,0.06", help="clearance thresholds (metres beyond the radius)")
+parser.add_argument("--route-room", type=float, default=0.04,
+                    help="also count the failed maps where free space with this much room beyond the robot radius "
+                    "joins the start and every region (a route the plan could have taken; 0: skip)")
 args = parser.parse_args()
 
 run = Path(args.run)
@@ -67,3 +72,29 @@ for label, rows in (("failed", ~success), ("succeeded", success)):
         print(f"episodes that {label}: tightest plan point {[round(v, 3) for v in tightest[rows].quantile(quantiles).tolist()]} m, "
               f"last position {[round(v, 3) for v in ended[rows].quantile(quantiles).tolist()]} m beyond the radius "
               "(10/50/90 %)")
+
+
+# ----------------------------------------------------------------------------- could the plan have had room?
+def route_with_room(k: int, room: float) -> bool:
+    """Free space with sdf >= radius + room (8-connected) holds the start and a cell of every region."""
+    sdf = records["map", "sdf"][k].numpy()
+    labels = cv2.connectedComponents((sdf >= robot.robot_radius + room).astype(np.uint8), connectivity=8)[1]
+    h, w = labels.shape
+    xmin, ymin, xmax, ymax = records["map", "extent"][k].tolist()
+    cols = xmin + (np.arange(w) + 0.5) * (xmax - xmin) / w
+    rows_y = ymax - (np.arange(h) + 0.5) * (ymax - ymin) / h
+    xx, yy = np.meshgrid(cols, rows_y)
+    x0, y0 = records["x0"][k].tolist()
+    near_start = np.hypot(xx - x0, yy - y0) <= 0.03  # the start's cell and its neighbours
+    component = set(labels[near_start & (labels > 0)].tolist())
+    for region in task.regions:
+        inside = np.hypot(xx - region.center[0], yy - region.center[1]) <= region.radius
+        component &= set(labels[inside & (labels > 0)].tolist())
+    return bool(component)
+
+
+if args.route_room > 0 and (~success).any():
+    failed = (~success).nonzero().squeeze(-1).tolist()
+    roomy = sum(route_with_room(k, args.route_room) for k in failed)
+    print(f"failed maps where a route with {100 * args.route_room:.0f} cm of room joins the start and every region: "
+          f"{roomy} of {len(failed)}")

@@ -121,34 +121,36 @@ class WidePassagePlans(PlannerWrapper):
             chosen = self.deployed(tensordict.copy())
             rank, room, tightest = self._score(chosen["plan"], real)
             replans = torch.zeros(b, dtype=torch.long, device=x0.device)
-            # every start's edited map, and the latest plan made on it (whose passage is closed next)
-            edited_mask = mask.expand(b, *mask.shape[1:]).clone() if mask.shape[0] != b else mask.clone()
-            edited_sdf, latest_room, latest_point = sdf.clone(), room, tightest
+            # the starts whose plan is tight get their own copy of the map, edited round after round,
+            # and the latest plan made on it (whose tightest passage is closed next)
+            tight = (room < self.min_room).nonzero().squeeze(-1)
+            edited_mask = mask.expand(b, *mask.shape[1:])[tight].clone()
+            edited_sdf = sdf[tight].clone()
+            latest_room, latest_point = room[tight], tightest[tight]
             h, w = sdf.shape[-2:]
             pixels = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).float()
             for round_ in range(1, self.rounds + 1):
-                rows = (latest_room < self.min_room).nonzero().squeeze(-1)
+                local = (latest_room < self.min_room).nonzero().squeeze(-1)
+                rows = tight[local]
+                # a disc on the tightest point that reaches 1 cm past its nearest obstacle, unless it
+                # would wall the robot in at its start
+                near = self.task.robot_radius + latest_room[local] + _CLOSE_OVERLAP
+                keep = torch.linalg.vector_norm(x0[rows] - latest_point[local], dim=-1) > near + self.task.robot_radius
+                local, rows, near = local[keep], rows[keep], near[keep]
                 if rows.numel() == 0:
                     break
                 world = pixel_to_world(pixels, extent[rows].view(-1, 1, 1, 4), (h, w))   # [R, H, W, 2]
-                # a disc on the tightest point that reaches 1 cm past its nearest obstacle
-                near = self.task.robot_radius + latest_room[rows] + _CLOSE_OVERLAP      # [R]
-                gap = torch.linalg.vector_norm(world - latest_point[rows].view(-1, 1, 1, 2), dim=-1) \
+                gap = torch.linalg.vector_norm(world - latest_point[local].view(-1, 1, 1, 2), dim=-1) \
                     - near.view(-1, 1, 1)
-                starts_clear = torch.linalg.vector_norm(x0[rows] - latest_point[rows], dim=-1) \
-                    > near + self.task.robot_radius
-                rows, gap = rows[starts_clear], gap[starts_clear]  # never wall the robot in
-                if rows.numel() == 0:
-                    break
-                edited_mask[rows] |= gap <= 0
-                edited_sdf[rows] = torch.minimum(edited_sdf[rows], gap)
-                again = TensorDict({("map", "mask"): edited_mask[rows], ("map", "extent"): extent[rows],
-                                    ("map", "sdf"): edited_sdf[rows], "x0": x0[rows]}, [rows.numel()])
+                edited_mask[local] |= gap <= 0
+                edited_sdf[local] = torch.minimum(edited_sdf[local], gap)
+                again = TensorDict({("map", "mask"): edited_mask[local], ("map", "extent"): extent[rows],
+                                    ("map", "sdf"): edited_sdf[local], "x0": x0[rows]}, [rows.numel()])
                 out = self.deployed(again)
-                real_rows = SignedDistanceField.from_field(sdf[rows], extent[rows])
-                rank_out, room_out, point_out = self._score(out["plan"], real_rows)
-                latest_room = latest_room.index_put((rows,), room_out)
-                latest_point = latest_point.index_put((rows,), point_out)
+                rank_out, room_out, point_out = self._score(
+                    out["plan"], SignedDistanceField.from_field(sdf[rows], extent[rows]))
+                latest_room = latest_room.index_put((local,), room_out)
+                latest_point = latest_point.index_put((local,), point_out)
                 better = rank_out > rank[rows]
                 kept = rows[better]
                 for key in self.deployed.out_keys:
