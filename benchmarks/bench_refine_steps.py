@@ -63,17 +63,17 @@ def main():
     repaired_at = torch.full((len(rows),), -1)
     spent = 0.0
     for step in range(args.steps):
-        plan = planner.plan_from_pretanh(start, pre)
-        with torch.no_grad():  # the check is not part of a refinement step's cost
-            ok = task.robustness(plan, sub, semantics="exact") > 0
-        repaired_at[(repaired_at < 0) & ok] = step
         t = time.perf_counter()
-        rho = task.robustness(planner.plan_from_pretanh(start, pre), sub, semantics="sound", temperature=100.0)
+        plan = planner.plan_from_pretanh(start, pre)
+        rho = task.robustness(plan, sub, semantics="sound", temperature=100.0)
         loss = torch.relu(args.margin - rho).sum()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         spent += time.perf_counter() - t
+        with torch.no_grad():  # the check of the plan before this step is not part of a step's cost
+            ok = task.robustness(plan.detach(), sub, semantics="exact") > 0
+        repaired_at[(repaired_at < 0) & ok] = step
     for within in (10, 20, 50, 100, 200):
         if within <= args.steps:
             print(f"  exact phi > 0 within {within:3d} steps: {int(((repaired_at >= 0) & (repaired_at < within)).sum())}"

@@ -49,6 +49,38 @@ def _state_dict_from(path: str, key: str) -> dict:
     raise SystemExit(f"dscrl eval: {path} holds no {key!r} weights ({found})")
 
 
+# `dscrl eval`'s deployment options, each the run's Config field of that name: (type or choices, lowest
+# allowed value or None, help). They change how plans are deployed and the robot is driven, not the weights.
+_DEPLOYMENT_OPTIONS = {
+    "plan_clearance": (float, None, "metres beyond the robot radius every deployed subgoal keeps (default: the run's)"),
+    "plan_segments": (int, None, "points inside every segment the deployed plan keeps clear (default: the run's)"),
+    "plan_preferred_clearance": (float, None, "metres beyond the robot radius the deployed plan keeps where the map "
+                                 "allows (default: the run's; see PlanningPolicy's preferred_clearance)"),
+    "plan_candidates": (int, 1, "deploy the best of this many plans (the deterministic plan and samples, each "
+                        "projected: BestOfNPlans) by min(exact phi, segment clearance); default: the run's, "
+                        "1 = the planner alone"),
+    "plan_candidate_segments": (int, None, "points inside every segment whose clearance the candidates' score reads "
+                                "(default: the run's, 8; 0 = exact phi alone)"),
+    "collision_monitor": (("on", "off"), None, "run the TurtleBot3 with or without the LiDAR collision monitor "
+                          "(default: as trained)"),
+    "collision_monitor_margin": (float, None, "metres beyond the robot radius the monitor keeps LiDAR hit points "
+                                 "(default: the run's)"),
+    "forward_only": (("on", "off"), None, "bound the TurtleBot3's forward speed to [0, max] (default: as trained; a "
+                     "controller is best evaluated as it was trained)"),
+    "plan_refine_steps": (int, 0, "refine deployed plans whose exact phi is below the margin by this many Adam steps "
+                          "on phi (RefinedPlans; 0: off; default: the run's)"),
+    "plan_refine_segments": (int, 0, "refine min(phi, clearance at this many points inside every segment) instead of "
+                             "phi alone (0: phi alone; default: the run's)"),
+    "plan_min_room": (float, 0, "replan a deployed plan that passes closer than this to an obstacle (metres beyond "
+                      "the robot radius) on the map with that passage closed (WidePassagePlans; 0: off; default: "
+                      "the run's)"),
+    "plan_replan_rounds": (int, 1, "passages closed one after the other per plan (default: the run's, 2)"),
+    "control_actions": (("mean", "sample"), None, "drive the robot with the controller's mean action or a sample "
+                        "from its distribution (a sampling controller is not held in place by the collision "
+                        "monitor; default: the run's)"),
+}
+
+
 def _eval(argv):
     parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
                                      "mean robustness over one episode per held-out map (paper section 5-B).")
@@ -56,20 +88,6 @@ def _eval(argv):
     parser.add_argument("--episodes", type=int, default=1000, help="number of episodes (default: 1000)")
     parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000; "
                         "a run's own evaluation used 10000 + its --seed)")
-    parser.add_argument("--plan-clearance", type=float, default=None,
-                        help="metres beyond the robot radius every deployed subgoal keeps (default: the run's)")
-    parser.add_argument("--plan-segments", type=int, default=None,
-                        help="points inside every segment the deployed plan keeps clear (default: the run's)")
-    parser.add_argument("--plan-preferred-clearance", type=float, default=None,
-                        help="metres beyond the robot radius the deployed plan keeps where the map allows "
-                        "(default: the run's; see PlanningPolicy's preferred_clearance)")
-    parser.add_argument("--plan-candidates", type=int, default=None,
-                        help="deploy the best of this many plans (the deterministic plan and samples, each "
-                        "projected: BestOfNPlans) by min(exact phi, segment clearance); default: the run's, "
-                        "1 = the planner alone")
-    parser.add_argument("--plan-candidate-segments", type=int, default=None,
-                        help="points inside every segment whose clearance the candidates' score reads "
-                        "(default: the run's, 8; 0 = exact phi alone)")
     parser.add_argument("--unaligned", action="store_true",
                         help="evaluate the run's pair before alignment (its planner_phi.pt and the random-goal "
                         "controller it started from) instead of its final checkpoint")
@@ -79,28 +97,12 @@ def _eval(argv):
     parser.add_argument("--planner-checkpoint", default=None,
                         help="evaluate with this planner instead (a PlanningPolicy state_dict, such as "
                         "train_planner_stl.py's planner_best.pt or a run's planner_phi.pt)")
-    parser.add_argument("--collision-monitor", choices=("on", "off"), default=None,
-                        help="run the TurtleBot3 with or without the LiDAR collision monitor (default: as trained)")
-    parser.add_argument("--collision-monitor-margin", type=float, default=None,
-                        help="metres beyond the robot radius the monitor keeps LiDAR hit points (default: the run's)")
-    parser.add_argument("--forward-only", choices=("on", "off"), default=None,
-                        help="bound the TurtleBot3's forward speed to [0, max] (default: as trained; a controller "
-                        "is best evaluated as it was trained)")
-    parser.add_argument("--plan-refine-steps", type=int, default=None,
-                        help="refine deployed plans whose exact phi is below the margin by this many Adam steps "
-                        "on phi (RefinedPlans; 0: off; default: the run's)")
-    parser.add_argument("--plan-refine-segments", type=int, default=None,
-                        help="refine min(phi, clearance at this many points inside every segment) instead of "
-                        "phi alone (0: phi alone; default: the run's)")
-    parser.add_argument("--plan-min-room", type=float, default=None,
-                        help="replan a deployed plan that passes closer than this to an obstacle (metres beyond the "
-                        "robot radius) on the map with that passage closed (WidePassagePlans; 0: off; default: "
-                        "the run's)")
-    parser.add_argument("--plan-replan-rounds", type=int, default=None,
-                        help="passages closed one after the other per plan (default: the run's, 2)")
-    parser.add_argument("--control-actions", choices=("mean", "sample"), default=None,
-                        help="drive the robot with the controller's mean action or a sample from its distribution "
-                        "(a sampling controller is not held in place by the collision monitor; default: the run's)")
+    for name, (kind, _, text) in _DEPLOYMENT_OPTIONS.items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(kind, tuple):
+            parser.add_argument(flag, choices=kind, default=None, help=text)
+        else:
+            parser.add_argument(flag, type=kind, default=None, help=text)
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -112,23 +114,13 @@ def _eval(argv):
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
-    # deployment options: they change how plans are deployed and the robot is driven, not the weights
-    lowest = {"plan_candidates": 1, "plan_refine_steps": 0, "plan_refine_segments": 0, "plan_min_room": 0,
-              "plan_replan_rounds": 1}
-    for name in ("plan_clearance", "plan_segments", "plan_preferred_clearance", "plan_candidates",
-                 "plan_candidate_segments", "plan_refine_steps", "plan_refine_segments", "plan_min_room",
-                 "plan_replan_rounds", "collision_monitor_margin"):
+    for name, (kind, lowest, _) in _DEPLOYMENT_OPTIONS.items():
         value = getattr(args, name)
         if value is None:
             continue
-        if name in lowest and value < lowest[name]:
-            raise SystemExit(f"dscrl eval: --{name.replace('_', '-')} must be >= {lowest[name]}, got {value}")
-        setattr(cfg, name, value)
-    if args.control_actions is not None:
-        cfg.control_actions = args.control_actions
-    for name in ("forward_only", "collision_monitor"):  # on | off
-        if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name) == "on")
+        if lowest is not None and value < lowest:
+            raise SystemExit(f"dscrl eval: --{name.replace('_', '-')} must be >= {lowest}, got {value}")
+        setattr(cfg, name, value == "on" if kind == ("on", "off") else value)
     try:
         task, env, planner, actor = held_out_pair(args.run, cfg, state, args.episodes, args.seed, args.unaligned)
     except FileNotFoundError as missing:

@@ -128,7 +128,6 @@ class WidePassagePlans(PlannerWrapper):
             edited_sdf = sdf[tight].clone()
             latest_room, latest_point = room[tight], tightest[tight]
             h, w = sdf.shape[-2:]
-            pixels = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).float()
             for round_ in range(1, self.rounds + 1):
                 local = (latest_room < self.min_room).nonzero().squeeze(-1)
                 rows = tight[local]
@@ -139,6 +138,8 @@ class WidePassagePlans(PlannerWrapper):
                 local, rows, near = local[keep], rows[keep], near[keep]
                 if rows.numel() == 0:
                     break
+                # pixel centres in world coordinates, only once some plan needs a disc drawn
+                pixels = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).float()
                 world = pixel_to_world(pixels, extent[rows].view(-1, 1, 1, 4), (h, w))   # [R, H, W, 2]
                 gap = torch.linalg.vector_norm(world - latest_point[local].view(-1, 1, 1, 2), dim=-1) \
                     - near.view(-1, 1, 1)
