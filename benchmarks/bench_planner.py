@@ -104,7 +104,8 @@ def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
     without, as the best of 8 plans (``--plan-candidates 8``), refined on phi
-    (``--plan-refine-steps 200``) and then replanned round tight passages (``--plan-min-room 0.02``): batch-1 latency over 64 held-out maps (each map's own start) and
+    (``--plan-refine-steps 200``), then replanned round tight passages (``--plan-min-room 0.02``),
+    and all three as Table I deploys them: batch-1 latency over 64 held-out maps (each map's own start) and
     throughput for 1024 starts on one map. A trained planner's plans are mostly clear, so the
     projection's early exit makes it cheaper than the worst case of the sweep."""
     from dscrl.tasks import make_task
@@ -173,6 +174,11 @@ def deployed(args, encoder):
     # passing within 2 cm of an obstacle (beyond the robot radius) get up to 2 more planner passes
     time_wrapper("+ wide passages, 2 cm", WidePassagePlans(refined, task, min_room=0.02), grad_free=False,
                  share_key="plan_replans", share_what="replanned")
+    # Table I's deployment since session 10 (`--plan-candidates 8 --plan-refine-steps 200
+    # --plan-refine-segments 8 --plan-min-room 0.02`): the best of 8, refined, replanned
+    table1 = WidePassagePlans(RefinedPlans(best, task, steps=200, segment_points=8), task, min_room=0.02)
+    time_wrapper("best of 8 + refined + wide", table1, grad_free=False, share_key="plan_replans",
+                 share_what="replanned")
     (a, _, one_a), *projected = figures.values()
     for label, (b, _, one_b) in zip(list(figures)[1:], projected):
         print(f"  cost of {label}: x{b / a:.2f} latency, x{one_a / one_b:.2f} throughput")

@@ -9,6 +9,7 @@ evaluate end to end on 2 CPU cores, that prints the SR/TtR table and writes plot
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 from pathlib import Path
@@ -65,6 +66,8 @@ _DEPLOYMENT_OPTIONS = {
                           "(default: as trained)"),
     "collision_monitor_margin": (float, None, "metres beyond the robot radius the monitor keeps LiDAR hit points "
                                  "(default: the run's)"),
+    "collision_monitor_steer": (("on", "off"), None, "let the monitor turn the command too, not only slow it: the "
+                                "admissible command closest to the controller's (default: the run's)"),
     "forward_only": (("on", "off"), None, "bound the TurtleBot3's forward speed to [0, max] (default: as trained; a "
                      "controller is best evaluated as it was trained)"),
     "plan_refine_steps": (int, 0, "refine deployed plans whose exact phi is below the margin by this many Adam steps "
@@ -81,7 +84,7 @@ _DEPLOYMENT_OPTIONS = {
 }
 
 
-def _eval(argv):
+def _eval_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
                                      "mean robustness over one episode per held-out map (paper section 5-B).")
     parser.add_argument("run", help="the run folder (its checkpoint.pt is loaded)")
@@ -104,11 +107,19 @@ def _eval(argv):
         else:
             parser.add_argument(flag, type=kind, default=None, help=text)
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
-    args = parser.parse_args(argv)
+    parser.add_argument("--episodes-out", default=None, help="also write one CSV row per episode (success, "
+                        "collision, robustness, steps, seconds), for comparing two evaluations episode by episode")
+    parser.add_argument("--plot-out", default=None, help="also draw the first 8 episodes (map, regions, plan, "
+                        "executed trajectory) to this image")
+    return parser
+
+
+def _eval(argv):
+    args = _eval_parser().parse_args(argv)
 
     import torch
 
-    from dscrl.eval import EvalResult, format_table, run_episodes, summarize
+    from dscrl.eval import EvalResult, episode_outcomes, format_table, run_episodes, summarize
     from dscrl.planner import plan_score
     from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
 
@@ -130,14 +141,26 @@ def _eval(argv):
     if args.control_checkpoint:
         actor.load_state_dict(_state_dict_from(args.control_checkpoint, "actor"))
 
-    records, _ = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
-                              cfg.subgoal_budget, plan_score(task), progress=True,
-                              sample_actions=cfg.control_actions == "sample", seed=args.seed)
+    panels = 8 if args.plot_out else 0
+    records, paths = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
+                                  cfg.subgoal_budget, plan_score(task), trajectories=min(panels, args.episodes),
+                                  progress=True, sample_actions=cfg.control_actions == "sample", seed=args.seed)
     result = summarize(records, env.control_period)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
+    if args.episodes_out:
+        rows = episode_outcomes(records, env.control_period)
+        with open(args.episodes_out, "w", newline="") as out:
+            writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
     column = "unaligned" if args.unaligned else "aligned"
+    if args.plot_out:
+        from dscrl.plots import episode_panels, save_episodes
+
+        save_episodes(args.plot_out, episode_panels(records, paths, task.regions, panels),
+                      suptitle=f"{cfg.task} ({column}, {args.episodes} episodes, seed {args.seed})")
     print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}))
     return result
 

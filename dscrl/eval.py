@@ -66,6 +66,38 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     )
 
 
+def episode_outcomes(records: TensorDict, control_period: float) -> list[dict]:
+    """One row per episode (in robot order): what :func:`summarize` averages, kept per episode so two
+    evaluations on the same held-out maps can be compared episode by episode
+    (:func:`paired_time_to_reach`). Keys: ``episode``, ``success`` (phi > 0 and followed to g_T),
+    ``satisfied``, ``followed``, ``collision``, ``robustness``, ``steps``, ``time_s``."""
+    satisfied = (records["robustness"] > 0).tolist()
+    followed = records["success"].bool().tolist()
+    return [{"episode": k, "success": bool(sat and fol), "satisfied": bool(sat), "followed": bool(fol),
+             "collision": bool(col), "robustness": float(rho), "steps": int(steps),
+             "time_s": float(steps) * control_period}
+            for k, (sat, fol, col, rho, steps) in enumerate(zip(
+                satisfied, followed, records["collision"].bool().tolist(), records["robustness"].tolist(),
+                records["steps"].tolist()))]
+
+
+def paired_time_to_reach(first: list[dict], second: list[dict]) -> tuple[float, float, int]:
+    """TtR of two evaluations over the episodes *both* succeed on: ``(ttr_first, ttr_second, n)``.
+
+    Why: TtR averages over successful episodes only, so a pair that succeeds more often also
+    averages in the harder, longer episodes the other one fails; on common successes the two
+    columns time the same maps and starts. ``first`` and ``second`` are :func:`episode_outcomes`
+    rows of the same held-out maps (same seed and episode count).
+    """
+    if len(first) != len(second):
+        raise ValueError(f"the evaluations have {len(first)} and {len(second)} episodes: pair the same held-out "
+                         "maps (same --seed and --episodes)")
+    both = [(a["time_s"], b["time_s"]) for a, b in zip(first, second) if a["success"] and b["success"]]
+    if not both:
+        return math.nan, math.nan, 0
+    return sum(a for a, _ in both) / len(both), sum(b for _, b in both) / len(both), len(both)
+
+
 @torch.no_grad()
 def run_episodes(
     env,

@@ -84,6 +84,20 @@ def save_episodes(path, episodes, columns: int = 4, suptitle: str | None = None)
     return _save(fig, path)
 
 
+def episode_panels(records, paths, regions, count: int) -> list[dict]:
+    """:func:`save_episodes` panels for the first ``count`` episodes of an evaluation: its plan-level
+    ``records`` and ``paths`` (``[steps + 1, >= count, 2]`` executed positions, as
+    :func:`dscrl.eval.run_episodes` returns them), titled success or failure with the plan's phi."""
+    panels = []
+    for i in range(min(count, records.batch_size[0])):
+        rho = float(records["robustness"][i])
+        ok = bool(records["success"][i]) and rho > 0
+        panels.append(dict(mask=records["map", "mask"][i], extent=records["map", "extent"][i], regions=regions,
+                           plan=records["plan"][i], trajectory=paths[: int(records["steps"][i]) + 1, i],
+                           title=f"{'success' if ok else 'failure'}, phi={rho:.3f}"))
+    return panels
+
+
 def read_scalar(log_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(steps, values) of one scalar written by torchrl's ``CSVLogger`` under ``log_dir``."""
     file = Path(log_dir) / "scalars" / f"{name}.csv"

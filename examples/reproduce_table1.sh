@@ -18,6 +18,10 @@
 # CONTROL_BATCHES=6 gives the controller three times the PPO on planner goals per iteration.
 # Session 9: both pairs are then evaluated with plans replanned round passages that leave the robot less than
 # 2 cm beyond its radius (dscrl eval --plan-min-room 0.02, WidePassagePlans); the table is those evaluations.
+# Session 10: and behind the steering monitor (--collision-monitor-steer on: the admissible command closest to the
+# controller's, and a held robot turns toward a heading it can drive on), deploying the best of 8 plans
+# (--plan-candidates 8); each evaluation also writes one CSV row per episode (for paired TtR:
+# examples/paired_time_to_reach.py).
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -49,7 +53,8 @@ done
 for task in $TASKS; do
   for column in unaligned aligned; do
     flag=$([ "$column" = unaligned ] && echo --unaligned || echo)
-    dscrl eval "$OUT/$task" $flag --seed 10000 --plan-min-room 0.02 --json-out "$OUT/$task/eval_wide_$column.json"
+    dscrl eval "$OUT/$task" $flag --seed 10000 --plan-min-room 0.02 --collision-monitor-steer on --plan-candidates 8 \
+      --json-out "$OUT/$task/eval_deployed_$column.json" --episodes-out "$OUT/$task/eval_deployed_$column.csv"
   done
 done
 
@@ -61,7 +66,7 @@ out, tasks = Path(sys.argv[1]), sys.argv[2:]
 rows = {}
 for task in tasks:
     report = json.loads((out / task / "results.json").read_text())
-    rows[task] = {column: EvalResult(**json.loads((out / task / f"eval_wide_{column}.json").read_text()))
+    rows[task] = {column: EvalResult(**json.loads((out / task / f"eval_deployed_{column}.json").read_text()))
                   for column in ("unaligned", "aligned")}
     print(f"{task}: {report['frames']:,} frames, {report['wall_clock_s']:.0f} s")
 print(format_table(rows))

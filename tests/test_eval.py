@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dscrl.eval import EvalResult, format_table, summarize
+from dscrl.eval import EvalResult, episode_outcomes, format_table, paired_time_to_reach, summarize
 
 
 def _records(robustness, success, collision, steps):
@@ -42,6 +42,27 @@ def test_no_success_gives_nan_time_and_empty_records_are_refused():
     assert result.success_rate == 0 and math.isnan(result.time_to_reach)
     with pytest.raises(ValueError, match="no episodes"):
         summarize(_records([], [], [], []), control_period=0.1)
+
+
+def test_per_episode_outcomes_add_up_to_the_summary_and_pair_on_common_successes():
+    records = _records([0.1, 0.2, -0.05, 0.3], [True, False, True, True], [False, True, False, False], [100, 40, 80, 300])
+    rows = episode_outcomes(records, control_period=0.1)
+    assert [row["success"] for row in rows] == [True, False, False, True]
+    assert rows[2] == {"episode": 2, "success": False, "satisfied": False, "followed": True, "collision": False,
+                       "robustness": pytest.approx(-0.05), "steps": 80, "time_s": pytest.approx(8.0)}
+    result = summarize(records, control_period=0.1)
+    won = [row["time_s"] for row in rows if row["success"]]
+    assert sum(won) / len(won) == pytest.approx(result.time_to_reach)
+    # a second column that also succeeds on episode 1 (a long one) and is faster on the common ones
+    other = episode_outcomes(_records([0.1, 0.2, -0.05, 0.3], [True, True, True, True], [False] * 4,
+                                      [90, 900, 80, 280]), control_period=0.1)
+    assert summarize(_records([0.1, 0.2, -0.05, 0.3], [True, True, True, True], [False] * 4, [90, 900, 80, 280]),
+                     0.1).time_to_reach > result.time_to_reach  # its plain TtR is longer ...
+    first, second, n = paired_time_to_reach(rows, other)
+    assert n == 2 and first == pytest.approx(20.0) and second == pytest.approx(18.5)  # ... and it is faster
+    assert math.isnan(paired_time_to_reach(rows[1:3], other[1:3])[0])  # no common success
+    with pytest.raises(ValueError, match="same held-out"):
+        paired_time_to_reach(rows, other[:3])
 
 
 def test_table_has_the_paper_layout():

@@ -38,13 +38,16 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
         for name, extra in (("aligned", []), ("unaligned", ["--unaligned"]),
                             ("swapped", ["--planner-checkpoint", str(tmp_path / "planner_phi.pt"),
                                          "--control-checkpoint", str(tmp_path / "control_random_goals.pt"),
-                                         "--json-out", str(tmp_path / "swapped.json")]),
+                                         "--json-out", str(tmp_path / "swapped.json"),
+                                         "--episodes-out", str(tmp_path / "swapped.csv"),
+                                         "--plot-out", str(tmp_path / "swapped.png")]),
                             ("best_of_4", ["--plan-candidates", "4"]),
                             ("refined", ["--plan-refine-steps", "20", "--plan-refine-segments", "4"]),
                             ("wide", ["--plan-min-room", "0.05", "--plan-replan-rounds", "1"]),
                             ("sampled", ["--control-actions", "sample"]),
                             ("monitored", ["--collision-monitor", "on", "--collision-monitor-margin", "0.03",
-                                           "--forward-only", "on"])):
+                                           "--forward-only", "on"]),
+                            ("steered", ["--collision-monitor", "on", "--collision-monitor-steer", "on"])):
             results[name] = _eval([str(tmp_path), *deployment, *extra])
             assert results[name].episodes == 3 and 0.0 <= results[name].success_rate <= 1.0
         # the final checkpoint with the pre-alignment weights swapped in is the unaligned pair
@@ -54,6 +57,17 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
             # float32 sums may round differently from one process to the next (CI saw 2e-8)
             assert value == pytest.approx(unaligned[key], rel=1e-6, abs=1e-6, nan_ok=True), key
         assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
+        assert (tmp_path / "swapped.png").stat().st_size > 0
+        # one CSV row per episode, whose successes and times give the summary's SR and TtR
+        import csv
+        import math
+
+        with open(tmp_path / "swapped.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert [int(row["episode"]) for row in rows] == [0, 1, 2]
+        won = [float(row["time_s"]) for row in rows if row["success"] == "True"]
+        assert len(won) / 3 == pytest.approx(swapped["success_rate"])
+        assert (sum(won) / len(won) if won else math.nan) == pytest.approx(swapped["time_to_reach"], nan_ok=True)
         # the best of 4 plans by exact phi satisfies phi at least as often as the deterministic plan
         assert results["best_of_4"].plan_satisfaction >= results["aligned"].plan_satisfaction
         # refinement never turns a plan that satisfies phi into one that does not
@@ -139,6 +153,15 @@ def test_the_table1_script_passes_only_options_the_recipe_knows():
         command = re.sub(r'"?\$\{\w+:-([^}]*)\}"?', r"\1", command).replace("$OUT", "out").replace("$task", "loop")
         cfg = parse_config(shlex.split(command.replace('"', "")))
         assert cfg.out_dir.startswith("out/")
+    # the evaluations that make the table: flags `dscrl eval` declares, with values it accepts
+    from dscrl.cli import _eval_parser
+
+    evals = [line.split("dscrl eval", 1)[1] for line in script.splitlines()
+             if "dscrl eval" in line and not line.lstrip().startswith("#")]
+    assert len(evals) == 1
+    command = evals[0].replace("$OUT", "out").replace("$task", "loop").replace("$column", "aligned").replace("$flag", "")
+    args = _eval_parser().parse_args(shlex.split(command.replace('"', "")))
+    assert args.collision_monitor_steer == "on" and args.plan_min_room == 0.02 and args.episodes_out.endswith(".csv")
 
 
 def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path):

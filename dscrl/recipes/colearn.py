@@ -41,7 +41,7 @@ from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import (BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans,
                            make_control_modules, plan_score)
 from dscrl.planner.phi_training import phi_hinge_step
-from dscrl.plots import plot_training_curves, read_scalar, save_episodes
+from dscrl.plots import episode_panels, plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
 
 PLANNER_LOSSES = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
@@ -87,6 +87,7 @@ class Config:
     forward_only: bool = False  # TurtleBot3: forward speed in [0, max] (Nav2's min_vel_x: 0); off: it may reverse
     collision_monitor: bool = False  # TurtleBot3: a LiDAR safety filter cuts the forward speed that would bring ...
     collision_monitor_margin: float = 0.02  # ... a hit point within the robot radius + this (metres)
+    collision_monitor_steer: bool = False  # ... and may turn the command too: the admissible one closest to the policy's
     # control policy inputs beyond the paper's (observation, current subgoal)
     control_lookahead: bool = False  # the controller also sees the subgoal after the current one
     control_near_range: float = 0.0  # > 0: a LiDAR proximity feature over this many metres (NearRangeLidar)
@@ -137,7 +138,8 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "collision_monitor": False, "forward_only": False,
                                 "plan_refine_steps": 0, "plan_refine_segments": 0,
                                 "control_subgoal_time": False, "control_actions": "mean",
-                                "plan_min_room": 0.0, "plan_replan_rounds": 2}
+                                "plan_min_room": 0.0, "plan_replan_rounds": 2,
+                                "collision_monitor_steer": False}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -229,7 +231,8 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
 
         from dscrl.envs.collision_monitor import CollisionMonitor
 
-        env = TransformedEnv(env, CollisionMonitor(margin=cfg.collision_monitor_margin))
+        env = TransformedEnv(env, CollisionMonitor(margin=cfg.collision_monitor_margin,
+                                                    steer=cfg.collision_monitor_steer))
     return env
 
 
@@ -346,14 +349,8 @@ def main(cfg: Config) -> dict:
                                       trajectories=cfg.plot_episodes, progress=True,
                                       sample_actions=cfg.control_actions == "sample", seed=10_000 + cfg.seed)
         summary = summarize(records, eval_env.control_period)
-        episodes = []
-        for i in range(cfg.plot_episodes):
-            ok = bool(records["success"][i]) and float(records["robustness"][i]) > 0
-            episodes.append(dict(mask=records["map", "mask"][i], extent=records["map", "extent"][i],
-                                 regions=task.regions, plan=records["plan"][i],
-                                 trajectory=paths[: int(records["steps"][i]) + 1, i],
-                                 title=f"{'success' if ok else 'failure'}, phi={float(records['robustness'][i]):.3f}"))
-        save_episodes(out_dir / f"episodes_{label}.png", episodes, suptitle=f"{cfg.task} ({label})")
+        save_episodes(out_dir / f"episodes_{label}.png", episode_panels(records, paths, task.regions, cfg.plot_episodes),
+                      suptitle=f"{cfg.task} ({label})")
         return summary.as_dict()
 
     # ---- stage 1: pre-training (the unaligned pair) --------------------------------------
