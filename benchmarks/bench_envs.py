@@ -11,7 +11,7 @@ For every batch size it prints steps/s (robots x steps per second) of three path
 * ``step_and_maybe_reset``: torchrl's public step with auto-reset, as a collector drives it;
 * ``rollout``: ``env.rollout(T, break_when_any_done=False)``, which also stacks the trajectory;
 
-plus the public step behind the LiDAR collision monitor (``CollisionMonitor``, a safety filter on
+plus the public step behind the LiDAR collision monitor (``CollisionMonitor``, and with ``steer=True``; a safety filter on
 the action), the per-step latency at one robot and, as the reference the issue names, the LiDAR alone
 against a plain sphere-tracing cast (12 ``grid_sample`` iterations on the SDF) at the same batch.
 No peer simulator of this robot is installed, so that sketch is the comparison figure.
@@ -66,7 +66,7 @@ def main() -> None:
     pool = default_map_pool("turtlebot3", num_maps=args.num_maps, seed=0)
     TurtleBotEnv(num_envs=1, map_pool=pool)  # builds and caches the LiDAR table
     print(f"pool + LiDAR table build: {time.perf_counter() - start:.1f} s")
-    header = f"{'num_envs':>8} | {'_step /s':>12} | {'step_and_maybe_reset /s':>24} | {'monitored /s':>12} | {'rollout /s':>12} | {'LiDAR table':>12} | {'LiDAR grid_sample x12':>22} | ratio"
+    header = f"{'num_envs':>8} | {'_step /s':>12} | {'step_and_maybe_reset /s':>24} | {'monitored /s':>12} | {'steered /s':>12} | {'rollout /s':>12} | {'LiDAR table':>12} | {'LiDAR grid_sample x12':>22} | ratio"
     print(header)
     print("-" * len(header))
     for n in args.num_envs:
@@ -91,6 +91,9 @@ def main() -> None:
             _, state["td"] = monitored_env.step_and_maybe_reset(state["td"])
 
         monitored = timed(monitored_step, args.steps)
+        monitored_env = TransformedEnv(env, CollisionMonitor(steer=True))  # also turns: 81 candidate commands
+        state["td"] = monitored_env.reset()
+        steered = timed(monitored_step, args.steps)
         rollout_steps = max(args.steps // 2, 10)
         start = time.perf_counter()
         env.rollout(rollout_steps, break_when_any_done=False)
@@ -100,7 +103,7 @@ def main() -> None:
         table = timed(lambda: env.lidar_ranges(), args.steps)
         trace = timed(lambda: sphere_trace_ranges(env.maps.sdf, env.maps.extent, env.maps.map_index, pose[:, :2], pose[:, 2], iterations=12),
                       max(args.steps // 5, 5))
-        print(f"{n:>8} | {n / raw:>12,.0f} | {n / public:>24,.0f} | {n / monitored:>12,.0f} | {n / rollout:>12,.0f} | {n / table:>12,.0f} | {n / trace:>22,.0f} | {trace / table:5.1f}x")
+        print(f"{n:>8} | {n / raw:>12,.0f} | {n / public:>24,.0f} | {n / monitored:>12,.0f} | {n / steered:>12,.0f} | {n / rollout:>12,.0f} | {n / table:>12,.0f} | {n / trace:>22,.0f} | {trace / table:5.1f}x")
         if n == 1:
             print(f"{'':>8}   latency at 1 robot: _step {raw * 1e3:.3f} ms, step_and_maybe_reset {public * 1e3:.3f} ms")
     if 4096 in args.num_envs:

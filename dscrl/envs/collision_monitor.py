@@ -67,6 +67,10 @@ def safe_command(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.Tens
         raise ValueError(f"turns must be an integer >= 1, got {turns!r}")
     out_v, out_w = linear.clone(), angular.clone()
     near = _near(ranges, linear, dt, keep, surface=True)
+    if near.numel():  # a command that is admissible as it is stays (it is its own closest)
+        as_is = _admissible(ranges[near], linear[near].unsqueeze(-1), angular[near].unsqueeze(-1), dt, keep,
+                            max_range, surface=True)[:, 0]
+        near = near[~as_is]
     if near.numel():
         scale = torch.linspace(0.0, 1.0, levels, device=ranges.device, dtype=ranges.dtype)
         offset = torch.linspace(-max_angular, max_angular, turns, device=ranges.device, dtype=ranges.dtype) \
