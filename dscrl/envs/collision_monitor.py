@@ -61,7 +61,11 @@ def safe_command(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.Tens
     wall that the controller points a little into is stopped by :func:`safe_speed_scale` (which
     keeps ``w``), and a deterministic controller held still sends the same command again; turning
     a little away keeps it moving. ``(0, w)`` is always admissible, so it never does worse than
-    stopping. Returns ``(linear, angular) [N]``.
+    stopping. A robot that no candidate moves (one step turns it 16 degrees at most on a TurtleBot3)
+    turns in place toward the nearest heading, on a 10-degree grid within +-90 degrees, from which
+    its command is admissible. Distances are measured to the scan's surface (neighbouring hits less
+    than 10 cm apart joined), and a command admissible as it is passes unchanged.
+    Returns ``(linear, angular) [N]``.
     """
     if int(turns) != turns or turns < 1:
         raise ValueError(f"turns must be an integer >= 1, got {turns!r}")
