@@ -128,12 +128,13 @@ def _admissible(ranges, linear, angular, dt, keep, max_range, heading=None, surf
         start[:, 2] = heading.reshape(-1)
     moved = unicycle_step(start, linear.reshape(-1), angular.reshape(-1), dt)[:, :2].reshape(num, -1, 2)
     if surface:
+        # the scan's segments, once: hit k to hit k + 1 where both hit and lie close together
+        a, ab = hits, hits.roll(-1, dims=1) - hits
+        joined = hit & hit.roll(-1, dims=1) & (torch.linalg.vector_norm(ab, dim=-1) < _SURFACE_JOIN)
+        length2 = ab.pow(2).sum(-1).clamp_min(1e-12).unsqueeze(1)
+
         def distance(points):  # [N, C, 2] -> [N, C]: to the nearest hit or joined segment
-            a, b = hits, hits.roll(-1, dims=1)
-            ab = b - a
-            joined = hit & hit.roll(-1, dims=1) & (torch.linalg.vector_norm(ab, dim=-1) < _SURFACE_JOIN)
-            t = ((points.unsqueeze(2) - a.unsqueeze(1)) * ab.unsqueeze(1)).sum(-1) \
-                / ab.pow(2).sum(-1).clamp_min(1e-12).unsqueeze(1)
+            t = ((points.unsqueeze(2) - a.unsqueeze(1)) * ab.unsqueeze(1)).sum(-1) / length2
             t = t.clamp(0.0, 1.0) * joined.unsqueeze(1)                      # a lone hit: its point
             foot = a.unsqueeze(1) + t.unsqueeze(-1) * ab.unsqueeze(1)       # [N, C, K, 2]
             gap = torch.linalg.vector_norm(points.unsqueeze(2) - foot, dim=-1)
