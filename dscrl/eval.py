@@ -112,10 +112,13 @@ def run_episodes(
     progress: bool = False,
     sample_actions: bool = False,
     seed: int = 0,
+    sample_plans: bool = False,
 ) -> tuple[TensorDict, torch.Tensor | None]:
     """Runs exactly one plan-following episode per robot of ``env``.
 
-    The planner is deterministic (the deployed plan). The control policy is too, unless
+    The planner is deterministic (the deployed plan), unless ``sample_plans``: then each plan is
+    a draw from the planning policy (torch's generator; what a policy gradient on r_h needs). The
+    control policy is deterministic too, unless
     ``sample_actions``: then its actions are drawn from its distribution (the PPO policy itself),
     from torch's generator seeded with ``seed`` inside :func:`torch.random.fork_rng` (the caller's
     random state is left as it was). Why sampling: a deterministic controller held still by the
@@ -136,7 +139,8 @@ def run_episodes(
     with own_stream, set_exploration_type(ExplorationType.DETERMINISTIC):
         if sample_actions:
             torch.manual_seed(seed)
-        td = tenv.reset()
+        with set_exploration_type(ExplorationType.RANDOM) if sample_plans else nullcontext():
+            td = tenv.reset()
         horizon = transform._state["plan"].shape[1] - 1
         limit = max_steps or (horizon + 1) * subgoal_budget + 1
         path = [td["position"][:trajectories].clone()] if trajectories else None

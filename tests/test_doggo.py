@@ -317,6 +317,17 @@ def test_partial_reset_touches_only_the_named_robots(pool):
     assert not torch.equal(out["goal"][1], td["goal"][1])  # the carried-over goal is replaced
 
 
+def test_start_groups_share_map_start_and_heading_at_a_full_reset(pool):
+    env = DoggoEnv(num_envs=4, map_pool=pool, seed=2, start_groups=2)
+    td = env.reset()
+    for key in ("observation", "position", "goal", "map_index"):
+        assert torch.equal(td[key][0], td[key][1]) and torch.equal(td[key][2], td[key][3]), key
+    assert not torch.equal(td["position"][0], td["position"][2])
+    np.testing.assert_array_equal(env._state[0], env._state[1])
+    with pytest.raises(ValueError, match="start_groups"):
+        DoggoEnv(num_envs=4, map_pool=pool, start_groups=3)
+
+
 def test_a_goal_given_to_reset_is_used(pool):
     env = DoggoEnv(num_envs=2, map_pool=pool, seed=0)
     goal = torch.tensor([[0.3, -0.2], [0.0, 0.0]])

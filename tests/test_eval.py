@@ -123,3 +123,28 @@ def test_sampled_controller_actions_are_seeded_and_leave_the_callers_random_stat
     assert torch.equal(sampled, sampled_again)
     assert not torch.equal(sampled, mean_path)
     assert not torch.equal(sampled, other_seed)
+
+
+def test_sampled_plans_differ_between_robots_that_share_a_start_and_deployed_plans_do_not():
+    from dscrl.envs.turtlebot import TurtleBotEnv
+    from dscrl.eval import run_episodes
+    from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.planner import PlanningPolicy, make_control_modules
+
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=3, resolution=112, seed=0)
+    torch.manual_seed(0)
+    planner = PlanningPolicy(horizon=6)
+
+    def plans(**kwargs):
+        env = TurtleBotEnv(num_envs=6, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+                           include_map=False, seed=0, start_groups=3)
+        actor, _ = make_control_modules(env.observation_spec["observation"].shape[-1], env.action_spec)
+        records, _ = run_episodes(env, planner, actor, subgoal_budget=3, **kwargs)
+        return records
+
+    deployed, sampled = plans(), plans(sample_plans=True)
+    for records in (deployed, sampled):
+        assert torch.equal(records["x0"][:3], records["x0"][:1].expand(3, 2))
+        assert torch.equal(records["map_index"][3:], records["map_index"][3:4].expand(3))
+    assert (deployed["plan"][:3] == deployed["plan"][:1]).all() and not deployed["plan_sampled"].any()
+    assert sampled["plan_sampled"].all() and not torch.equal(sampled["plan"][0], sampled["plan"][1])

@@ -11,6 +11,7 @@ from dscrl.losses import (
     RewardMachineLoss,
     RewardShapingLoss,
     STLConstrainedPGLoss,
+    group_baseline,
 )
 from dscrl.losses.toy import sample_plan_batch, toy_setup
 from dscrl.maps import SignedDistanceField
@@ -145,6 +146,34 @@ def test_learned_baseline_trains_only_itself_through_loss_baseline(toy):
     baseline_params = list(loss.baseline_network.parameters())
     assert sum(g.abs().sum() for g in _grads(out["loss_baseline"], baseline_params)) > 0
     assert all(g.abs().sum() == 0 for g in _grads(out["loss_baseline"], _trainable(planner)))
+
+
+def test_group_baseline_is_the_mean_of_the_other_plans_of_the_same_start():
+    reward = torch.tensor([1.0, 2.0, 6.0, -4.0, 10.0, 7.0])
+    group = torch.tensor([5, 5, 5, 2, 2, 9])
+    expected = torch.tensor([4.0, 3.5, 1.5, 10.0, -4.0, 7.0])  # a plan alone in its group: b = r, no gradient
+    torch.testing.assert_close(group_baseline(reward, group), expected)
+    with pytest.raises(ValueError, match="plan_group"):
+        group_baseline(reward, group.float())
+
+
+def test_group_baseline_removes_the_spread_between_starts_from_the_advantage(toy):
+    planner, task, td = toy
+    td = td.clone()
+    n = td.batch_size[0]
+    group = torch.arange(n) // 3
+    # rewards that differ by start far more than within it: the per-start baseline leaves only the latter
+    td["reward_h"] = -100.0 * group.float() - torch.arange(n).remainder(3).float()
+    grouped = STLConstrainedPGLoss(planner, task, lagrangian=1.0, baseline="group")
+    with pytest.raises(KeyError, match="plan_group"):
+        grouped(td)
+    td["plan_group"] = group
+    out_group = grouped(td)
+    out_mean = STLConstrainedPGLoss(planner, task, lagrangian=1.0, baseline="mean")(td)
+    assert out_group["advantage_std"] < 2.0 < 100.0 < out_mean["advantage_std"]
+    advantage = td["reward_h"] - group_baseline(td["reward_h"], group)
+    expected = -(planner.evaluate(td)["plan_log_prob"] * advantage).mean()
+    torch.testing.assert_close(out_group["loss_pg"], expected)
 
 
 def test_lagrangian_state_is_in_the_loss_state_dict(toy):

@@ -164,13 +164,49 @@ def test_the_table1_script_passes_only_options_the_recipe_knows():
     assert args.collision_monitor_steer == "on" and args.plan_min_room == 0.02 and args.episodes_out.endswith(".csv")
 
 
-def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path):
+@pytest.mark.parametrize("group", [0, 2])
+def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path, group):
+    # group 2: the planner phase samples 2 plans for each of its (map, start)s, leave-one-out baseline
     report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",
+                                       "--planner-batch", "4", "--planner-group-size", str(group),
                                        "--out-dir", str(tmp_path)]))
-    assert report["iteration"] == 1
+    assert report["iteration"] == 1 and report["frames"] > 0
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     before = torch.load(tmp_path / "control_random_goals.pt", weights_only=False)["actor"]
     for name, value in state["actor"].items():
         torch.testing.assert_close(value, before[name])
     phi_only = torch.load(tmp_path / "planner_phi.pt", weights_only=False)
     assert any(not torch.equal(value, phi_only[name]) for name, value in state["planner"].items())
+
+
+@pytest.mark.parametrize("group", [1, 3, -2])
+def test_a_planner_group_size_that_cannot_split_the_batch_is_refused(tmp_path, group):
+    with pytest.raises(ValueError, match="planner_group_size"):
+        main(parse_config(TINY + ["--planner-batch", "4", "--planner-group-size", str(group), "--out-dir", str(tmp_path)]))
+
+
+def test_continuing_a_finished_run_restarts_lambda_and_keeps_the_original(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("continue_alignment", Path(__file__).parents[1] / "examples" / "continue_alignment.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    run, new = tmp_path / "run", tmp_path / "continued"
+    main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--out-dir", str(run)]))
+    original = torch.load(run / "checkpoint.pt", weights_only=False)
+    report = module.continue_alignment([str(run), str(new), "--more-iterations", "2", "--lambda-restart", "0.25",
+                                        "--control-batches", "0", "--planner-batch", "4", "--planner-group-size", "2",
+                                        "--collision-monitor", "on"])
+    assert report["iteration"] == 3 and report["config"]["planner_group_size"] == 2
+    assert report["config"]["collision_monitor"] is True and report["config"]["horizon"] == 8  # the run's own options
+    state = torch.load(new / "checkpoint.pt", weights_only=False)
+    # one PID update per planner update from 0.25 (the cost is >= 0, so lambda only rises from there)
+    assert int(state["planner_loss"]["lagrangian.num_updates"]) == int(original["planner_loss"]["lagrangian.num_updates"]) + 2
+    assert 0.25 <= float(state["planner_loss"]["lagrangian.value"]) < float(original["planner_loss"]["lagrangian.value"])
+    for name, value in state["actor"].items():  # control-batches 0: the controller stays as it was
+        torch.testing.assert_close(value, original["actor"][name])
+    kept = torch.load(run / "checkpoint.pt", weights_only=False)  # the finished run is left as it was
+    assert kept["counters"]["iteration"] == 1
+    assert all(torch.equal(value, original["planner"][name]) for name, value in kept["planner"].items())
+    with pytest.raises(SystemExit):
+        module.parse_args([str(run), str(new), "--more-iterations", "0"])

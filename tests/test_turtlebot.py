@@ -230,6 +230,24 @@ def test_partial_reset_touches_only_the_named_robots(box_pool):
     assert not torch.equal(out["position"][~keep], before["position"][~keep])
 
 
+def test_start_groups_share_map_start_heading_and_goal_at_a_full_reset_only(box_pool):
+    env = small_env(box_pool, 8, start_groups=4, max_episode_steps=None)
+    td = env.reset()
+    for key in ("position", "goal", "map_index", "observation"):
+        first, second = td[key].reshape(2, 4, -1).unbind(0)
+        assert (first == first[:1]).all() and (second == second[:1]).all(), key
+    assert not torch.equal(td["position"][0], td["position"][4])
+    torch.testing.assert_close(env.pose[:4], env.pose[:1].expand(4, 3), rtol=0, atol=0)
+    # a partial reset draws for each robot it touches
+    out = env.reset(td.clone().set("_reset", torch.tensor([True, True, False, False, False, False, False, False]).unsqueeze(-1)))
+    assert not torch.equal(out["position"][0], out["position"][1])
+    # one per robot (the default) draws the same stream as before groups existed
+    torch.testing.assert_close(small_env(box_pool, 8, start_groups=1).reset()["position"], small_env(box_pool, 8).reset()["position"])
+    for bad in (0, 3, 2.5, True):
+        with pytest.raises(ValueError, match="start_groups"):
+            small_env(box_pool, 8, start_groups=bad)
+
+
 def test_goal_given_at_reset_or_between_steps_is_used(box_pool):
     env = small_env(box_pool, 4)
     goal = torch.tensor([[-0.8, 0.8], [-0.8, -0.8], [0.9, 0.9], [-0.5, 0.0]])

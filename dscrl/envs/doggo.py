@@ -59,6 +59,7 @@ from dscrl.envs.common import (
     FreeSpaceSampler,
     RobotMaps,
     check_positive,
+    check_start_groups,
     control_reward,
     episode_flags,
     goal_conditioned_observation_spec,
@@ -133,6 +134,8 @@ class DoggoEnv(EnvBase):
         clearance: minimal distance of starts and goals to any obstacle (default: the preset's
             robot radius, 0.2 m, plus 0.05 m).
         min_goal_distance: goals closer than this to the start are redrawn (metres).
+        start_groups: at a reset of every robot, robots ``k*g .. k*g+g-1`` share one map, start,
+            heading and goal (default 1: each draws its own); see :class:`~dscrl.envs.TurtleBotEnv`.
         seed: seed of the env's generator (starts, goals, headings, maps) and of the default pool;
             ``None`` draws one.
 
@@ -171,9 +174,11 @@ class DoggoEnv(EnvBase):
         min_goal_distance: float = 0.5,
         seed: Optional[int] = 0,
         device="cpu",
+        start_groups: int = 1,
     ):
         if int(num_envs) != num_envs or int(num_envs) < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.start_groups = check_start_groups(start_groups, int(num_envs))
         if int(frame_skip) != frame_skip or int(frame_skip) < 1:
             raise ValueError(f"frame_skip must be a positive integer, got {frame_skip!r}")
         if max_episode_steps is not None and (int(max_episode_steps) != max_episode_steps or max_episode_steps < 1):
@@ -422,11 +427,14 @@ class DoggoEnv(EnvBase):
         the last goal into a partial reset) gets a freshly sampled goal on its new map.
         """
         count = rows.numel()
-        map_index = self.maps.draw(count, self._generator)
-        self.maps.assign(rows, map_index)
+        group = self.start_groups if count == self.num_envs else 1
+        map_index = self.maps.draw(count // group, self._generator)
         start, goal = sample_start_and_goal(
             self._free_space, map_index, self._generator, min_goal_distance=self.min_goal_distance
         )
+        heading = torch.rand(count // group, generator=self._generator, dtype=torch.float64) * 2.0 * math.pi - math.pi
+        map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
+        self.maps.assign(rows, map_index)
         goal = goal.to(self.device, torch.float32)
         given_goal = None if given is None else given.get("goal", None)
         if given_goal is not None:
@@ -436,7 +444,6 @@ class DoggoEnv(EnvBase):
             else:
                 changed = (given_goal != self._goal[rows]).any(-1, keepdim=True)
                 goal = torch.where(changed, given_goal, goal)
-        heading = torch.rand(count, generator=self._generator, dtype=torch.float64) * 2.0 * math.pi - math.pi
         self._goal[rows] = goal.to(self.device, torch.float32)
         self._step_count[rows] = 0
         for k in range(count):

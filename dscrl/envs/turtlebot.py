@@ -32,6 +32,7 @@ from dscrl.envs.common import (
     FreeSpaceSampler,
     RobotMaps,
     check_positive,
+    check_start_groups,
     control_reward,
     episode_flags,
     goal_conditioned_observation_spec,
@@ -132,6 +133,10 @@ class TurtleBotEnv(EnvBase):
         min_goal_distance: drawn goals are at least this far from the start (metres).
         include_map: write the ``("map", ...)`` entries (``[N, H, W]`` each step); ``False`` keeps
             only ``"map_index"`` (look the maps up in ``env.map_pool``), much cheaper at large batches.
+        start_groups: at a reset of every robot, robots ``k*g .. k*g+g-1`` (``g = start_groups``)
+            share one map, start, heading and goal (default 1: each robot draws its own). Plans
+            sampled for one (map, start) give a per-start baseline (``baseline="group"`` of the
+            planner losses); partial resets always draw per robot. Must divide ``num_envs``.
         lidar_directions, lidar_resolution: size of the LiDAR's per-map range table.
         num_maps, seed, device: default-pool size, seed of every random draw, torch device.
 
@@ -177,9 +182,11 @@ class TurtleBotEnv(EnvBase):
         num_maps: int = 64,
         seed: int | None = 0,
         device=None,
+        start_groups: int = 1,
     ):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.start_groups = check_start_groups(start_groups, num_envs)
         if model not in TURTLEBOT_MODELS:
             raise ValueError(f"model must be one of {sorted(TURTLEBOT_MODELS)}, got {model!r}")
         if int(num_beams) != num_beams or num_beams < 1 or lidar_directions % num_beams:
@@ -339,9 +346,12 @@ class TurtleBotEnv(EnvBase):
         else:
             env_ids = reset.reshape(self.num_envs).nonzero(as_tuple=True)[0]
         if env_ids.numel():
-            map_index = self.maps.draw(env_ids.numel(), self._generator)
-            self.maps.assign(env_ids, map_index)
+            group = self.start_groups if env_ids.numel() == self.num_envs else 1
+            map_index = self.maps.draw(env_ids.numel() // group, self._generator)
             start, goal = sample_start_and_goal(self._free_space, map_index, self._generator, self.min_goal_distance)
+            heading = (torch.rand(env_ids.numel() // group, generator=self._generator) * 2.0 - 1.0) * math.pi
+            map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
+            self.maps.assign(env_ids, map_index)
             given_goal = tensordict.get("goal", None) if tensordict is not None else None
             if given_goal is not None:
                 # A goal in the reset input is used with set_state=True, and otherwise where it
@@ -352,7 +362,6 @@ class TurtleBotEnv(EnvBase):
                     (given_goal != self.goal[env_ids]).any(-1, keepdim=True)
                 )
                 goal = torch.where(use, given_goal, goal.to(self.device))
-            heading = (torch.rand(env_ids.numel(), generator=self._generator) * 2.0 - 1.0) * math.pi
             pose = torch.cat((start.to(self.device), heading.to(self.device).unsqueeze(-1)), dim=-1)
             self.pose = self.pose.index_copy(0, env_ids, pose)
             self.goal = self.goal.index_copy(0, env_ids, goal.to(self.device, torch.float32))

@@ -11,7 +11,7 @@ temperature=, baseline=, ...)``, the same keys and the same logged entries, so a
 them by changing the class. See ``docs/losses.md``.
 """
 
-from dscrl.losses.common import LearnedBaseline, PlannerLoss, planner_step
+from dscrl.losses.common import LearnedBaseline, PlannerLoss, group_baseline, planner_step
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.losses.reward_machine import RewardMachineLoss
 from dscrl.losses.reward_shaping import RewardShapingLoss
@@ -25,4 +25,5 @@ __all__ = [
     "PIDLagrangian",
     "PlannerLoss",
     "LearnedBaseline",
+    "group_baseline",
 ]

@@ -24,10 +24,10 @@ from torchrl.objectives import LossModule
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.maps import SignedDistanceField
 
-__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS", "planner_step"]
+__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS", "group_baseline", "planner_step"]
 
 SEMANTICS = ("exact", "logsumexp", "sound")
-BASELINES = ("mean", "learned", "none")
+BASELINES = ("mean", "group", "learned", "none")
 
 
 class LearnedBaseline(nn.Module):
@@ -72,6 +72,7 @@ class PlanBatch:
     extent: torch.Tensor  # [B, 4]
     sdf: SignedDistanceField  # over the batch's maps
     robustness_exact: torch.Tensor  # [B] phi(tau) with exact semantics, no grad
+    group: torch.Tensor | None = None  # [B] int64 (map, start) ids, read with baseline="group"
 
 
 def _as_lagrangian(lagrangian) -> PIDLagrangian:
@@ -103,8 +104,11 @@ class PlannerLoss(LossModule):
         semantics: STL semantics of the phi used in training ("sound" default, "logsumexp",
             "exact"). Satisfaction and violation always use "exact".
         temperature: temperature of the smooth semantics.
-        baseline: "mean" (batch mean of the reward, default), "learned" (a
-            :class:`LearnedBaseline` of (map, x0), trained through ``loss_baseline``) or "none".
+        baseline: "mean" (batch mean of the reward, default), "group" (for each plan, the mean
+            reward of the other plans sampled for the same (map, start), rows that share a
+            ``"plan_group"`` id: the leave-one-out baseline; see :func:`group_baseline`),
+            "learned" (a :class:`LearnedBaseline` of (map, x0), trained through
+            ``loss_baseline``) or "none".
         violation_margin: eps in the constraint cost ``violation = mean(relu(eps - phi_exact))``.
         reduction: "mean" (default) or "sum" over the batch.
     """
@@ -125,6 +129,8 @@ class PlannerLoss(LossModule):
                 ``("map", "sdf")``, ``("map", "extent")``.
             plan_pretanh: optional, the planner's pre-tanh deviations of the stored plan; passed
                 on to ``planner.evaluate`` when present. Defaults to ``"plan_pretanh"``.
+            plan_group: int64 ``[B]``, read with ``baseline="group"`` only: rows with one id are
+                plans sampled for the same (map, start). Defaults to ``"plan_group"``.
         """
 
         plan: NestedKey = "plan"
@@ -136,6 +142,7 @@ class PlannerLoss(LossModule):
         map_sdf: NestedKey = ("map", "sdf")
         map_extent: NestedKey = ("map", "extent")
         plan_pretanh: NestedKey = "plan_pretanh"
+        plan_group: NestedKey = "plan_group"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -274,6 +281,7 @@ class PlannerLoss(LossModule):
             extent=entries["map_extent"],
             sdf=sdf,
             robustness_exact=robustness_exact.reshape(n),
+            group=self._get(td, "plan_group").reshape(n) if self.baseline == "group" else None,
         )
 
     def _baseline(self, reward: torch.Tensor, batch: PlanBatch) -> tuple[torch.Tensor, dict]:
@@ -281,6 +289,8 @@ class PlannerLoss(LossModule):
             return reward.mean().expand_as(reward), {}
         if self.baseline == "none":
             return torch.zeros_like(reward), {}
+        if self.baseline == "group":
+            return group_baseline(reward, batch.group), {}
         predicted = self.baseline_network(batch.mask, batch.extent, batch.x0)
         loss_baseline = self._reduce((predicted - reward) ** 2)
         return predicted.detach(), {"loss_baseline": loss_baseline}
@@ -309,6 +319,28 @@ class PlannerLoss(LossModule):
         )
         out.update({k: v.detach() for k, v in logs.items()})
         return TensorDict(out, batch_size=[])
+
+
+def group_baseline(reward: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+    """The leave-one-out baseline: each plan's b is the mean reward of the *other* plans that share
+    its ``group`` id (plans sampled for the same map and start), ``[B]``.
+
+    Why: section 4-A-1 subtracts "a baseline to reduce the policy gradient variance". Across
+    maps and starts r^h varies with how far the task's regions are, far more than with the plan
+    the policy happens to sample; a batch-mean baseline leaves that spread in the advantage, while
+    the others' mean for the same (map, start) removes it and, leaving the plan itself out, keeps
+    the estimator unbiased (b does not depend on the plan it weighs). A plan alone in its group
+    has no such baseline: b = its own reward, so it adds no gradient.
+    """
+    if group.shape != reward.shape or group.dtype.is_floating_point:
+        raise ValueError(f"plan_group must be integer ids of the reward's shape {list(reward.shape)}, "
+                         f"got {group.dtype} {list(group.shape)}")
+    _, index = torch.unique(group, return_inverse=True)
+    groups = int(index.max()) + 1 if index.numel() else 0
+    total = torch.zeros(groups, dtype=reward.dtype, device=reward.device).index_add_(0, index, reward)
+    count = torch.zeros(groups, dtype=reward.dtype, device=reward.device).index_add_(0, index, torch.ones_like(reward))
+    others = count[index] - 1
+    return torch.where(others > 0, (total[index] - reward) / others.clamp(min=1), reward)
 
 
 def planner_step(loss_module: PlannerLoss, optimizer, tensordict: TensorDictBase,

@@ -21,7 +21,8 @@ class STLConstrainedPGLoss(PlannerLoss):
     Two terms, returned separately:
 
     - ``loss_pg = -mean(log P(tau) * (r_h - b))``, the score-function estimator on the control
-      feedback alone (``r_h - b`` detached; b the batch mean, or a learned b(map, x0));
+      feedback alone (``r_h - b`` detached; b the batch mean, the leave-one-out mean of the
+      plans sampled for the same (map, start), or a learned b(map, x0));
     - ``loss_stl = -mean(lambda * phi(tau))``, phi with the training ``semantics`` on the plan the
       planner rebuilds from the stored noise under the current weights, so its gradient reaches
       the planner; lambda is detached (it moves only through ``loss.lagrangian.update``).

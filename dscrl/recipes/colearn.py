@@ -105,6 +105,10 @@ class Config:
     control_batches: int = 4  # PPO batches per control phase (0: align the planner alone, controller frozen)
     planner_updates: int = 2  # planner updates per planner phase
     planner_batch: int = 256  # plans per planner update
+    planner_group_size: int = 0  # > 1: each planner update samples planner_batch / this many (map, start)s with
+                                 # this many plans each, one deterministic-control episode per plan, and weighs
+                                 # r_h against the others' mean for the same start (baseline="group"); 0: the
+                                 # control phase's collector records, batch-mean baseline
     align_on_deployed_plans: bool = False  # the control phase follows the planner's deterministic (deployed) plans
     frames_per_batch: int = 256 * 64
     # PPO
@@ -139,7 +143,7 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "plan_refine_steps": 0, "plan_refine_segments": 0,
                                 "control_subgoal_time": False, "control_actions": "mean",
                                 "plan_min_room": 0.0, "plan_replan_rounds": 2,
-                                "collision_monitor_steer": False}
+                                "collision_monitor_steer": False, "planner_group_size": 0}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -209,9 +213,10 @@ def make_controller(cfg: Config, env):
                                 lidar=env.lidar_block, near_range=cfg.control_near_range)
 
 
-def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
+def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int, start_groups: int = 1):
     """The batched robot env for plan following: the plan-following transform ends episodes
-    (last subgoal, stuck subgoal, collision), and the maps stay in the pool (read by "map_index")."""
+    (last subgoal, stuck subgoal, collision), and the maps stay in the pool (read by "map_index");
+    ``start_groups`` robots in a row share a map and start at each full reset."""
     if cfg.robot == "turtlebot3":
         from dscrl.envs.turtlebot import TurtleBotEnv as Env
     else:
@@ -225,7 +230,7 @@ def make_env(cfg: Config, pool: MapPool, num_envs: int, seed: int):
     if cfg.forward_only:
         options["forward_only"] = True
     env = Env(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
-              include_map=False, seed=seed, device=cfg.device, **options)
+              include_map=False, seed=seed, device=cfg.device, start_groups=start_groups, **options)
     if cfg.collision_monitor:
         from torchrl.envs import TransformedEnv
 
@@ -281,6 +286,10 @@ def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Co
 
 # ----------------------------------------------------------------------------- the recipe
 def main(cfg: Config) -> dict:
+    grouped = cfg.planner_group_size > 1
+    if cfg.planner_group_size < 0 or cfg.planner_group_size == 1 or (grouped and cfg.planner_batch % cfg.planner_group_size):
+        raise ValueError(f"planner_group_size must be 0 (off) or an integer > 1 dividing planner_batch="
+                         f"{cfg.planner_batch}, got {cfg.planner_group_size}")
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -305,7 +314,7 @@ def main(cfg: Config) -> dict:
     control_optim = torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control)
     lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, initial_value=cfg.lambda_init)
     planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
-                                            temperature=cfg.temperature)
+                                            temperature=cfg.temperature, baseline="group" if grouped else "mean")
     planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
 
     logger = get_logger(cfg.logger, logger_name=str(out_dir), experiment_name="logs")
@@ -412,6 +421,9 @@ def main(cfg: Config) -> dict:
                                         collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
                                         proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range)
         batches = iter(collector)
+        # with groups, the planner phase's own robots: planner_group_size in a row share a map and start
+        group_env = make_env(cfg, train_pool, cfg.planner_batch, seed=cfg.seed + 1,
+                             start_groups=cfg.planner_group_size) if grouped else None
         reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
         for iteration in progress:
@@ -429,13 +441,19 @@ def main(cfg: Config) -> dict:
             planner.train()
             collector.transform.deployed_plans = False  # policy gradients need sampled plans
             for _ in range(cfg.planner_updates):
-                pending = []
-                while sum(r.batch_size[0] for r in pending) < cfg.planner_batch:
-                    control, records = next(batches)
-                    counters["frames"] += control.numel()
-                    if records is not None and records["plan_sampled"].any():
-                        pending.append(records[records["plan_sampled"]])
-                records = torch.cat(pending, 0)
+                if grouped:  # one episode per sampled plan, planner_group_size plans per (map, start)
+                    records, _ = run_episodes(group_env, planner, actor, cfg.subgoal_budget, robustness_fn,
+                                              sample_plans=True)
+                    records["plan_group"] = records["env_index"] // cfg.planner_group_size
+                    counters["frames"] += int(records["steps"].sum())
+                else:
+                    pending = []
+                    while sum(r.batch_size[0] for r in pending) < cfg.planner_batch:
+                        control, records = next(batches)
+                        counters["frames"] += control.numel()
+                        if records is not None and records["plan_sampled"].any():
+                            pending.append(records[records["plan_sampled"]])
+                    records = torch.cat(pending, 0)
                 plan_stats.append(records.select("success", "robustness", "reward_h"))
                 # r_h in units of the worst case, [-1, 0]: keeps the policy-gradient term on the
                 # scale of lambda * phi (metres) whatever the horizon and budget.
