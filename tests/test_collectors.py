@@ -208,6 +208,21 @@ def test_a_stuck_penalty_is_charged_on_the_step_that_spends_the_budget(pool):
         PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), stuck_penalty=-1.0)
 
 
+def test_a_step_penalty_is_charged_on_every_step_beside_the_other_penalties(pool):
+    budget = 4
+    batches = {}
+    for step_penalty in (0.0, 0.03):
+        collector = PlanFollowCollector(make_env(pool), FixedOffsetPlanner([1.0, 0.0]), zero_action_policy(),
+                                        frames_per_batch=NUM_ENVS * budget, total_frames=NUM_ENVS * budget,
+                                        subgoal_budget=budget, stuck_penalty=0.7, step_penalty=step_penalty)
+        batches[step_penalty] = next(iter(collector))[0]["next", "reward"]
+        collector.shutdown()
+    torch.testing.assert_close(batches[0.03], batches[0.0] - 0.03)  # the stuck step pays both
+    assert (batches[0.0][:, budget - 1] == -0.7).all()
+    with pytest.raises(ValueError, match="step_penalty"):
+        PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), step_penalty=-0.1)
+
+
 def test_proximity_penalty_grows_into_the_band_around_obstacles(pool):
     full_ahead = TensorDictModule(lambda obs: torch.tensor([[1.0, 0.0]]).expand(obs.shape[0], 2),
                                   in_keys=["observation"], out_keys=["action"])

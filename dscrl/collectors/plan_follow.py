@@ -117,6 +117,10 @@ class PlanFollowTransform(Transform):
         stuck_penalty: the same for a step that spends a subgoal's budget (default 0). With a
             collision penalty alone, stalling near an obstacle until the budget runs out costs less
             than trying to pass it; this makes both failures cost alike.
+        step_penalty: charged on every step (default 0). r_h = -(steps to reach g_T) is the
+            return of -1 per step; eq. 10 pays only progress, so reaching a subgoal sooner earns
+            the controller almost nothing (the discount alone), while a collision penalty makes
+            caution pay. This pays the controller for time, in the planner's own unit.
         proximity_penalty, proximity_range: with ``proximity_penalty > 0``, every step is charged
             ``proximity_penalty * max(0, 1 - margin / proximity_range)``, ``margin`` the robot's
             distance beyond its radius to the nearest obstacle (the base env's ``clearance``,
@@ -144,6 +148,7 @@ class PlanFollowTransform(Transform):
         stuck_penalty: float = 0.0,
         proximity_penalty: float = 0.0,
         proximity_range: float = 0.05,
+        step_penalty: float = 0.0,
     ):
         super().__init__(in_keys=[], out_keys=["subgoal_index"])
         if subgoal_budget < 1:
@@ -152,6 +157,9 @@ class PlanFollowTransform(Transform):
             raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}")
         if not stuck_penalty >= 0:
             raise ValueError(f"stuck_penalty must be >= 0, got {stuck_penalty!r}")
+        if not step_penalty >= 0:
+            raise ValueError(f"step_penalty must be >= 0, got {step_penalty!r}")
+        self.step_penalty = float(step_penalty)
         if not proximity_penalty >= 0 or not proximity_range > 0:
             raise ValueError(f"need proximity_penalty >= 0 and proximity_range > 0 metres, got "
                              f"{proximity_penalty!r} and {proximity_range!r}")
@@ -296,10 +304,10 @@ class PlanFollowTransform(Transform):
         finished = state["subgoal_index"] > horizon
         stuck = (state["subgoal_steps"] >= self.subgoal_budget) & ~finished
         collision = next_tensordict.get("collision").reshape(-1)
-        if self.collision_penalty or self.stuck_penalty or self.proximity_penalty:
+        if self.collision_penalty or self.stuck_penalty or self.proximity_penalty or self.step_penalty:
             reward = next_tensordict.get("reward")
             penalty = (self.collision_penalty * collision.to(reward.dtype)
-                       + self.stuck_penalty * (stuck & ~collision).to(reward.dtype))
+                       + self.stuck_penalty * (stuck & ~collision).to(reward.dtype) + self.step_penalty)
             if self.proximity_penalty:
                 penalty = penalty + self.proximity_penalty * self._proximity(next_tensordict).to(reward.dtype)
             next_tensordict.set("reward", reward - penalty.view(reward.shape))
@@ -409,11 +417,13 @@ class PlanFollowCollector:
         stuck_penalty: float = 0.0,
         proximity_penalty: float = 0.0,
         proximity_range: float = 0.05,
+        step_penalty: float = 0.0,
         **collector_kwargs,
     ):
         self.transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn,
                                              collision_penalty=collision_penalty, stuck_penalty=stuck_penalty,
-                                             proximity_penalty=proximity_penalty, proximity_range=proximity_range)
+                                             proximity_penalty=proximity_penalty, proximity_range=proximity_range,
+                                             step_penalty=step_penalty)
         # The per-robot maps stay out of the control batch ([N, steps, H, W] would dwarf the rest);
         # the plan-level records carry each episode's map.
         has_maps = ("map", "mask") in env.observation_spec.keys(True)

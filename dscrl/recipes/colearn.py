@@ -82,6 +82,7 @@ class Config:
     subgoal_budget: int = 40
     collision_penalty: float = 0.0  # charged on a collision (eq. 10 alone: 0); Table I's controller used 0.5
     stuck_penalty: float = 0.0  # charged when a subgoal's budget runs out
+    step_penalty: float = 0.0  # charged on every step: pays the controller for time, as r_h = -(steps) pays the planner
     proximity_penalty: float = 0.0  # charged per step, scaled by how far the robot is into ...
     proximity_range: float = 0.05  # ... this band (metres beyond its radius) around obstacles
     forward_only: bool = False  # TurtleBot3: forward speed in [0, max] (Nav2's min_vel_x: 0); off: it may reverse
@@ -143,7 +144,8 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "plan_refine_steps": 0, "plan_refine_segments": 0,
                                 "control_subgoal_time": False, "control_actions": "mean",
                                 "plan_min_room": 0.0, "plan_replan_rounds": 2,
-                                "collision_monitor_steer": False, "planner_group_size": 0}
+                                "collision_monitor_steer": False, "planner_group_size": 0,
+                                "step_penalty": 0.0}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -391,7 +393,7 @@ def main(cfg: Config) -> dict:
                                             total_frames=cfg.control_pretrain_frames, subgoal_budget=cfg.subgoal_budget,
                                             collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
                                             proximity_penalty=cfg.proximity_penalty,
-                                            proximity_range=cfg.proximity_range)
+                                            proximity_range=cfg.proximity_range, step_penalty=cfg.step_penalty)
             for batch, records in tqdm(collector, desc="control on random goals",
                                        total=cfg.control_pretrain_frames // cfg.frames_per_batch):
                 stats = ppo_update(batch, ppo, gae, control_optim, cfg)
@@ -419,7 +421,8 @@ def main(cfg: Config) -> dict:
                                         frames_per_batch=cfg.frames_per_batch,
                                         subgoal_budget=cfg.subgoal_budget, robustness_fn=robustness_fn,
                                         collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
-                                        proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range)
+                                        proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range,
+                                        step_penalty=cfg.step_penalty)
         batches = iter(collector)
         # with groups, the planner phase's own robots: planner_group_size in a row share a map and start
         group_env = make_env(cfg, train_pool, cfg.planner_batch, seed=cfg.seed + 1,
