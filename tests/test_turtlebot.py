@@ -243,7 +243,7 @@ def test_start_groups_share_map_start_heading_and_goal_at_a_full_reset_only(box_
     assert not torch.equal(out["position"][0], out["position"][1])
     # one per robot (the default) draws the same stream as before groups existed
     torch.testing.assert_close(small_env(box_pool, 8, start_groups=1).reset()["position"], small_env(box_pool, 8).reset()["position"])
-    for bad in (0, 3, 2.5, True):
+    for bad in (0, 3, 2.5, True, "two", None):
         with pytest.raises(ValueError, match="start_groups"):
             small_env(box_pool, 8, start_groups=bad)
 

@@ -51,7 +51,11 @@ def check_positive(name: str, value, allow_zero: bool = False) -> float:
 
 def check_start_groups(start_groups, num_envs: int) -> int:
     """``int(start_groups)``, or a ``ValueError`` unless it is a positive integer dividing ``num_envs``."""
-    if isinstance(start_groups, bool) or int(start_groups) != start_groups or start_groups < 1 or num_envs % int(start_groups):
+    try:
+        whole = not isinstance(start_groups, bool) and int(start_groups) == start_groups
+    except (TypeError, ValueError):
+        whole = False
+    if not whole or start_groups < 1 or num_envs % int(start_groups):
         raise ValueError(f"start_groups must be a positive integer dividing num_envs={num_envs} (robots that "
                          f"share a map and start), got {start_groups!r}")
     return int(start_groups)
