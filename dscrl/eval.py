@@ -50,7 +50,7 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     """
     if records.batch_size[0] == 0:
         raise ValueError("no episodes to summarize: records is empty")
-    satisfied, followed, success = _outcomes(records)
+    satisfied, followed, success = success_flags(records)
     steps = records["steps"].to(torch.float64)
     ttr = (steps[success] * control_period).mean().item() if success.any() else math.nan
     return EvalResult(
@@ -69,15 +69,16 @@ def episode_outcomes(records: TensorDict, control_period: float) -> list[dict]:
     evaluations on the same held-out maps can be compared episode by episode
     (:func:`paired_time_to_reach`). Keys: ``episode``, ``success`` (phi > 0 and followed to g_T),
     ``satisfied``, ``followed``, ``collision``, ``robustness``, ``steps``, ``time_s``."""
-    columns = (*_outcomes(records), records["collision"].bool(), records["robustness"], records["steps"])
+    columns = (*success_flags(records), records["collision"].bool(), records["robustness"], records["steps"])
     return [{"episode": k, "success": bool(ok), "satisfied": bool(sat), "followed": bool(fol),
              "collision": bool(col), "robustness": float(rho), "steps": int(steps),
              "time_s": float(steps) * control_period}
             for k, (sat, fol, ok, col, rho, steps) in enumerate(zip(*(c.tolist() for c in columns)))]
 
 
-def _outcomes(records: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(satisfied, followed, success)`` per episode: exact phi > 0, followed to g_T, and both."""
+def success_flags(records: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(satisfied, followed, success)`` per episode of plan-level ``records``: exact phi > 0,
+    followed to g_T without a collision, and both (the paper's success; defined here only)."""
     satisfied = records["robustness"] > 0
     followed = records["success"].bool()
     return satisfied, followed, satisfied & followed

@@ -88,10 +88,12 @@ def episode_panels(records, paths, regions, count: int) -> list[dict]:
     """:func:`save_episodes` panels for the first ``count`` episodes of an evaluation: its plan-level
     ``records`` and ``paths`` (``[steps + 1, >= count, 2]`` executed positions, as
     :func:`dscrl.eval.run_episodes` returns them), titled success or failure with the plan's phi."""
+    from dscrl.eval import success_flags  # lazily: plots stay importable without the env stack
+
+    _, _, success = success_flags(records)
     panels = []
     for i in range(min(count, records.batch_size[0])):
-        rho = float(records["robustness"][i])
-        ok = bool(records["success"][i]) and rho > 0
+        rho, ok = float(records["robustness"][i]), bool(success[i])
         panels.append(dict(mask=records["map", "mask"][i], extent=records["map", "extent"][i], regions=regions,
                            plan=records["plan"][i], trajectory=paths[: int(records["steps"][i]) + 1, i],
                            title=f"{'success' if ok else 'failure'}, phi={rho:.3f}"))

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from dscrl.recipes.colearn import Config, config_from_checkpoint, main
+from dscrl.recipes.colearn import CONFIG_CHOICES, CONFIG_TYPES, Config, config_from_checkpoint, main
 
 
 def _on_off(text: str) -> bool:
@@ -48,9 +48,9 @@ def parse_args(argv=None):
     for field in dataclasses.fields(Config):
         if field.name in ("out_dir", "resume", "iterations"):
             continue
-        caster = {"bool": _on_off, "int": int, "float": float, "str": str}[field.type]
+        caster = _on_off if field.type == "bool" else CONFIG_TYPES[field.type]
         parser.add_argument("--" + field.name.replace("_", "-"), type=caster, default=argparse.SUPPRESS,
-                            help=f"override the run's {field.name}")
+                            choices=CONFIG_CHOICES.get(field.name), help=f"override the run's {field.name}")
     args = parser.parse_args(argv)
     if args.more_iterations < 1:
         parser.error(f"--more-iterations must be >= 1, got {args.more_iterations}")

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from dscrl.eval import run_episodes, summarize
+from dscrl.eval import run_episodes, success_flags, summarize
 from dscrl.planner import plan_score
 from dscrl.planner.policy import segment_points
 from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
@@ -54,7 +54,7 @@ map_index = robot.maps.map_index.clone()  # one episode per robot: the maps they
 points = torch.cat([plan[:, 1:], segment_points(plan, args.segment_points)], dim=1)
 clearance = robot.clearance(points.reshape(-1, 2), map_index.repeat_interleave(points.shape[1]))
 tightest = (clearance.reshape(n, -1) - robot.robot_radius).amin(1)
-success = records["success"].bool() & (records["robustness"] > 0)
+_, _, success = success_flags(records)
 last = paths[records["steps"].long().clamp(max=paths.shape[0] - 1), torch.arange(n)]
 ended = robot.clearance(last, map_index) - robot.robot_radius
 

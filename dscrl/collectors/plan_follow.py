@@ -159,12 +159,12 @@ class PlanFollowTransform(Transform):
             raise ValueError(f"stuck_penalty must be >= 0, got {stuck_penalty!r}")
         if not step_penalty >= 0:
             raise ValueError(f"step_penalty must be >= 0, got {step_penalty!r}")
-        self.step_penalty = float(step_penalty)
         if not proximity_penalty >= 0 or not proximity_range > 0:
             raise ValueError(f"need proximity_penalty >= 0 and proximity_range > 0 metres, got "
                              f"{proximity_penalty!r} and {proximity_range!r}")
         self.collision_penalty = float(collision_penalty)
         self.stuck_penalty = float(stuck_penalty)
+        self.step_penalty = float(step_penalty)
         self.proximity_penalty, self.proximity_range = float(proximity_penalty), float(proximity_range)
         self.deployed_plans = bool(deployed_plans)
         self.planner = planner

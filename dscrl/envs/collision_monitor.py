@@ -67,8 +67,7 @@ def safe_command(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.Tens
     than 10 cm apart joined), and a command admissible as it is passes unchanged.
     Returns ``(linear, angular) [N]``.
     """
-    if int(turns) != turns or turns < 1:
-        raise ValueError(f"turns must be an integer >= 1, got {turns!r}")
+    _check_turns(turns)
     out_v, out_w = linear.clone(), angular.clone()
     near = _near(ranges, linear, dt, keep, surface=True)
     if near.numel():  # a command that is admissible as it is stays (it is its own closest)
@@ -102,6 +101,12 @@ def safe_command(ranges: torch.Tensor, linear: torch.Tensor, angular: torch.Tens
             w_out[held] = torch.where(free, turn, w_out[held])
         out_v[near], out_w[near] = v_out, w_out
     return out_v, out_w
+
+
+def _check_turns(turns) -> int:
+    if int(turns) != turns or turns < 1:
+        raise ValueError(f"turns must be an integer >= 1, got {turns!r}")
+    return int(turns)
 
 
 def _near(ranges, linear, dt, keep, surface: bool = False) -> torch.Tensor:
@@ -187,8 +192,7 @@ class CollisionMonitor(Transform):
             raise ValueError(f"margin must be >= 0 metres, got {margin!r}")
         if int(levels) != levels or levels < 2:
             raise ValueError(f"levels must be an integer >= 2, got {levels!r}")
-        if int(turns) != turns or turns < 1:
-            raise ValueError(f"turns must be an integer >= 1, got {turns!r}")
+        turns = _check_turns(turns)  # here too, so a bad value fails at construction, not at the first step
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.margin, self.levels = float(margin), int(levels)
         self.steer, self.turns = bool(steer), int(turns)

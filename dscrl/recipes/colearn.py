@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
-from dscrl.eval import format_table, run_episodes, samples_to_converge, summarize
+from dscrl.eval import format_table, run_episodes, samples_to_converge, success_flags, summarize
 from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import (BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans,
@@ -148,6 +148,13 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "step_penalty": 0.0}
 
 
+# How the command line reads each option (examples/continue_alignment.py reads them the same way).
+CONFIG_TYPES = {"int": int, "float": float, "str": str}
+CONFIG_CHOICES = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"), "mode": ("two-stage", "colearn", "unaligned"),
+                  "loss": tuple(PLANNER_LOSSES), "logger": ("csv", "tensorboard"), "control_actions": ("mean", "sample"),
+                  "semantics": ("sound", "logsumexp", "exact")}
+
+
 def config_from_checkpoint(state: dict) -> Config:
     """The :class:`Config` a checkpoint was trained with (options it predates get the values it used)."""
     return Config(**{**_OPTIONS_BEFORE_THEY_EXISTED, **state["config"]})
@@ -164,13 +171,8 @@ def parse_config(argv=None) -> Config:
         if field.type == "bool":
             parser.add_argument(flag, action="store_true", help=f"(default: {field.default})")
         else:
-            caster = {"int": int, "float": float, "str": str}[field.type]
-            choices = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"),
-                       "mode": ("two-stage", "colearn", "unaligned"), "loss": tuple(PLANNER_LOSSES),
-                       "logger": ("csv", "tensorboard"), "control_actions": ("mean", "sample"),
-                       "semantics": ("sound", "logsumexp", "exact")}.get(field.name)
-            parser.add_argument(flag, type=caster, default=field.default, choices=choices,
-                                help=f"(default: {field.default})")
+            parser.add_argument(flag, type=CONFIG_TYPES[field.type], default=field.default,
+                                choices=CONFIG_CHOICES.get(field.name), help=f"(default: {field.default})")
     return Config(**vars(parser.parse_args(argv)))
 
 
@@ -463,7 +465,7 @@ def main(cfg: Config) -> dict:
                 records["reward_h"] = records["reward_h"] / reward_scale
                 loss_stats = {k: float(v.mean()) for k, v in planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
             seen = torch.cat(plan_stats, 0)
-            success = (seen["success"] & (seen["robustness"] > 0)).float().mean().item()
+            success = success_flags(seen)[2].float().mean().item()
             frames = counters["frames"]
             logger.log_scalar("train/success_rate", success, step=frames)
             logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
