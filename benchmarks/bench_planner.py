@@ -35,10 +35,15 @@ from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans, plan_score
 
 
-def timed(fn, repeats):
+def timed(fn, repeats, warmup=1):
     """Median (wall, CPU) seconds per call. On a loaded machine the CPU time of this process is
-    the better estimate of the quiet wall time (divide by the threads used for a lower bound)."""
-    fn()  # warm-up
+    the better estimate of the quiet wall time (divide by the threads used for a lower bound).
+
+    The batch-1 latency takes three warm-up calls, not one: the sweep's first row also pays the
+    process's first passes through the encoder and decoder kernels (session 11: 6.69 ms at T = 25,
+    the first row, against 4.60-4.69 ms for every later T)."""
+    for _ in range(warmup):
+        fn()
     wall, cpu = [], []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
@@ -85,7 +90,7 @@ def main():
             projection["clearance_iterations"] = args.clearance_iterations
         planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection).eval()
         with torch.inference_mode():
-            lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats)
+            lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
             reps = max(3, args.repeats // 5)
             one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps)]
             diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))]

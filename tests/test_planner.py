@@ -490,3 +490,59 @@ def test_an_empty_batch_gives_empty_plans():
     td = TensorDict({("map", "mask"): torch.zeros(0, 64, 64, dtype=torch.bool),
                      ("map", "extent"): torch.zeros(0, 4), "x0": torch.zeros(0, 2)}, [0])
     assert planner(td)["plan"].shape == (0, 7, 2)
+
+
+def test_project_samples_follows_the_projected_sample_and_keeps_the_samples_log_prob():
+    from dscrl.maps import SignedDistanceField
+
+    torch.manual_seed(0)
+    mask = _square_map().expand(64, -1, -1)
+    extent = EXTENT[None].expand(64, 4)
+    x0 = torch.stack([torch.full((64,), -0.9), torch.linspace(0.3, 0.6, 64)], dim=-1)
+    kwargs = dict(horizon=12, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16, nhead=2,
+                  min_clearance=0.12, init_scale=0.05)
+    plain, projected = PlanningPolicy(**kwargs), PlanningPolicy(**kwargs, project_samples=True)
+    projected.load_state_dict(plain.state_dict())
+    with torch.no_grad():  # plans straight along x, through the square's band
+        for planner in (plain, projected):
+            planner.head.bias.view(-1, 4)[:, 0] = 0.6
+            planner.head.bias.view(-1, 4)[:, 1] = 0.0
+    exact = SignedDistanceField(mask[0], EXTENT)
+    td = TensorDict({("map", "mask"): mask, ("map", "extent"): extent, "x0": x0}, [64])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(3)
+        out_plain = plain(td.clone())
+        torch.manual_seed(3)
+        out = projected(td.clone())
+    clearance = lambda plan: exact(plan[:, 1:].reshape(1, -1, 2)).view(64, -1)
+    assert float(clearance(out_plain["plan"]).min()) < 0              # samples as drawn hit the square
+    followed = clearance(out["plan"])                                  # followed as deployed: clear,
+    assert float(followed.min()) > 0.05 and float((followed < 0.105).float().mean()) < 0.02  # a few corners short
+    # the sample itself, and its log-prob, are the unprojected draw's
+    torch.testing.assert_close(out["plan_pretanh"], out_plain["plan_pretanh"])
+    torch.testing.assert_close(out["plan_log_prob"], out_plain["plan_log_prob"])
+    torch.testing.assert_close(out["plan_pretanh"], out["plan_loc"] + out["plan_scale"] * out["plan_noise"])
+    assert not torch.allclose(out["plan"], projected.plan_from_pretanh(x0, out["plan_pretanh"]))
+    torch.testing.assert_close(out["plan"][:, 0], x0)
+    assert float((out["plan"][:, 1:] - out["plan"][:, :-1]).abs().max()) <= projected.delta_g + 1e-5
+    # evaluate() reads the stored sample, not the followed plan: the log-prob a loss sees is the sample's
+    again = projected.evaluate(out)
+    torch.testing.assert_close(again["plan_log_prob"], out["plan_log_prob"], rtol=1e-4, atol=1e-3)
+    # deterministic plans are unchanged by the option
+    torch.testing.assert_close(projected.plan(mask, extent, x0), plain.plan(mask, extent, x0))
+
+
+def test_exploration_scale_fixes_the_spread_of_samples_and_is_validated(encoder):
+    td = batch(4)
+    planner = make_planner(encoder, exploration_scale=0.05)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        out = planner(td.clone())
+    torch.testing.assert_close(out["plan_scale"], torch.full_like(out["plan_loc"], 0.05))
+    torch.testing.assert_close(out["plan_log_prob"], tanh_deviation_log_prob(
+        out["plan_pretanh"], out["plan_loc"], out["plan_scale"], planner.delta_g))
+    planner.exploration_scale = None   # back to the learnt scale
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        assert not torch.allclose(planner(td.clone())["plan_scale"], torch.full((4, 12, 2), 0.05))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="exploration_scale"):
+            make_planner(encoder, exploration_scale=bad)

@@ -196,8 +196,9 @@ def test_continuing_a_finished_run_restarts_lambda_and_keeps_the_original(tmp_pa
     original = torch.load(run / "checkpoint.pt", weights_only=False)
     report = module.continue_alignment([str(run), str(new), "--more-iterations", "2", "--lambda-restart", "0.25",
                                         "--control-batches", "0", "--planner-batch", "4", "--planner-group-size", "2",
-                                        "--collision-monitor", "on"])
+                                        "--collision-monitor", "on", "--align-projected-samples", "on"])
     assert report["iteration"] == 3 and report["config"]["planner_group_size"] == 2
+    assert report["config"]["align_projected_samples"] is True
     assert report["config"]["collision_monitor"] is True and report["config"]["horizon"] == 8  # the run's own options
     state = torch.load(new / "checkpoint.pt", weights_only=False)
     # one PID update per planner update from 0.25 (the cost is >= 0, so lambda only rises from there)
@@ -210,3 +211,15 @@ def test_continuing_a_finished_run_restarts_lambda_and_keeps_the_original(tmp_pa
     assert all(torch.equal(value, original["planner"][name]) for name, value in kept["planner"].items())
     with pytest.raises(SystemExit):
         module.parse_args([str(run), str(new), "--more-iterations", "0"])
+
+    # the gradient-agreement diagnostic reads the continued run: cosines are cosines, norms positive
+    spec = importlib.util.spec_from_file_location("agreement", Path(__file__).parents[1] / "examples" / "planner_gradient_agreement.py")
+    agreement = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(agreement)
+    figures = agreement.gradient_agreement([str(new), "--batch", "4", "--group-size", "2", "--projected-samples", "on",
+                                            "--exploration-scale", "0.05", "--json-out", str(tmp_path / "agree.json")])
+    assert -1.0 <= figures["cosine_pg"] <= 1.0 and -1.0 <= figures["cosine_phi"] <= 1.0
+    assert figures["norm_phi"] > 0 and figures["projected_samples"] and figures["exploration_scale"] == 0.05
+    assert (tmp_path / "agree.json").exists()
+    with pytest.raises(SystemExit):
+        agreement.parse_args([str(new), "--batch", "4", "--group-size", "3"])

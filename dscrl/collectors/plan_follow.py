@@ -249,9 +249,15 @@ class PlanFollowTransform(Transform):
                 },
                 batch_size=[num_envs],
             )
+            if "plan_pretanh" in planned.keys():
+                # the sampled deviations themselves: a followed plan may be their projection
+                # (PlanningPolicy(project_samples=True)), so they cannot be read back from it
+                self._state["plan_pretanh"] = torch.zeros(num_envs, horizon, 2, device=device)
         state = self._state
         state["plan"][rows] = plan.to(device)
         state["plan_noise"][rows] = planned.get("plan_noise").to(device)
+        if "plan_pretanh" in state.keys():
+            state["plan_pretanh"][rows] = planned.get("plan_pretanh").to(device)
         state["plan_log_prob"][rows] = planned.get("plan_log_prob").to(device)
         state["x0"][rows] = plan[:, 0].to(device)
         if "map_index" in tensordict_reset.keys():
@@ -365,6 +371,8 @@ class PlanFollowTransform(Transform):
             },
             batch_size=[rows.numel()],
         )
+        if "plan_pretanh" in state.keys():
+            record.set("plan_pretanh", state["plan_pretanh"][rows])
         embedding = self._embedding(next_tensordict, rows)
         if embedding is not None:  # lets a planner loss skip the frozen encoder
             record.set(("map", "embedding"), embedding)

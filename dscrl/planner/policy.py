@@ -180,6 +180,18 @@ class PlanningPolicy(TensorDictModuleBase):
             (a passage too narrow for the wider margin makes pushes from both sides fight). A
             controller tracks a plan to within a few centimetres, so the wider margin is what keeps
             it off the obstacles.
+        project_samples: with ``min_clearance``, a sampled plan's ``"plan"`` is the deployed
+            projection of its deviations ``u`` (what deployment would make of that sample), while
+            ``"plan_pretanh"``, ``"plan_log_prob"`` and :meth:`evaluate` stay those of ``u`` under
+            the unprojected distribution: the projection is treated as part of executing a plan,
+            so a policy gradient on the outcome of the followed plan stays unbiased. Off by default
+            (phi ascent reparameterises the unprojected sample). Why for alignment: the unprojected
+            samples of a trained planner fail phi far more often than its deployed plans (Branch:
+            54% vs 93% satisfy phi on 200 maps), so r_h on them mostly teaches avoiding failures the
+            deployed plan never has. An attribute, so a recipe may switch it for a phase.
+        exploration_scale: a fixed scale of the Normal in place of the learnt one (``None``: learnt);
+            an attribute too, so a policy-gradient phase can set the spread of its samples (the
+            head's scale output then gets no gradient).
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -214,7 +226,8 @@ class PlanningPolicy(TensorDictModuleBase):
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
                  clearance_iterations: int = 32, clear_segments: bool | int = False,
-                 preferred_clearance: float | None = None):
+                 preferred_clearance: float | None = None, project_samples: bool = False,
+                 exploration_scale: float | None = None):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -233,6 +246,10 @@ class PlanningPolicy(TensorDictModuleBase):
         self.horizon = int(horizon)
         self.delta_g = float(delta_g)
         self.min_scale = float(min_scale)
+        self.project_samples = bool(project_samples)
+        if exploration_scale is not None and not (math.isfinite(exploration_scale) and exploration_scale > 0):
+            raise ValueError(f"exploration_scale must be None (the learnt scale) or a number > 0, got {exploration_scale!r}")
+        self.exploration_scale = None if exploration_scale is None else float(exploration_scale)
         self.same_map = same_map
         self.hparams = {"horizon": self.horizon, "delta_g": self.delta_g, "d_model": d_model, "nhead": nhead,
                         "num_layers": num_layers, "dim_feedforward": dim_feedforward,
@@ -377,6 +394,8 @@ class PlanningPolicy(TensorDictModuleBase):
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         if project:
             loc = self._project(x0, loc, field, lo, hi)
+        if self.exploration_scale is not None:
+            return loc, torch.full_like(loc, self.exploration_scale)
         return loc, F.softplus(raw_scale) + self.min_scale
 
     def project_deployed(self, x0: torch.Tensor, pre_tanh: torch.Tensor, sdf: torch.Tensor,
@@ -581,17 +600,26 @@ class PlanningPolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ TensorDict API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         mask, extent, x0, embedding, sdf = self._read(tensordict)
-        deterministic = interaction_type() in _DETERMINISTIC
+        drawn = self._draw(mask, extent, x0, embedding, sdf, interaction_type() in _DETERMINISTIC)
+        for key, value in drawn.items():
+            tensordict.set(key, value)
+        return tensordict
+
+    def _draw(self, mask, extent, x0, embedding, sdf, deterministic: bool) -> TensorDict:
+        """One plan per row: ``u = loc`` (projected) when ``deterministic``, else ``u = loc + scale * noise``;
+        with :attr:`project_samples` a sample's ``"plan"`` is the deployed projection of ``u``
+        while ``"plan_pretanh"`` and ``"plan_log_prob"`` stay those of ``u``."""
         loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf, project=deterministic)
         noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
         pre_tanh = loc + scale * noise
-        tensordict.set("plan", self.plan_from_pretanh(x0, pre_tanh))
-        tensordict.set("plan_loc", loc)
-        tensordict.set("plan_scale", scale)
-        tensordict.set("plan_noise", noise)
-        tensordict.set("plan_pretanh", pre_tanh)
-        tensordict.set("plan_log_prob", tanh_deviation_log_prob(pre_tanh, loc, scale, self.delta_g))
-        return tensordict
+        followed = pre_tanh
+        if self.project_samples and not deterministic and self.min_clearance is not None and x0.shape[0]:
+            num_maps = next((t.shape[0] for t in (embedding, sdf) if t is not None), x0.shape[0])
+            followed = self.project_deployed(x0, pre_tanh, self._map_sdf(mask, extent, sdf, num_maps), extent)
+        return TensorDict({"plan": self.plan_from_pretanh(x0, followed), "plan_loc": loc, "plan_scale": scale,
+                           "plan_noise": noise, "plan_pretanh": pre_tanh,
+                           "plan_log_prob": tanh_deviation_log_prob(pre_tanh, loc, scale, self.delta_g)},
+                          batch_size=[x0.shape[0]])
 
     def evaluate(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Recompute under the current weights, with grad, for a loss.
@@ -620,13 +648,7 @@ class PlanningPolicy(TensorDictModuleBase):
                sdf: torch.Tensor | None = None) -> TensorDict:
         """The forward pass on tensors, with grad; ``embedding`` may hold fewer maps than rows
         (see :meth:`distribution_params`) - how a training loop draws several starts per map cheaply."""
-        loc, scale = self.distribution_params(mask, extent, x0, embedding, sdf, project=deterministic)
-        noise = torch.zeros_like(loc) if deterministic else torch.randn_like(loc)
-        pre_tanh = loc + scale * noise
-        return TensorDict({"plan": self.plan_from_pretanh(x0, pre_tanh), "plan_loc": loc, "plan_scale": scale,
-                           "plan_noise": noise, "plan_pretanh": pre_tanh,
-                           "plan_log_prob": tanh_deviation_log_prob(pre_tanh, loc, scale, self.delta_g)},
-                          batch_size=[x0.shape[0]])
+        return self._draw(mask, extent, x0, embedding, sdf, deterministic)
 
     # ------------------------------------------------------------------ convenience
     @torch.no_grad()

@@ -111,6 +111,8 @@ class Config:
                                  # r_h against the others' mean for the same start (baseline="group"); 0: the
                                  # control phase's collector records, batch-mean baseline
     align_on_deployed_plans: bool = False  # the control phase follows the planner's deterministic (deployed) plans
+    align_projected_samples: bool = False  # sampled plans are followed as deployment would make them (projected
+                                           # to the plan clearance); log P(tau) stays the sample's (project_samples)
     frames_per_batch: int = 256 * 64
     # PPO
     ppo_epochs: int = 4
@@ -145,7 +147,7 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "control_subgoal_time": False, "control_actions": "mean",
                                 "plan_min_room": 0.0, "plan_replan_rounds": 2,
                                 "collision_monitor_steer": False, "planner_group_size": 0,
-                                "step_penalty": 0.0}
+                                "step_penalty": 0.0, "align_projected_samples": False}
 
 
 # How the command line reads each option (examples/continue_alignment.py reads them the same way).
@@ -417,6 +419,7 @@ def main(cfg: Config) -> dict:
         if cfg.mode == "two-stage":  # fine-tuning a pre-trained planner: smaller steps
             for group in planner_optim.param_groups:
                 group["lr"] = cfg.lr_align
+        planner.project_samples = cfg.align_projected_samples
         # the deployed planner: best-of-N plans (cfg.plan_candidates) in the control phase on deployed
         # plans, the planner's own samples in the planner phase (BestOfNPlans passes them through)
         collector = PlanFollowCollector(env, deployed_planner(cfg, planner, task, cfg.seed), actor,
