@@ -10,8 +10,13 @@ The paper reports < 0.5 s per plan; its earlier network planner 1.4-4.8 ms, a MI
 No peer planner is installed, so no ratio is printed. Weights do not change the cost: a random
 frozen encoder is used when none is cached.
 
-    python benchmarks/bench_planner.py [--threads 2] [--repeats 30] [--no-refine] [--min-clearance 0.12]
+    python benchmarks/bench_planner.py [--threads 2] [--latency-threads 1] [--repeats 30] [--no-refine] [--min-clearance 0.12]
         [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence]
+
+The sweep's batch-1 latency runs on ``--latency-threads`` torch threads (default 1) and the
+batch-1024 throughputs on ``--threads``. Why: one plan is too small a job to split; on two threads
+its small kernels wait on each other and on whatever else runs on the machine (session 12, the same
+sweep: 4.46-4.72 ms on one thread, 4.65-6.38 ms on two), while a batch of 1,024 uses both.
 
 The T sweep times the decoder (random weights: they do not change its cost). The clearance
 projection the recipes deploy (``PlanningPolicy(min_clearance=0.12)``) does depend on the weights -
@@ -23,6 +28,7 @@ worst case).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -53,9 +59,21 @@ def timed(fn, repeats, warmup=1):
     return statistics.median(wall), statistics.median(cpu)
 
 
+@contextlib.contextmanager
+def torch_threads(n):
+    """Run the block on ``n`` torch threads, then go back to the previous count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--latency-threads", type=int, default=1, help="torch threads for the batch-1 latency")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--horizons", type=int, nargs="+", default=[25, 50, 100, 200])
     parser.add_argument("--no-refine", action="store_true", help="the decoder without its refinement pass")
@@ -78,7 +96,7 @@ def main():
     x0 = pool.sample_free_points(many, clearance=0.105, generator=torch.Generator().manual_seed(0))
     mask_one = pool.mask[:1].expand(1024, -1, -1).contiguous()  # a real copy: sharing must be detected
     extent_one = pool.extent[:1].float().expand(1024, 4)
-    print(f"CPU threads {args.threads}, load average (1 min) {os.getloadavg()[0]:.2f}, "
+    print(f"CPU threads {args.threads} (batch-1 latency: {args.latency_threads}), load average (1 min) {os.getloadavg()[0]:.2f}, "
           f"torch {torch.__version__}")
     print("wall = measured wall time; cpu = this process's CPU time (a load-robust estimate, see timed())")
     print(f"{'T':>4} | {'batch 1: wall, cpu (ms)':>24} | {'1024 starts, one map: wall, cpu (plans/s)':>42} | "
@@ -90,7 +108,8 @@ def main():
             projection["clearance_iterations"] = args.clearance_iterations
         planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection).eval()
         with torch.inference_mode():
-            lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
+            with torch_threads(args.latency_threads):
+                lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
             reps = max(3, args.repeats // 5)
             one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps)]
             diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))]
@@ -134,8 +153,9 @@ def deployed(args, encoder):
         planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, **projection).eval()
         planner.load_state_dict(state)
         with torch.inference_mode():
-            per_map = [timed(lambda k=k: planner.plan(pool.mask[k:k + 1], pool.extent[k:k + 1], starts[k:k + 1]),
-                             max(3, args.repeats // 5))[0] for k in range(len(pool.mask))]
+            with torch_threads(args.latency_threads):
+                per_map = [timed(lambda k=k: planner.plan(pool.mask[k:k + 1], pool.extent[k:k + 1], starts[k:k + 1]),
+                                 max(3, args.repeats // 5))[0] for k in range(len(pool.mask))]
             one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), max(3, args.repeats // 5))[0]
         figures[label] = (statistics.median(per_map), max(per_map), one)
         print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
@@ -160,8 +180,9 @@ def deployed(args, encoder):
         """Batch-1 latency over the 64 maps and one-map throughput of a deployment wrapper."""
         mode = torch.inference_mode() if grad_free else torch.no_grad()  # refinement needs autograd
         with mode, set_exploration_type(ExplorationType.DETERMINISTIC):
-            per_map = [timed(lambda k=k: deployed(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
-                       for k in range(len(pool.mask))]
+            with torch_threads(args.latency_threads):
+                per_map = [timed(lambda k=k: deployed(maps([k], starts[k:k + 1])), max(3, args.repeats // 5))[0]
+                           for k in range(len(pool.mask))]
             one = 1024 / timed(lambda: deployed(maps(rows, x0)), max(3, args.repeats // 10))[0]
             share = "" if share_key is None else (
                 f" ({100 * float(deployed(maps(torch.arange(len(pool.mask)), starts))[share_key].gt(0).float().mean()):.0f}%"
