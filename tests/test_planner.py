@@ -546,3 +546,5 @@ def test_exploration_scale_fixes_the_spread_of_samples_and_is_validated(encoder)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="exploration_scale"):
             make_planner(encoder, exploration_scale=bad)
+    with pytest.raises(ValueError, match="project_samples needs min_clearance"):
+        make_planner(encoder, project_samples=True)

@@ -185,6 +185,11 @@ def test_a_planner_group_size_that_cannot_split_the_batch_is_refused(tmp_path, g
         main(parse_config(TINY + ["--planner-batch", "4", "--planner-group-size", str(group), "--out-dir", str(tmp_path)]))
 
 
+def test_projected_samples_without_a_projection_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="align_projected_samples"):
+        main(parse_config(TINY + ["--align-projected-samples", "--plan-clearance", "-1", "--out-dir", str(tmp_path)]))
+
+
 def test_continuing_a_finished_run_restarts_lambda_and_keeps_the_original(tmp_path):
     import importlib.util
 

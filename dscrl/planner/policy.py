@@ -246,6 +246,8 @@ class PlanningPolicy(TensorDictModuleBase):
         self.horizon = int(horizon)
         self.delta_g = float(delta_g)
         self.min_scale = float(min_scale)
+        if project_samples and min_clearance is None:
+            raise ValueError("project_samples needs min_clearance: without it there is no deployed projection to follow")
         self.project_samples = bool(project_samples)
         if exploration_scale is not None and not (math.isfinite(exploration_scale) and exploration_scale > 0):
             raise ValueError(f"exploration_scale must be None (the learnt scale) or a number > 0, got {exploration_scale!r}")

@@ -296,6 +296,9 @@ def main(cfg: Config) -> dict:
     if cfg.planner_group_size < 0 or cfg.planner_group_size == 1 or (grouped and cfg.planner_batch % cfg.planner_group_size):
         raise ValueError(f"planner_group_size must be 0 (off) or an integer > 1 dividing planner_batch="
                          f"{cfg.planner_batch}, got {cfg.planner_group_size}")
+    if cfg.align_projected_samples and cfg.plan_clearance < 0:
+        raise ValueError(f"align_projected_samples follows samples through the deployed plan's clearance projection, "
+                         f"which plan_clearance={cfg.plan_clearance} (< 0) turns off")
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
