@@ -11,7 +11,9 @@ from dscrl.losses import (
     RewardMachineLoss,
     RewardShapingLoss,
     STLConstrainedPGLoss,
+    fit_length_model,
     group_baseline,
+    plan_length,
 )
 from dscrl.losses.toy import sample_plan_batch, toy_setup
 from dscrl.maps import SignedDistanceField
@@ -192,6 +194,7 @@ def test_lagrangian_state_is_in_the_loss_state_dict(toy):
     (dict(semantics="fuzzy"), "semantics"),
     (dict(baseline="median"), "baseline"),
     (dict(temperature=0.0), "temperature"),
+    (dict(estimator="reinforce"), "estimator"),
 ])
 def test_bad_settings_are_named(toy, kwargs, word):
     planner, task, _ = toy
@@ -243,3 +246,43 @@ def test_swapping_the_loss_class_changes_nothing_else():
     # The three objectives train the planner differently.
     finals = [torch.cat([p.detach().flatten() for p in _trainable(runs[cls][0])]) for cls in LOSSES]
     assert not torch.allclose(finals[0], finals[1]) and not torch.allclose(finals[0], finals[2])
+
+
+def test_length_model_fits_the_slope_on_the_rows_asked_and_clips_it_at_zero():
+    g = torch.Generator().manual_seed(0)
+    length = torch.rand(200, generator=g) * 4 + 1
+    reward = 3.0 - 2.0 * length + 0.01 * torch.randn(200, generator=g)
+    fitted = torch.rand(200, generator=g) < 0.7
+    reward_failed = torch.where(fitted, reward, torch.full_like(reward, -50.0))  # failures off the line
+    slope, r2 = fit_length_model(length, reward_failed, fitted)
+    assert abs(float(slope) - 2.0) < 0.01 and float(r2) > 0.99
+    slope_all, _ = fit_length_model(length, reward_failed)
+    assert abs(float(slope_all) - 2.0) > 0.1            # the failures, when fitted too, bend the line
+    slope_up, _ = fit_length_model(length, 1.0 + length)   # longer pays more: no such gradient
+    assert float(slope_up) == 0.0
+    for rows in (torch.zeros(200, dtype=torch.bool), torch.arange(200) == 3):
+        assert float(fit_length_model(length, reward, rows)[0]) == 0.0   # fewer than 2 rows: no fit
+    assert float(fit_length_model(torch.ones(5), torch.arange(5.0))[0]) == 0.0  # no spread in length
+
+
+def test_pathwise_estimator_is_the_gradient_of_the_fitted_length_model(toy):
+    planner, task, td = toy
+    td = td.clone()
+    params = _trainable(planner)
+    length = plan_length(td["plan"])
+    td["reward_h"] = -0.5 * length.detach()
+    loss = STLConstrainedPGLoss(planner, task, lagrangian=1.0, estimator="pathwise")
+    with pytest.raises(KeyError, match="success"):
+        loss(td)
+    td["success"] = torch.ones(td.batch_size[0], dtype=torch.bool)
+    out = loss(td)
+    torch.testing.assert_close(out["reward_slope"], torch.tensor(0.5), rtol=1e-4, atol=1e-5)
+    assert float(out["reward_r2"]) > 0.999
+    expected = _grads((0.5 * plan_length(planner.evaluate(td)["plan"])).mean(), params)
+    got = _grads(out["loss_pg"], params)
+    assert sum(g.abs().sum() for g in got) > 0
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-6)
+    # the same batch under the score-function estimator gives another gradient
+    score = STLConstrainedPGLoss(planner, task, lagrangian=1.0)(td)
+    assert not torch.allclose(score["loss_pg"], out["loss_pg"])

@@ -179,6 +179,17 @@ def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path, group):
     assert any(not torch.equal(value, phi_only[name]) for name, value in state["planner"].items())
 
 
+def test_the_pathwise_estimator_fits_and_logs_the_length_model(tmp_path):
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",
+                                       "--planner-batch", "4", "--planner-group-size", "2",
+                                       "--planner-estimator", "pathwise", "--out-dir", str(tmp_path)]))
+    assert report["config"]["planner_estimator"] == "pathwise"
+    slope = (tmp_path / "logs" / "scalars" / "train" / "reward_slope.csv").read_text().split()
+    assert len(slope) == 1 and float(slope[0].split(",")[1]) >= 0.0   # one iteration, a slope never below 0
+    with pytest.raises(SystemExit):
+        parse_config(TINY + ["--planner-estimator", "reinforce"])
+
+
 @pytest.mark.parametrize("group", [1, 3, -2])
 def test_a_planner_group_size_that_cannot_split_the_batch_is_refused(tmp_path, group):
     with pytest.raises(ValueError, match="planner_group_size"):

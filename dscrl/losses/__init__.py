@@ -11,7 +11,8 @@ temperature=, baseline=, ...)``, the same keys and the same logged entries, so a
 them by changing the class. See ``docs/losses.md``.
 """
 
-from dscrl.losses.common import LearnedBaseline, PlannerLoss, group_baseline, planner_step
+from dscrl.losses.common import (ESTIMATORS, LearnedBaseline, PlannerLoss, fit_length_model, group_baseline,
+                                 plan_length, planner_step)
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.losses.reward_machine import RewardMachineLoss
 from dscrl.losses.reward_shaping import RewardShapingLoss
@@ -26,4 +27,7 @@ __all__ = [
     "PlannerLoss",
     "LearnedBaseline",
     "group_baseline",
+    "fit_length_model",
+    "plan_length",
+    "ESTIMATORS",
 ]

@@ -24,10 +24,12 @@ from torchrl.objectives import LossModule
 from dscrl.losses.lagrangian import PIDLagrangian
 from dscrl.maps import SignedDistanceField
 
-__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS", "group_baseline", "planner_step"]
+__all__ = ["PlannerLoss", "LearnedBaseline", "PlanBatch", "SEMANTICS", "ESTIMATORS", "group_baseline",
+           "fit_length_model", "plan_length", "planner_step"]
 
 SEMANTICS = ("exact", "logsumexp", "sound")
 BASELINES = ("mean", "group", "learned", "none")
+ESTIMATORS = ("score", "pathwise")
 
 
 class LearnedBaseline(nn.Module):
@@ -73,6 +75,7 @@ class PlanBatch:
     sdf: SignedDistanceField  # over the batch's maps
     robustness_exact: torch.Tensor  # [B] phi(tau) with exact semantics, no grad
     group: torch.Tensor | None = None  # [B] int64 (map, start) ids, read with baseline="group"
+    success: torch.Tensor | None = None  # [B] bool, read with estimator="pathwise"
 
 
 def _as_lagrangian(lagrangian) -> PIDLagrangian:
@@ -111,6 +114,17 @@ class PlannerLoss(LossModule):
             ``loss_baseline``) or "none".
         violation_margin: eps in the constraint cost ``violation = mean(relu(eps - phi_exact))``.
         reduction: "mean" (default) or "sum" over the batch.
+        estimator: how the gradient of the plan reward's expectation is estimated. "score"
+            (default): the score-function estimator of eq. 4, ``-mean(log P(tau) (r - b))``.
+            "pathwise": the gradient of a model of the reward fitted to this batch,
+            ``r ~ c - a * length(tau)`` (:func:`fit_length_model`: least squares on the plans
+            that succeeded, ``"success"``, ``a >= 0``), through the reparameterised plan:
+            ``loss_pg = mean(a * length(tau))``. Why: on the TurtleBot3 tasks two independent
+            batches of 512 sampled plans do not agree on the score-function gradient (cosine
+            -0.17 to +0.03), while a plan's length explains 80-83% of the spread in the
+            controller's steps (``docs/results.md``, session 12). The slope ``a`` is the
+            controller's own feedback (its steps per metre), so the planner is still aligned to
+            the controller it is trained against. Logs ``reward_slope`` and ``reward_r2``.
     """
 
     @dataclass
@@ -131,6 +145,8 @@ class PlannerLoss(LossModule):
                 on to ``planner.evaluate`` when present. Defaults to ``"plan_pretanh"``.
             plan_group: int64 ``[B]``, read with ``baseline="group"`` only: rows with one id are
                 plans sampled for the same (map, start). Defaults to ``"plan_group"``.
+            success: bool ``[B]``, read with ``estimator="pathwise"`` only: the plans the
+                reward model is fitted on. Defaults to ``"success"``.
         """
 
         plan: NestedKey = "plan"
@@ -143,6 +159,7 @@ class PlannerLoss(LossModule):
         map_extent: NestedKey = ("map", "extent")
         plan_pretanh: NestedKey = "plan_pretanh"
         plan_group: NestedKey = "plan_group"
+        success: NestedKey = "success"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -170,6 +187,7 @@ class PlannerLoss(LossModule):
         baseline: str = "mean",
         violation_margin: float = 0.0,
         reduction: str = "mean",
+        estimator: str = "score",
     ) -> None:
         super().__init__()
         if not callable(getattr(planner, "evaluate", None)):
@@ -191,6 +209,8 @@ class PlannerLoss(LossModule):
             raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
         if reduction not in ("mean", "sum"):
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
         self.planner = planner
         self.task = task
         self.lagrangian = _as_lagrangian(PIDLagrangian() if lagrangian is None else lagrangian)
@@ -200,6 +220,7 @@ class PlannerLoss(LossModule):
         self.baseline_network = LearnedBaseline() if baseline == "learned" else None
         self.violation_margin = float(violation_margin)
         self.reduction = reduction
+        self.estimator = estimator
 
     @property
     def functional(self) -> bool:
@@ -282,6 +303,7 @@ class PlannerLoss(LossModule):
             sdf=sdf,
             robustness_exact=robustness_exact.reshape(n),
             group=self._get(td, "plan_group").reshape(n) if self.baseline == "group" else None,
+            success=self._get(td, "success").reshape(n).bool() if self.estimator == "pathwise" else None,
         )
 
     def _baseline(self, reward: torch.Tensor, batch: PlanBatch) -> tuple[torch.Tensor, dict]:
@@ -302,8 +324,13 @@ class PlannerLoss(LossModule):
         reward = reward.detach()
         baseline, baseline_losses = self._baseline(reward, batch)
         advantage = reward - baseline
-        # Score-function estimator (section 3-A): grad = E[grad log P(tau) * (r - b)].
-        out = {"loss_pg": -self._reduce(batch.log_prob * advantage)}
+        if self.estimator == "score":
+            # Score-function estimator (section 3-A): grad = E[grad log P(tau) * (r - b)].
+            out = {"loss_pg": -self._reduce(batch.log_prob * advantage)}
+        else:
+            slope, r2 = fit_length_model(plan_length(batch.plan), reward, batch.success)
+            out = {"loss_pg": self._reduce(slope * plan_length(batch.plan_reparam))}
+            logs = {**logs, "reward_slope": slope, "reward_r2": r2}
         out.update(self.constraint_losses(batch, lam))
         out.update(baseline_losses)
         rho = batch.robustness_exact
@@ -319,6 +346,36 @@ class PlannerLoss(LossModule):
         )
         out.update({k: v.detach() for k, v in logs.items()})
         return TensorDict(out, batch_size=[])
+
+
+def plan_length(plan: torch.Tensor) -> torch.Tensor:
+    """The length of each plan's polyline ``g_0 g_1 ... g_T`` (metres), ``[B, T+1, d] -> [B]``."""
+    return (plan[:, 1:, :2] - plan[:, :-1, :2]).norm(dim=-1).sum(dim=-1)
+
+
+def fit_length_model(length: torch.Tensor, reward: torch.Tensor,
+                     fitted: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares fit of ``reward ~ c - a * length`` on the rows in ``fitted`` (all rows when
+    None); returns ``(a, R^2)`` as detached scalars, ``a`` clipped at 0.
+
+    Why clipped: a model in which a longer plan pays more would send plans the long way round;
+    with too few rows (< 2) or no spread in length there is no fit and ``a = 0`` (no gradient).
+    """
+    length, reward = length.detach(), reward.detach()
+    if fitted is not None:
+        length, reward = length[fitted], reward[fitted]
+    zero = reward.new_zeros(())
+    if length.numel() < 2:
+        return zero, zero
+    dl, dr = length - length.mean(), reward - reward.mean()
+    var = (dl * dl).sum()
+    if not bool(var > 0):
+        return zero, zero
+    slope = -(dl * dr).sum() / var
+    residual = dr + slope * dl
+    total = (dr * dr).sum()
+    r2 = 1 - (residual * residual).sum() / total if bool(total > 0) else zero
+    return slope.clamp(min=0), r2
 
 
 def group_baseline(reward: torch.Tensor, group: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import format_table, run_episodes, samples_to_converge, success_flags, summarize
-from dscrl.losses import PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
+from dscrl.losses import ESTIMATORS, PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import (BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans,
                            make_control_modules, plan_score)
@@ -111,6 +111,8 @@ class Config:
                                  # r_h against the others' mean for the same start (baseline="group"); 0: the
                                  # control phase's collector records, batch-mean baseline
     align_on_deployed_plans: bool = False  # the control phase follows the planner's deterministic (deployed) plans
+    planner_estimator: str = "score"  # score | pathwise: eq. 4's score-function term, or the gradient of r_h ~ c - a *
+                                      # length(tau) fitted on each batch's successful plans (PlannerLoss estimator=)
     align_projected_samples: bool = False  # sampled plans are followed as deployment would make them (projected
                                            # to the plan clearance); log P(tau) stays the sample's (project_samples)
     frames_per_batch: int = 256 * 64
@@ -147,14 +149,15 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
                                 "control_subgoal_time": False, "control_actions": "mean",
                                 "plan_min_room": 0.0, "plan_replan_rounds": 2,
                                 "collision_monitor_steer": False, "planner_group_size": 0,
-                                "step_penalty": 0.0, "align_projected_samples": False}
+                                "step_penalty": 0.0, "align_projected_samples": False,
+                                "planner_estimator": "score"}
 
 
 # How the command line reads each option (examples/continue_alignment.py reads them the same way).
 CONFIG_TYPES = {"int": int, "float": float, "str": str}
 CONFIG_CHOICES = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"), "mode": ("two-stage", "colearn", "unaligned"),
                   "loss": tuple(PLANNER_LOSSES), "logger": ("csv", "tensorboard"), "control_actions": ("mean", "sample"),
-                  "semantics": ("sound", "logsumexp", "exact")}
+                  "semantics": ("sound", "logsumexp", "exact"), "planner_estimator": ESTIMATORS}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -323,7 +326,8 @@ def main(cfg: Config) -> dict:
     control_optim = torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control)
     lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, initial_value=cfg.lambda_init)
     planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
-                                            temperature=cfg.temperature, baseline="group" if grouped else "mean")
+                                            temperature=cfg.temperature, baseline="group" if grouped else "mean",
+                                            estimator=cfg.planner_estimator)
     planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
 
     logger = get_logger(cfg.logger, logger_name=str(out_dir), experiment_name="logs")
@@ -475,8 +479,9 @@ def main(cfg: Config) -> dict:
             frames = counters["frames"]
             logger.log_scalar("train/success_rate", success, step=frames)
             logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
-            for key in ("lambda", "robustness", "satisfaction", "violation"):
-                logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
+            for key in ("lambda", "robustness", "satisfaction", "violation", "reward_slope", "reward_r2"):
+                if key in loss_stats:  # the reward model's fit: with planner_estimator="pathwise" only
+                    logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
             if control_stats is not None:
                 logger.log_scalar("train/ppo_loss_objective", control_stats["loss_objective"], step=frames)
             progress.set_postfix(sr=f"{success:.3f}", lam=f"{loss_stats['lambda']:.2f}", frames=frames)
