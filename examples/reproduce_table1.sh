@@ -22,6 +22,9 @@
 # controller's, and a held robot turns toward a heading it can drive on), deploying the best of 8 plans
 # (--plan-candidates 8); each evaluation also writes one CSV row per episode (for paired TtR:
 # examples/paired_time_to_reach.py).
+# Session 12: then 10 more planner-only iterations of alignment (10 updates x 512 plans each, the controller
+# frozen) with the pathwise estimator of the r_h gradient (--planner-estimator pathwise: r_h ~ c - a * length(tau),
+# fitted on each batch's successful plans; docs/losses.md); the table's aligned column is that run.
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -51,10 +54,20 @@ for task in $TASKS; do
 done
 
 for task in $TASKS; do
-  for column in unaligned aligned; do
-    flag=$([ "$column" = unaligned ] && echo --unaligned || echo)
-    dscrl eval "$OUT/$task" $flag --seed 10000 --plan-min-room 0.02 --collision-monitor-steer on --plan-candidates 8 \
-      --json-out "$OUT/$task/eval_deployed_$column.json" --episodes-out "$OUT/$task/eval_deployed_$column.csv"
+  if [ ! -f "$OUT/${task}_pathwise/results.json" ]; then
+    python examples/continue_alignment.py "$OUT/$task" "$OUT/${task}_pathwise" --more-iterations 10 \
+      --control-batches 0 --planner-updates 10 --planner-batch 512 --planner-group-size 2 --lr-align 3e-4 \
+      --planner-estimator pathwise --collision-monitor-steer on --eval-episodes 100
+  fi
+done
+
+for task in $TASKS; do
+  for column in unaligned aligned pathwise; do
+    run="$OUT/$task"; flag=""
+    [ "$column" = unaligned ] && flag=--unaligned
+    [ "$column" = pathwise ] && run="$OUT/${task}_pathwise"
+    dscrl eval "$run" $flag --seed 10000 --plan-min-room 0.02 --collision-monitor-steer on --plan-candidates 8 \
+      --json-out "$run/eval_deployed_$column.json" --episodes-out "$run/eval_deployed_$column.csv"
   done
 done
 

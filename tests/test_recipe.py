@@ -159,9 +159,21 @@ def test_the_table1_script_passes_only_options_the_recipe_knows():
     evals = [line.split("dscrl eval", 1)[1] for line in script.splitlines()
              if "dscrl eval" in line and not line.lstrip().startswith("#")]
     assert len(evals) == 1
-    command = evals[0].replace("$OUT", "out").replace("$task", "loop").replace("$column", "aligned").replace("$flag", "")
+    command = evals[0].replace("$run", "out/loop").replace("$column", "aligned").replace("$flag", "")
     args = _eval_parser().parse_args(shlex.split(command.replace('"', "")))
     assert args.collision_monitor_steer == "on" and args.plan_min_room == 0.02 and args.episodes_out.endswith(".csv")
+    # the pathwise continuation: options continue_alignment.py reads, values the recipe accepts
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("continue_alignment", Path(__file__).parents[1] / "examples" / "continue_alignment.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    continuations = [line.split("continue_alignment.py", 1)[1] for line in script.splitlines()
+                     if "continue_alignment.py" in line and not line.lstrip().startswith("#")]
+    assert len(continuations) == 1
+    command = continuations[0].replace("$OUT", "out").replace("${task}", "loop").replace("$task", "loop")
+    parsed = module.parse_args(shlex.split(command.replace('"', "")))
+    assert parsed.more_iterations == 10
 
 
 @pytest.mark.parametrize("group", [0, 2])
