@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from dscrl.losses.common import plan_length
 from dscrl.maps import LayoutGenerator, SignedDistanceField
 from dscrl.planner import MapEncoder, PlanningPolicy
 from dscrl.tasks import make_task
@@ -22,7 +23,7 @@ __all__ = ["toy_setup", "sample_plan_batch", "path_length_reward"]
 
 def path_length_reward(plan: torch.Tensor, weight: float = 0.1) -> torch.Tensor:
     """r^h of the toy: ``-weight * (length of the plan in metres)``, ``[B]``."""
-    return -weight * (plan[:, 1:, :2] - plan[:, :-1, :2]).norm(dim=-1).sum(dim=-1)
+    return -weight * plan_length(plan)
 
 
 def toy_setup(
