@@ -29,7 +29,7 @@ from dscrl.eval import run_episodes
 from dscrl.losses import PIDLagrangian, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
-from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env, make_planner
+from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env, make_planner, reward_h_scale
 from dscrl.tasks import make_task
 
 
@@ -71,7 +71,7 @@ def gradient_agreement(argv=None) -> dict:
     loss = STLConstrainedPGLoss(planner, task, lagrangian=PIDLagrangian.constant(1.0), semantics=cfg.semantics,
                                 temperature=cfg.temperature, baseline="group")
     params = planner.decoder_parameters()
-    reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))  # as the recipe scales r_h
+    reward_scale = reward_h_scale(cfg, task)  # as the recipe scales r_h
 
     def one_batch():
         records, _ = run_episodes(env, planner, actor, cfg.subgoal_budget, plan_score(task), sample_plans=True)

@@ -274,6 +274,13 @@ def held_out_pair(run_dir, cfg: Config, state: dict, episodes: int, seed: int, u
     return task, env, planner, actor
 
 
+def reward_h_scale(cfg: Config, task) -> float:
+    """r_h's worst case, ``subgoal_budget x (T + 1)`` steps: the planner loss reads r_h divided by it,
+    in [-1, 0], so the policy-gradient term stays on the scale of lambda * phi (metres) whatever
+    the horizon and budget."""
+    return float(cfg.subgoal_budget * (task.horizon + 1))
+
+
 def ppo_update(batch: TensorDict, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
     """One PPO phase on a control batch: GAE, then epochs of clipped-surrogate minibatch steps."""
     with torch.no_grad():
@@ -439,7 +446,7 @@ def main(cfg: Config) -> dict:
         # with groups, the planner phase's own robots: planner_group_size in a row share a map and start
         group_env = make_env(cfg, train_pool, cfg.planner_batch, seed=cfg.seed + 1,
                              start_groups=cfg.planner_group_size) if grouped else None
-        reward_scale = float(cfg.subgoal_budget * (task.horizon + 1))
+        reward_scale = reward_h_scale(cfg, task)
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})")
         for iteration in progress:
             # control phase: the planner is frozen, PPO on goals drawn from its plans
@@ -470,8 +477,6 @@ def main(cfg: Config) -> dict:
                             pending.append(records[records["plan_sampled"]])
                     records = torch.cat(pending, 0)
                 plan_stats.append(records.select("success", "robustness", "reward_h"))
-                # r_h in units of the worst case, [-1, 0]: keeps the policy-gradient term on the
-                # scale of lambda * phi (metres) whatever the horizon and budget.
                 records["reward_h"] = records["reward_h"] / reward_scale
                 loss_stats = {k: float(v.mean()) for k, v in planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
             seen = torch.cat(plan_stats, 0)
