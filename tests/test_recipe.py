@@ -191,6 +191,24 @@ def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path, group):
     assert any(not torch.equal(value, phi_only[name]) for name, value in state["planner"].items())
 
 
+def test_control_only_alignment_keeps_the_planner_frozen(tmp_path):
+    # planner_updates 0: PPO on the frozen planner's deployed plans (a final control phase)
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--planner-updates", "0",
+                                       "--align-on-deployed-plans", "--out-dir", str(tmp_path)]))
+    assert report["iteration"] == 1 and report["frames"] > 0
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    phi_only = torch.load(tmp_path / "planner_phi.pt", weights_only=False)
+    for name, value in state["planner"].items():
+        torch.testing.assert_close(value, phi_only[name])
+    before = torch.load(tmp_path / "control_random_goals.pt", weights_only=False)["actor"]
+    assert any(not torch.equal(value, before[name]) for name, value in state["actor"].items())
+
+
+def test_an_iteration_that_trains_nothing_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="not both 0"):
+        main(parse_config(TINY + ["--control-batches", "0", "--planner-updates", "0", "--out-dir", str(tmp_path)]))
+
+
 def test_the_pathwise_estimator_fits_and_logs_the_length_model(tmp_path):
     report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",
                                        "--planner-batch", "4", "--planner-group-size", "2",

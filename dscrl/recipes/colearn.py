@@ -104,7 +104,7 @@ class Config:
     # alignment
     iterations: int = 10
     control_batches: int = 4  # PPO batches per control phase (0: align the planner alone, controller frozen)
-    planner_updates: int = 2  # planner updates per planner phase
+    planner_updates: int = 2  # planner updates per planner phase (0: train the controller alone, planner frozen)
     planner_batch: int = 256  # plans per planner update
     planner_group_size: int = 0  # > 1: each planner update samples planner_batch / this many (map, start)s with
                                  # this many plans each, one deterministic-control episode per plan, and weighs
@@ -306,6 +306,9 @@ def main(cfg: Config) -> dict:
     if cfg.planner_group_size < 0 or cfg.planner_group_size == 1 or (grouped and cfg.planner_batch % cfg.planner_group_size):
         raise ValueError(f"planner_group_size must be 0 (off) or an integer > 1 dividing planner_batch="
                          f"{cfg.planner_batch}, got {cfg.planner_group_size}")
+    if cfg.control_batches < 0 or cfg.planner_updates < 0 or cfg.control_batches + cfg.planner_updates == 0:
+        raise ValueError(f"control_batches and planner_updates must be >= 0 and not both 0 (an iteration that trains "
+                         f"nothing), got {cfg.control_batches} and {cfg.planner_updates}")
     if cfg.align_projected_samples and cfg.plan_clearance < 0:
         raise ValueError(f"align_projected_samples follows samples through the deployed plan's clearance projection, "
                          f"which plan_clearance={cfg.plan_clearance} (< 0) turns off")
@@ -462,6 +465,7 @@ def main(cfg: Config) -> dict:
             # planner phase: the controller is frozen, the planner loss on the plans it follows
             planner.train()
             collector.transform.deployed_plans = False  # policy gradients need sampled plans
+            loss_stats = {}  # planner_updates=0: a control-only iteration, the planner stays frozen
             for _ in range(cfg.planner_updates):
                 if grouped:  # one episode per sampled plan, planner_group_size plans per (map, start)
                     records, _ = run_episodes(group_env, planner, actor, cfg.subgoal_budget, robustness_fn,
@@ -479,17 +483,19 @@ def main(cfg: Config) -> dict:
                 plan_stats.append(records.select("success", "robustness", "reward_h"))
                 records["reward_h"] = records["reward_h"] / reward_scale
                 loss_stats = {k: float(v.mean()) for k, v in planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
-            seen = torch.cat(plan_stats, 0)
-            success = success_flags(seen)[2].float().mean().item()
             frames = counters["frames"]
-            logger.log_scalar("train/success_rate", success, step=frames)
-            logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
+            success = float("nan")  # a control-only iteration may end no episode
+            if plan_stats:
+                seen = torch.cat(plan_stats, 0)
+                success = success_flags(seen)[2].float().mean().item()
+                logger.log_scalar("train/success_rate", success, step=frames)
+                logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
             for key in ("lambda", "robustness", "satisfaction", "violation", "reward_slope", "reward_r2"):
                 if key in loss_stats:  # the reward model's fit: with planner_estimator="pathwise" only
                     logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
             if control_stats is not None:
                 logger.log_scalar("train/ppo_loss_objective", control_stats["loss_objective"], step=frames)
-            progress.set_postfix(sr=f"{success:.3f}", lam=f"{loss_stats['lambda']:.2f}", frames=frames)
+            progress.set_postfix(sr=f"{success:.3f}", lam=f"{float(planner_loss.lagrangian()):.2f}", frames=frames)
             counters["iteration"] = iteration + 1
             save_checkpoint()
         collector.shutdown()
