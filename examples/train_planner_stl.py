@@ -38,7 +38,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
 from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score  # noqa: E402
-from dscrl.planner.phi_training import phi_hinge_step  # noqa: E402
+from dscrl.planner.phi_training import draw_hard_starts, phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
 
@@ -59,6 +59,8 @@ class Config:
     test_maps: int = 1000
     maps_per_batch: int = 32             # each step: this many train maps ...
     starts_per_map: int = 8              # ... times this many random starts on each
+    hard_fraction: float = 0.0           # > 0: this share of each step's maps are replayed (map, start) pairs whose
+                                         # last sampled plan fell short of the margin (0: all maps and starts at random)
     lr: float = 3e-3
     lr_end: float = 3e-4                 # learning rate at the end of the budget (geometric decay from lr)
     max_steps: int = 4000
@@ -238,6 +240,12 @@ def main(cfg: Config) -> dict:
         step, elapsed, best = ckpt["step"], ckpt["elapsed"], ckpt["best"]
         print(f"resumed from {ckpt_path} at step {step} ({elapsed:.0f} s trained)")
 
+    if not 0.0 <= cfg.hard_fraction < 1.0:
+        raise ValueError(f"--hard-fraction must be in [0, 1), got {cfg.hard_fraction}")
+    last_rho = torch.full((cfg.train_maps, bank), float("inf"))  # each bank start's last sound phi (inf: unseen)
+    if cfg.resume and ckpt_path.exists() and "last_rho" in ckpt:
+        last_rho = ckpt["last_rho"]
+    hard_maps = round(cfg.hard_fraction * cfg.maps_per_batch)
     gen_t = torch.Generator().manual_seed(cfg.seed + step)
     bar = tqdm(total=cfg.max_steps, initial=step, desc=f"planner {cfg.task}")
     t_start = time.perf_counter() - elapsed
@@ -248,12 +256,19 @@ def main(cfg: Config) -> dict:
             group["lr"] = cfg.lr * (cfg.lr_end / cfg.lr) ** frac
         map_idx = torch.randint(cfg.train_maps, (cfg.maps_per_batch,), generator=gen_t)
         idx = map_idx.repeat_interleave(cfg.starts_per_map)
-        x0 = start_bank[idx * bank + torch.randint(bank, idx.shape, generator=gen_t)]
+        start_idx = torch.randint(bank, idx.shape, generator=gen_t)
+        replay = draw_hard_starts(last_rho, cfg.margin, hard_maps, cfg.starts_per_map, gen_t)
+        if replay is not None:  # the step's first maps are replayed hard (map, start) pairs
+            map_idx[:hard_maps] = replay[0]
+            idx = map_idx.repeat_interleave(cfg.starts_per_map)
+            start_idx[:len(replay[1])] = replay[1]
+        x0 = start_bank[idx * bank + start_idx]
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
         loss, rho = phi_hinge_step(planner, optimizer, train_task, train_pool, embed["train"], map_idx, x0,
                                    temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
                                    avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None,
                                    avoid_segments=cfg.avoid_segments)
+        last_rho[idx, start_idx] = rho
         if ema is not None:
             ema.update_parameters(planner)
         step += 1
@@ -272,6 +287,7 @@ def main(cfg: Config) -> dict:
             bar.set_postfix(loss=f"{loss.item():.4f}", val=f"{val_sat:.3f}", T=f"{temperature:.0f}")
             torch.save({"planner": planner.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
                         "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg),
+                        "last_rho": last_rho,
                         **({"ema": ema.state_dict()} if ema is not None else {})}, ckpt_path)
             if val_sat >= best:  # ties go to the later, longer-trained weights
                 best = val_sat

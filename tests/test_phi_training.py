@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from dscrl.collectors.plan_follow import encode_pool_maps
@@ -84,3 +85,18 @@ def test_avoid_segments_puts_the_same_hinge_on_points_inside_every_segment():
     expected = torch.relu(0.5 - torch.cat([at_subgoals, inside], dim=1)).mean() - torch.relu(0.5 - at_subgoals).mean()
     assert inside.shape == (2, 12)
     torch.testing.assert_close(step(2) - step(0), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_hard_starts_are_drawn_from_the_starts_that_fell_short_of_the_margin():
+    from dscrl.planner.phi_training import draw_hard_starts
+
+    last_rho = torch.full((4, 6), float("inf"))
+    last_rho[0] = 0.5                       # map 0: every start seen, all past the margin
+    last_rho[2, 1], last_rho[2, 3] = -0.2, 0.01   # map 2: two starts below the 0.03 margin
+    maps, starts = draw_hard_starts(last_rho, 0.03, maps=5, starts_per_map=3,
+                                    generator=torch.Generator().manual_seed(0))
+    assert maps.tolist() == [2] * 5 and starts.shape == (15,)
+    assert set(starts.tolist()) <= {1, 3}
+    assert draw_hard_starts(torch.full((4, 6), 0.5), 0.03, maps=5, starts_per_map=3) is None
+    with pytest.raises(ValueError, match="num_maps, bank"):
+        draw_hard_starts(torch.zeros(6), 0.03, maps=1, starts_per_map=1)

@@ -22,7 +22,7 @@ def _recipe():
 def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
     recipe = _recipe()
     cfg = recipe.Config(task="cover", train_maps=8, val_maps=4, test_maps=6, maps_per_batch=4, starts_per_map=2,
-                        max_steps=4, eval_every=2, threads=1, out_dir=str(tmp_path / "run"),
+                        max_steps=4, eval_every=2, threads=1, hard_fraction=0.5, out_dir=str(tmp_path / "run"),
                         pool_cache=str(tmp_path / "pools"))
     result = recipe.main(cfg)
     out = Path(cfg.out_dir)
@@ -35,6 +35,9 @@ def test_planner_recipe_trains_evaluates_and_resumes(tmp_path):
     assert abs(result["test_fail_obstacle"] + result["test_fail_regions_only"] - failed) < 1e-6
     checkpoint = torch.load(out / "checkpoint.pt", weights_only=False)
     assert "ema" in checkpoint and checkpoint["step"] == 4
+    # the replay's record: the last sound phi of every (map, bank start) drawn, inf for the others
+    seen = torch.isfinite(checkpoint["last_rho"])
+    assert checkpoint["last_rho"].shape == (8, 64) and 0 < int(seen.sum()) <= 4 * 4 * 2
     # the kept weights are the average, not the last step's
     best = torch.load(out / "planner_best.pt", weights_only=True)
     name = next(k for k in best if k.startswith("head."))

@@ -74,3 +74,25 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
     torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), max_grad_norm)
     optimizer.step()
     return loss.detach(), rho.detach()
+
+
+def draw_hard_starts(last_rho: torch.Tensor, margin: float, maps: int, starts_per_map: int,
+                     generator: torch.Generator | None = None):
+    """Hard examples to replay: ``maps`` maps drawn in proportion to their number of hard starts
+    (bank starts whose last sampled plan had sound phi below ``margin``), and ``starts_per_map`` of
+    each map's hard starts (with replacement). ``last_rho`` is ``[num_maps, bank]`` (``inf`` for a
+    start never drawn). Returns ``(map_index [maps], start_index [maps * starts_per_map])``
+    (map-major, as :func:`phi_hinge_step` takes them), or ``None`` when no start is hard.
+
+    Why: at the margin most plans of a step already satisfy phi and pull nothing, so the few that
+    fail carry the whole gradient; replaying them keeps the hard layouts in every step.
+    """
+    if last_rho.ndim != 2:
+        raise ValueError(f"last_rho must be [num_maps, bank], got {list(last_rho.shape)}")
+    hard = last_rho < margin
+    if maps < 1 or not bool(hard.any()):
+        return None
+    picked = torch.multinomial(hard.sum(1).float(), maps, replacement=True, generator=generator)
+    starts = torch.multinomial(hard[picked].float(), starts_per_map, replacement=True, generator=generator)
+    return picked, starts.flatten()
+
