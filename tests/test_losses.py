@@ -286,3 +286,7 @@ def test_pathwise_estimator_is_the_gradient_of_the_fitted_length_model(toy):
     # the same batch under the score-function estimator gives another gradient
     score = STLConstrainedPGLoss(planner, task, lagrangian=1.0)(td)
     assert not torch.allclose(score["loss_pg"], out["loss_pg"])
+    # the reward model needs no baseline: a learned baseline is neither run nor trained
+    learned = STLConstrainedPGLoss(planner, task, lagrangian=1.0, estimator="pathwise", baseline="learned")(td)
+    assert "loss_baseline" not in learned.keys() and "advantage_std" not in learned.keys()
+    assert "advantage_std" in score.keys()

@@ -322,12 +322,14 @@ class PlannerLoss(LossModule):
         lam = self.lagrangian().to(batch.plan.dtype)
         reward, logs = self.plan_reward(batch, lam)
         reward = reward.detach()
-        baseline, baseline_losses = self._baseline(reward, batch)
-        advantage = reward - baseline
+        baseline_losses = {}
         if self.estimator == "score":
             # Score-function estimator (section 3-A): grad = E[grad log P(tau) * (r - b)].
+            baseline, baseline_losses = self._baseline(reward, batch)
+            advantage = reward - baseline
             out = {"loss_pg": -self._reduce(batch.log_prob * advantage)}
-        else:
+            logs = {**logs, "advantage_std": advantage.std() if advantage.numel() > 1 else advantage.abs().mean()}
+        else:  # the reward model needs no baseline (nor a learned baseline's loss)
             slope, r2 = fit_length_model(plan_length(batch.plan), reward, batch.success)
             out = {"loss_pg": self._reduce(slope * plan_length(batch.plan_reparam))}
             logs = {**logs, "reward_slope": slope, "reward_r2": r2}
@@ -341,7 +343,6 @@ class PlannerLoss(LossModule):
                 "satisfaction": (rho > 0).to(rho.dtype).mean(),
                 "violation": F.relu(self.violation_margin - rho).mean(),
                 "reward_h": batch.reward_h.mean(),
-                "advantage_std": advantage.std() if advantage.numel() > 1 else advantage.abs().mean(),
             }
         )
         out.update({k: v.detach() for k, v in logs.items()})

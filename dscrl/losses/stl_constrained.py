@@ -30,7 +30,7 @@ class STLConstrainedPGLoss(PlannerLoss):
     Also returned, for logging: ``lambda``, ``robustness`` (mean exact phi), ``satisfaction``
     (share of plans with exact phi > 0), ``violation`` (``mean(relu(eps - exact phi))``, the
     default constraint cost of the PID), ``robustness_train`` (mean phi with the training
-    semantics), ``reward_h`` and ``advantage_std``.
+    semantics), ``reward_h`` and, with the score-function estimator, ``advantage_std``.
 
     Constructor arguments and keys are those of :class:`~dscrl.losses.common.PlannerLoss`, shared
     with :class:`~dscrl.losses.RewardShapingLoss` and :class:`~dscrl.losses.RewardMachineLoss`.
