@@ -33,6 +33,7 @@ __all__ = [
     "RobotMaps",
     "FreeSpaceSampler",
     "sample_start_and_goal",
+    "draw_reset_rows",
     "check_positive",
 ]
 
@@ -311,3 +312,21 @@ def sample_start_and_goal(
             redraw = too_close.nonzero(as_tuple=True)[0]
             goal = goal.index_copy(0, redraw, sampler.sample(map_index[redraw], generator))
     return start, goal
+
+
+def draw_reset_rows(maps: "RobotMaps", sampler: FreeSpaceSampler, rows: torch.Tensor, group: int,
+                    generator: torch.Generator | None, min_goal_distance: float = 0.0,
+                    heading_dtype: torch.dtype = torch.float32):
+    """New episodes for the robots ``rows``: a map from ``maps`` (assigned to them), a start and goal in
+    its free space and a heading in [-pi, pi), one draw per ``group`` robots in a row (robots that
+    share a map and start). Returns ``(map_index [n], start [n, 2], goal [n, 2], heading [n])`` for
+    ``n = len(rows)``.
+    """
+    draws = rows.numel() // group
+    map_index = maps.draw(draws, generator)
+    start, goal = sample_start_and_goal(sampler, map_index, generator, min_goal_distance)
+    heading = (torch.rand(draws, generator=generator, dtype=heading_dtype) * 2.0 - 1.0) * math.pi
+    map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
+    maps.assign(rows, map_index)
+    return map_index, start, goal, heading
+

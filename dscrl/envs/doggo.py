@@ -65,7 +65,7 @@ from dscrl.envs.common import (
     goal_conditioned_observation_spec,
     goal_in_robot_frame,
     goal_state_spec,
-    sample_start_and_goal,
+    draw_reset_rows,
 )
 
 __all__ = ["DoggoEnv", "DoggoGymEnv", "OBSERVATION_DIM", "ACTION_DIM", "OBSERVATION_BLOCKS"]
@@ -428,13 +428,8 @@ class DoggoEnv(EnvBase):
         """
         count = rows.numel()
         group = self.start_groups if count == self.num_envs else 1
-        map_index = self.maps.draw(count // group, self._generator)
-        start, goal = sample_start_and_goal(
-            self._free_space, map_index, self._generator, min_goal_distance=self.min_goal_distance
-        )
-        heading = torch.rand(count // group, generator=self._generator, dtype=torch.float64) * 2.0 * math.pi - math.pi
-        map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
-        self.maps.assign(rows, map_index)
+        map_index, start, goal, heading = draw_reset_rows(self.maps, self._free_space, rows, group, self._generator,
+                                                          self.min_goal_distance, heading_dtype=torch.float64)
         goal = goal.to(self.device, torch.float32)
         given_goal = None if given is None else given.get("goal", None)
         if given_goal is not None:

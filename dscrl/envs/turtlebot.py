@@ -38,7 +38,7 @@ from dscrl.envs.common import (
     goal_conditioned_observation_spec,
     goal_in_robot_frame,
     goal_state_spec,
-    sample_start_and_goal,
+    draw_reset_rows,
 )
 from dscrl.envs.gym_adapter import SingleRobotGymEnv
 from dscrl.envs.lidar import PolarRangeTable
@@ -347,11 +347,8 @@ class TurtleBotEnv(EnvBase):
             env_ids = reset.reshape(self.num_envs).nonzero(as_tuple=True)[0]
         if env_ids.numel():
             group = self.start_groups if env_ids.numel() == self.num_envs else 1
-            map_index = self.maps.draw(env_ids.numel() // group, self._generator)
-            start, goal = sample_start_and_goal(self._free_space, map_index, self._generator, self.min_goal_distance)
-            heading = (torch.rand(env_ids.numel() // group, generator=self._generator) * 2.0 - 1.0) * math.pi
-            map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
-            self.maps.assign(env_ids, map_index)
+            map_index, start, goal, heading = draw_reset_rows(self.maps, self._free_space, env_ids, group,
+                                                              self._generator, self.min_goal_distance)
             given_goal = tensordict.get("goal", None) if tensordict is not None else None
             if given_goal is not None:
                 # A goal in the reset input is used with set_state=True, and otherwise where it
