@@ -29,7 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import interaction_type
 
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, segment_points, tanh_deviation_log_prob
-from dscrl.planner.select import PlannerWrapper
+from dscrl.planner.select import PlannerWrapper, segment_clearance
 
 __all__ = ["RefinedPlans"]
 
@@ -98,7 +98,7 @@ class RefinedPlans(PlannerWrapper):
         phi = self.task.robustness(plan, field, semantics="exact")
         if not self.segment_points:
             return phi, phi
-        inside = self.task.avoid_predicate(field)(segment_points(plan, self.segment_points)).amin(dim=-1)
+        inside = segment_clearance(self.task, plan, field, self.segment_points)
         return phi, torch.where(phi > 0, torch.minimum(phi, inside), phi)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -67,10 +67,15 @@ def plan_score(task, segment_points: int = 0):
         rho = task.robustness(plan, field, semantics="exact")
         if not segment_points:
             return rho
-        inside = segment_points_of(plan, int(segment_points))                            # [R, T K, 2]
-        return torch.minimum(rho, task.avoid_predicate(field)(inside).amin(dim=-1))
+        return torch.minimum(rho, segment_clearance(task, plan, field, int(segment_points)))
 
     return score
+
+
+def segment_clearance(task, plan: torch.Tensor, field, points: int) -> torch.Tensor:
+    """The least clearance beyond the robot radius at ``points`` evenly spaced points inside every
+    segment of each plan, ``[B, T+1, 2] -> [B]`` (``field``: the plans' SDF or a Predicate source)."""
+    return task.avoid_predicate(field)(segment_points_of(plan, points)).amin(dim=-1)
 
 
 class BestOfNPlans(PlannerWrapper):
