@@ -24,7 +24,9 @@
 # examples/paired_time_to_reach.py).
 # Session 12: then 10 more planner-only iterations of alignment (10 updates x 512 plans each, the controller
 # frozen) with the pathwise estimator of the r_h gradient (--planner-estimator pathwise: r_h ~ c - a * length(tau),
-# fitted on each batch's successful plans; docs/losses.md); the table's aligned column is that run.
+# fitted on each batch's successful plans; docs/losses.md).
+# Session 13: then a final control phase on those plans: 6 control-only iterations (4 PPO batches each, the planner
+# frozen, --planner-updates 0) on the deployed plans of the Table I deployment; the table's aligned column is that run.
 set -euo pipefail
 OUT=${1:-runs/table1}
 TASKS=${TASKS:-"sequence cover branch loop signal"}
@@ -59,13 +61,18 @@ for task in $TASKS; do
       --control-batches 0 --planner-updates 10 --planner-batch 512 --planner-group-size 2 --lr-align 3e-4 \
       --planner-estimator pathwise --collision-monitor-steer on --eval-episodes 100
   fi
+  if [ ! -f "$OUT/${task}_final/results.json" ]; then
+    python examples/continue_alignment.py "$OUT/${task}_pathwise" "$OUT/${task}_final" --more-iterations 6 \
+      --control-batches 4 --planner-updates 0 --plan-min-room 0.02 --plan-candidates 8 --eval-episodes 100
+  fi
 done
 
 for task in $TASKS; do
-  for column in unaligned aligned pathwise; do
+  for column in unaligned aligned pathwise final; do
     run="$OUT/$task"; flag=""
     [ "$column" = unaligned ] && flag=--unaligned
     [ "$column" = pathwise ] && run="$OUT/${task}_pathwise"
+    [ "$column" = final ] && run="$OUT/${task}_final"
     dscrl eval "$run" $flag --seed 10000 --plan-min-room 0.02 --collision-monitor-steer on --plan-candidates 8 \
       --json-out "$run/eval_deployed_$column.json" --episodes-out "$run/eval_deployed_$column.csv"
   done
@@ -78,9 +85,14 @@ from dscrl.eval import EvalResult, format_table
 out, tasks = Path(sys.argv[1]), sys.argv[2:]
 rows = {}
 for task in tasks:
-    report = json.loads((out / task / "results.json").read_text())
-    rows[task] = {column: EvalResult(**json.loads((out / task / f"eval_deployed_{column}.json").read_text()))
-                  for column in ("unaligned", "aligned")}
-    print(f"{task}: {report['frames']:,} frames, {report['wall_clock_s']:.0f} s")
+    # w.o.: the unaligned pair; w.: the final run (alignment, pathwise planner phase, final control phase)
+    runs = {"unaligned": out / task, "aligned": out / f"{task}_final"}
+    column_file = {"unaligned": "unaligned", "aligned": "final"}
+    rows[task] = {column: EvalResult(**json.loads((run / f"eval_deployed_{column_file[column]}.json").read_text()))
+                  for column, run in runs.items()}
+    wall = sum(json.loads((out / name / "results.json").read_text())["wall_clock_s"]
+               for name in (task, f"{task}_pathwise", f"{task}_final"))
+    frames = json.loads((out / f"{task}_final" / "results.json").read_text())["frames"]
+    print(f"{task}: {frames:,} frames, {wall:.0f} s over the three alignment runs")
 print(format_table(rows))
 PY

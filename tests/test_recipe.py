@@ -170,10 +170,12 @@ def test_the_table1_script_passes_only_options_the_recipe_knows():
     spec.loader.exec_module(module)
     continuations = [line.split("continue_alignment.py", 1)[1] for line in script.splitlines()
                      if "continue_alignment.py" in line and not line.lstrip().startswith("#")]
-    assert len(continuations) == 1
-    command = continuations[0].replace("$OUT", "out").replace("${task}", "loop").replace("$task", "loop")
-    parsed = module.parse_args(shlex.split(command.replace('"', "")))
-    assert parsed.more_iterations == 10
+    assert len(continuations) == 2  # the pathwise planner phase, then the final control phase
+    parsed = [module.parse_args(shlex.split(c.replace("$OUT", "out").replace("${task}", "loop").replace('"', "")))
+              for c in continuations]
+    assert parsed[0].more_iterations == 10 and parsed[0].planner_estimator == "pathwise"
+    assert parsed[1].planner_updates == 0 and parsed[1].control_batches > 0
+    assert str(parsed[1].run_dir) == str(parsed[0].new_dir)  # the control phase continues the pathwise run
 
 
 @pytest.mark.parametrize("group", [0, 2])
