@@ -195,15 +195,18 @@ def test_planner_only_alignment_keeps_the_controller_frozen(tmp_path, group):
 
 def test_control_only_alignment_keeps_the_planner_frozen(tmp_path):
     # planner_updates 0: PPO on the frozen planner's deployed plans (a final control phase)
-    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--planner-updates", "0",
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "2", "--planner-updates", "0",
                                        "--align-on-deployed-plans", "--out-dir", str(tmp_path)]))
-    assert report["iteration"] == 1 and report["frames"] > 0
+    assert report["iteration"] == 2 and report["frames"] > 0
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     phi_only = torch.load(tmp_path / "planner_phi.pt", weights_only=False)
     for name, value in state["planner"].items():
         torch.testing.assert_close(value, phi_only[name])
     before = torch.load(tmp_path / "control_random_goals.pt", weights_only=False)["actor"]
     assert any(not torch.equal(value, before[name]) for name, value in state["actor"].items())
+    # its episodes' success is logged apart from the alignment's score
+    scalars = tmp_path / "logs" / "scalars" / "train"
+    assert (scalars / "control_success_rate.csv").exists() and not (scalars / "success_rate.csv").exists()
 
 
 def test_an_iteration_that_trains_nothing_is_refused(tmp_path):

@@ -485,11 +485,14 @@ def main(cfg: Config) -> dict:
                 loss_stats = {k: float(v.mean()) for k, v in planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
             frames = counters["frames"]
             success = float("nan")  # a control-only iteration may end no episode
+            # a control-only iteration's episodes follow deployed plans with sampled actions: logged apart, so
+            # that train/success_rate (the score samples_to_converge reads) keeps one meaning along the run
+            prefix = "train/" if cfg.planner_updates else "train/control_"
             if plan_stats:
                 seen = torch.cat(plan_stats, 0)
                 success = success_flags(seen)[2].float().mean().item()
-                logger.log_scalar("train/success_rate", success, step=frames)
-                logger.log_scalar("train/reward_h", seen["reward_h"].mean().item(), step=frames)
+                logger.log_scalar(f"{prefix}success_rate", success, step=frames)
+                logger.log_scalar(f"{prefix}reward_h", seen["reward_h"].mean().item(), step=frames)
             for key in ("lambda", "robustness", "satisfaction", "violation", "reward_slope", "reward_r2"):
                 if key in loss_stats:  # the reward model's fit: with planner_estimator="pathwise" only
                     logger.log_scalar(f"train/{key}", loss_stats[key], step=frames)
