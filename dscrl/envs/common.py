@@ -329,4 +329,3 @@ def draw_reset_rows(maps: "RobotMaps", sampler: FreeSpaceSampler, rows: torch.Te
     map_index, start, goal, heading = (x.repeat_interleave(group, 0) for x in (map_index, start, goal, heading))
     maps.assign(rows, map_index)
     return map_index, start, goal, heading
-

@@ -95,4 +95,3 @@ def draw_hard_starts(last_rho: torch.Tensor, margin: float, maps: int, starts_pe
     picked = torch.multinomial(hard.sum(1).float(), maps, replacement=True, generator=generator)
     starts = torch.multinomial(hard[picked].float(), starts_per_map, replacement=True, generator=generator)
     return picked, starts.flatten()
-
