@@ -86,10 +86,9 @@ out, tasks = Path(sys.argv[1]), sys.argv[2:]
 rows = {}
 for task in tasks:
     # w.o.: the unaligned pair; w.: the final run (alignment, pathwise planner phase, final control phase)
-    runs = {"unaligned": out / task, "aligned": out / f"{task}_final"}
-    column_file = {"unaligned": "unaligned", "aligned": "final"}
-    rows[task] = {column: EvalResult(**json.loads((run / f"eval_deployed_{column_file[column]}.json").read_text()))
-                  for column, run in runs.items()}
+    evaluations = {"unaligned": out / task / "eval_deployed_unaligned.json",
+                   "aligned": out / f"{task}_final" / "eval_deployed_final.json"}
+    rows[task] = {column: EvalResult(**json.loads(path.read_text())) for column, path in evaluations.items()}
     wall = sum(json.loads((out / name / "results.json").read_text())["wall_clock_s"]
                for name in (task, f"{task}_pathwise", f"{task}_final"))
     frames = json.loads((out / f"{task}_final" / "results.json").read_text())["frames"]

@@ -191,6 +191,8 @@ def main(cfg: Config) -> dict:
     clearance = PRESETS[cfg.preset].robot_radius
     if cfg.avoid_inflation < 0:
         raise ValueError(f"--avoid-inflation must be >= 0 metres, got {cfg.avoid_inflation}")
+    if not 0.0 <= cfg.hard_fraction < 1.0:
+        raise ValueError(f"--hard-fraction must be in [0, 1), got {cfg.hard_fraction}")
     # the spec trained on: the task with obstacles grown (avoid reads sdf - (radius + inflation))
     train_task = dataclasses.replace(task, robot_radius=task.robot_radius + cfg.avoid_inflation)
 
@@ -233,19 +235,16 @@ def main(cfg: Config) -> dict:
     logger = CSVLogger(exp_name="train", log_dir=str(out))
     ckpt_path = out / "checkpoint.pt"
     step, elapsed, best = 0, 0.0, -1.0
+    last_rho = torch.full((cfg.train_maps, bank), float("inf"))  # each bank start's last sound phi (inf: unseen)
     if cfg.resume and ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
         planner.load_state_dict(ckpt["planner"]), optimizer.load_state_dict(ckpt["optimizer"])
         if ema is not None and "ema" in ckpt:
             ema.load_state_dict(ckpt["ema"])
         step, elapsed, best = ckpt["step"], ckpt["elapsed"], ckpt["best"]
+        last_rho = ckpt.get("last_rho", last_rho)
         print(f"resumed from {ckpt_path} at step {step} ({elapsed:.0f} s trained)")
 
-    if not 0.0 <= cfg.hard_fraction < 1.0:
-        raise ValueError(f"--hard-fraction must be in [0, 1), got {cfg.hard_fraction}")
-    last_rho = torch.full((cfg.train_maps, bank), float("inf"))  # each bank start's last sound phi (inf: unseen)
-    if cfg.resume and ckpt_path.exists() and "last_rho" in ckpt:
-        last_rho = ckpt["last_rho"]
     hard_maps = round(cfg.hard_fraction * cfg.maps_per_batch)
     gen_t = torch.Generator().manual_seed(cfg.seed + step)
     bar = tqdm(total=cfg.max_steps, initial=step, desc=f"planner {cfg.task}")

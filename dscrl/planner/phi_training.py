@@ -89,8 +89,10 @@ def draw_hard_starts(last_rho: torch.Tensor, margin: float, maps: int, starts_pe
     """
     if last_rho.ndim != 2:
         raise ValueError(f"last_rho must be [num_maps, bank], got {list(last_rho.shape)}")
+    if maps < 1:  # no replay asked: skip the scan of the whole record (every step of a default run)
+        return None
     hard = last_rho < margin
-    if maps < 1 or not bool(hard.any()):
+    if not bool(hard.any()):
         return None
     picked = torch.multinomial(hard.sum(1).float(), maps, replacement=True, generator=generator)
     starts = torch.multinomial(hard[picked].float(), starts_per_map, replacement=True, generator=generator)
