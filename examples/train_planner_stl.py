@@ -37,7 +37,7 @@ from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
-from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, plan_score  # noqa: E402
+from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, exact_phi_score, plan_score  # noqa: E402
 from dscrl.planner.phi_training import draw_hard_starts, phi_hinge_step  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
@@ -50,6 +50,9 @@ class Config:
     delta_g: float = 0.2                 # max deviation per coordinate between subgoals (eq. 6)
     d_model: int = 64
     num_layers: int = 2
+    hypotheses: int = 1                  # > 1: K plans per start from one decoder pass, trained winner-takes-all,
+                                         # the one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))
+    others_weight: float = 0.05          # ... with this weight on the mean over all K beside the winner's hinge
     init_scale: float = 0.1              # initial std of the pre-tanh deviations
     plan_clearance: float = 0.015        # metres beyond the robot radius every deterministic subgoal keeps
                                          # (PlanningPolicy's min_clearance; < 0: off) ...
@@ -136,6 +139,23 @@ def satisfaction(planner, task, pool, embedding, chunk=250):
     return torch.cat(rho), torch.cat(plans)
 
 
+@torch.no_grad()
+def hypothesis_satisfaction(planner, task, pool, embedding, chunk=250):
+    """Exact phi(tau) > 0 of each hypothesis' own deterministic plan, ``[N, K]`` bool, and the
+    hypothesis the planner keeps per map ``[N]``: how much the choice among K adds to any one plan."""
+    held, kept = [], []
+    for lo in range(0, len(pool.mask), chunk):
+        idx = torch.arange(lo, min(lo + chunk, len(pool.mask)))
+        x0, extent = pool.starts[idx].float(), pool.extent[idx].float()
+        loc, _, maps = planner.hypothesis_params(pool.mask[idx], extent, x0, embedding[idx], pool.sdf[idx],
+                                                 project=True, _with_maps=True)
+        k = loc.shape[1]
+        plans = planner.plan_from_pretanh(x0.repeat_interleave(k, 0), loc.flatten(0, 1))
+        held.append(task.robustness(plans, pool.sdf_at(idx.repeat_interleave(k)), semantics="exact").view(-1, k) > 0)
+        kept.append(planner.choose_hypothesis(x0, loc, *maps))
+    return torch.cat(held), torch.cat(kept)
+
+
 def plot_plans(path, task, pool, plans, rho, n=8):
     n = min(n, len(pool.mask))
     cols = 4
@@ -219,7 +239,8 @@ def main(cfg: Config) -> dict:
                              d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale,
                              min_clearance=(clearance + cfg.avoid_inflation + cfg.plan_clearance
                                             if cfg.plan_clearance >= 0 else None),
-                             clear_segments=cfg.plan_segments)
+                             clear_segments=cfg.plan_segments, hypotheses=cfg.hypotheses,
+                             hypothesis_score=exact_phi_score(train_task))
     if cfg.init_from:
         planner.load_state_dict(torch.load(cfg.init_from, weights_only=True))
     embed = {name: torch.cat([planner.encode_maps(p.mask[i:i + 256]) for i in range(0, len(p.mask), 256)])
@@ -267,7 +288,7 @@ def main(cfg: Config) -> dict:
         loss, rho = phi_hinge_step(planner, optimizer, train_task, train_pool, embed["train"], map_idx, x0,
                                    temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
                                    avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None,
-                                   avoid_segments=cfg.avoid_segments)
+                                   avoid_segments=cfg.avoid_segments, others_weight=cfg.others_weight)
         last_rho[idx, start_idx] = rho
         if ema is not None:
             ema.update_parameters(planner)
@@ -300,6 +321,7 @@ def main(cfg: Config) -> dict:
         planner.load_state_dict(torch.load(out / "planner_best.pt", weights_only=True))
 
     # --- held-out test: 1,000 new maps and their starts, exact phi of the deterministic plan
+    planner.hypothesis_score = exact_phi_score(task)  # hypotheses are chosen on the real map, not the grown one
     rho, plans = satisfaction(planner, task, test_pool, embed["test"])
     if cfg.test_candidates > 1:  # reported apart: a search over the planner's samples, not the planner alone
         best_of_n = BestOfNPlans(planner, plan_score(task), cfg.test_candidates,
@@ -312,8 +334,10 @@ def main(cfg: Config) -> dict:
         rho_refined, _ = satisfaction(RefinedPlans(planner, task, steps=cfg.test_refine_steps, margin=cfg.margin),
                                       task, test_pool, embed["test"])
         t_refined = time.perf_counter() - t_refined
+    if cfg.hypotheses > 1:
+        held, kept = hypothesis_satisfaction(planner, task, test_pool, embed["test"])
     worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
-    result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "steps": step,
+    result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "hypotheses": cfg.hypotheses, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
               "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
               **({"avoid_inflation": cfg.avoid_inflation, "test_satisfaction_inflated": (train_task.robustness(
@@ -322,6 +346,11 @@ def main(cfg: Config) -> dict:
               # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
               "test_fail_obstacle": (worst_clearance <= 0).float().mean().item(),
               "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),
+              # each hypothesis on its own, and how often each is the one kept
+              **({"test_satisfaction_per_hypothesis": held.float().mean(0).tolist(),
+                  "test_satisfaction_any_hypothesis": held.any(1).float().mean().item(),
+                  "test_kept_share_per_hypothesis": torch.bincount(kept, minlength=cfg.hypotheses).div(len(kept)).tolist()}
+                 if cfg.hypotheses > 1 else {}),
               **({f"test_satisfaction_best_of_{cfg.test_candidates}": (rho_best > 0).float().mean().item(),
                   f"test_best_of_{cfg.test_candidates}_s": round(t_best, 1)} if cfg.test_candidates > 1 else {}),
               **({"test_satisfaction_refined": (rho_refined > 0).float().mean().item(),

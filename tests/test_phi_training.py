@@ -100,3 +100,35 @@ def test_hard_starts_are_drawn_from_the_starts_that_fell_short_of_the_margin():
     assert draw_hard_starts(torch.full((4, 6), 0.5), 0.03, maps=5, starts_per_map=3) is None
     with pytest.raises(ValueError, match="num_maps, bank"):
         draw_hard_starts(torch.zeros(6), 0.03, maps=1, starts_per_map=1)
+
+
+def test_several_hypotheses_train_winner_takes_all():
+    """With K hypotheses a start's loss is its best plan's hinge (plus others_weight times their
+    mean): at others_weight 0 only the winner's query offsets get a gradient, and steps lower the loss."""
+    task = make_task("cover", horizon=6)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free),
+                            num_maps=1, resolution=64, seed=0, progress=False)
+    torch.manual_seed(0)
+    planner = PlanningPolicy(horizon=6, encoder=MapEncoder(resolution=64, token_grid=4).freeze(), init_scale=0.1,
+                             hypotheses=3, hypothesis_score=lambda plan, field: task.robustness(plan, field, semantics="exact"))
+    with torch.no_grad():  # the head starts at zero, where every hypothesis is the same plan
+        planner.head.weight.normal_(0, 0.1)
+    embedding = encode_pool_maps(planner, pool.mask)
+    maps, x0 = torch.tensor([0]), pool.starts[:1].float()
+
+    def loss_of(others_weight, lr=0.0, optimizer=None):
+        optimizer = optimizer or torch.optim.SGD(planner.decoder_parameters(), lr=lr)
+        torch.manual_seed(0)
+        return phi_hinge_step(planner, optimizer, task, pool, embedding, maps, x0, 50.0,
+                              others_weight=others_weight, max_grad_norm=1e9)
+
+    loss, rho = loss_of(0.0)
+    assert rho.shape == (1,)
+    moved = planner.hypothesis_queries.grad.abs().sum(dim=(0, 2, 3)) > 0     # [K]
+    assert int(moved.sum()) == 1                                             # the winner alone
+    # others_weight adds the mean over the K plans: with the same noise the loss grows by it
+    assert loss_of(0.5)[0] > loss
+    assert bool((planner.hypothesis_queries.grad.abs().sum(dim=(0, 2, 3)) > 0).all())
+    optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=1e-2)
+    losses = [loss_of(0.05, optimizer=optimizer)[0] for _ in range(40)]
+    assert losses[-1] < 0.8 * losses[0]

@@ -548,3 +548,63 @@ def test_exploration_scale_fixes_the_spread_of_samples_and_is_validated(encoder)
             make_planner(encoder, exploration_scale=bad)
     with pytest.raises(ValueError, match="project_samples needs min_clearance"):
         make_planner(encoder, project_samples=True)
+
+
+def end_closeness(goal):
+    """A hypothesis_score: minus the distance of a plan's last subgoal to ``goal``."""
+    return lambda plan, field: -(plan[:, -1] - goal).norm(dim=-1)
+
+
+def test_hypotheses_propose_k_plans_and_the_policy_keeps_the_best_scored(encoder):
+    goal = torch.tensor([0.8, -0.4])
+    planner = make_planner(encoder, 8, hypotheses=3, hypothesis_score=end_closeness(goal), init_scale=0.3)
+    with torch.no_grad():  # let the hypotheses' plans differ visibly
+        planner.head.weight.normal_(0, 0.5)
+    td = batch(5)
+    loc, scale = planner.hypothesis_params(td["map", "mask"], td["map", "extent"], td["x0"])
+    assert loc.shape == scale.shape == (5, 3, 8, 2)
+    plans = planner.plan_from_pretanh(td["x0"].repeat_interleave(3, 0), loc.flatten(0, 1)).view(5, 3, 9, 2)
+    assert (plans[:, 0] - plans[:, 1]).abs().amax() > 1e-2  # the hypotheses are different plans
+    closeness = -(plans[:, :, -1] - goal).norm(dim=-1)      # [5, 3]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = planner(td.clone())
+    kept = -(out["plan"][:, -1] - goal).norm(dim=-1)
+    torch.testing.assert_close(kept, closeness.amax(dim=1))
+    assert torch.equal(out["plan"][:, 0], td["x0"])
+    assert (out["plan"].diff(dim=1).abs() <= planner.delta_g + 1e-6).all()
+    # a sample is drawn around the kept hypothesis, and its log-prob is that Normal's
+    sampled = planner(td.clone())
+    best = closeness.argmax(dim=1)
+    torch.testing.assert_close(sampled["plan_loc"], loc[torch.arange(5), best])
+    torch.testing.assert_close(sampled["plan_log_prob"], tanh_deviation_log_prob(
+        sampled["plan_pretanh"], loc[torch.arange(5), best], scale[torch.arange(5), best], planner.delta_g))
+
+
+def test_hypotheses_on_several_maps_match_one_map_at_a_time_and_survive_a_round_trip(encoder, tmp_path):
+    goal = torch.tensor([-0.5, 0.5])
+    planner = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal))
+    with torch.no_grad():
+        planner.head.weight.normal_(0, 0.5)
+    td = batch(4)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        together = planner(td.clone())["plan"]
+        alone = torch.cat([planner(td[i:i + 1].clone())["plan"] for i in range(4)])
+        torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
+        torch.save(planner.state_dict(), tmp_path / "planner.pt")
+        other = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal))
+        other.load_state_dict(torch.load(tmp_path / "planner.pt", weights_only=True))
+        torch.testing.assert_close(other(td.clone())["plan"], together, rtol=0, atol=0)
+    assert planner.hparams["hypotheses"] == 4
+
+
+def test_hypotheses_need_a_score_and_a_valid_count(encoder):
+    with pytest.raises(ValueError, match="hypotheses must be an integer >= 1"):
+        make_planner(encoder, 6, hypotheses=0)
+    with pytest.raises(TypeError, match="hypothesis_score must be callable"):
+        make_planner(encoder, 6, hypotheses=2, hypothesis_score="phi")
+    planner = make_planner(encoder, 6, hypotheses=2)
+    with pytest.raises(ValueError, match="needs hypothesis_score"):
+        planner(batch(2))
+    bad = make_planner(encoder, 6, hypotheses=2, hypothesis_score=lambda plan, field: plan[:1, 0, 0])
+    with pytest.raises(ValueError, match="one score per plan"):
+        bad(batch(2))

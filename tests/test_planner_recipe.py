@@ -73,3 +73,18 @@ def test_planner_recipe_starts_from_given_weights_and_trains_on_grown_obstacles(
     bad = recipe.Config(max_steps=1, avoid_inflation=-0.01, out_dir=str(tmp_path / "bad"), **small)
     with pytest.raises(ValueError, match="--avoid-inflation must be >= 0"):
         recipe.main(bad)
+
+
+def test_planner_recipe_trains_several_hypotheses_and_keeps_the_one_with_the_best_phi(tmp_path):
+    recipe = _recipe()
+    cfg = recipe.Config(task="branch", train_maps=6, val_maps=4, test_maps=5, maps_per_batch=3, starts_per_map=2,
+                        max_steps=2, eval_every=2, threads=1, test_refine_steps=0, hypotheses=3,
+                        out_dir=str(tmp_path / "run"), pool_cache=str(tmp_path / "pools"))
+    result = recipe.main(cfg)
+    assert result["hypotheses"] == 3 and result["steps"] == 2
+    # the kept plan satisfies phi wherever one of the hypotheses does, and no more often
+    assert result["test_satisfaction"] == pytest.approx(result["test_satisfaction_any_hypothesis"])
+    assert result["test_satisfaction"] >= max(result["test_satisfaction_per_hypothesis"]) - 1e-6
+    assert sum(result["test_kept_share_per_hypothesis"]) == pytest.approx(1.0)
+    best = torch.load(Path(cfg.out_dir) / "planner_best.pt", weights_only=True)
+    assert best["hypothesis_queries"].shape[1] == 3

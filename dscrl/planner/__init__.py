@@ -14,7 +14,7 @@ from dscrl.planner.encoder import ENCODER_CACHE_ENV, MapEncoder, cache_dir
 from dscrl.planner.passages import WidePassagePlans
 from dscrl.planner.policy import PlanningPolicy, masks_from_images, tanh_deviation_log_prob
 from dscrl.planner.refine import RefinedPlans
-from dscrl.planner.select import BestOfNPlans, plan_score
+from dscrl.planner.select import BestOfNPlans, exact_phi_score, plan_score
 
-__all__ = ["PlanningPolicy", "BestOfNPlans", "RefinedPlans", "WidePassagePlans", "plan_score", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
+__all__ = ["PlanningPolicy", "BestOfNPlans", "RefinedPlans", "WidePassagePlans", "plan_score", "exact_phi_score", "MapEncoder", "cache_dir", "ENCODER_CACHE_ENV", "make_control_modules",
            "GoalConditionedMLP", "masks_from_images", "tanh_deviation_log_prob"]

@@ -21,6 +21,15 @@ then drives through a gap it cannot pass (the co-learning evaluation's collision
 along the way, not only at the subgoals. Measured once per task (session 7, 3 points): it cost phi
 satisfaction (Sequence 99.5% -> 98.9%, Loop 98.5% -> 96.8%) and did not raise the Sequence pair's
 success rate (91.5% -> 90.8%), so it is off by default.
+
+Why a winner-takes-all hinge for several hypotheses (``PlanningPolicy(hypotheses=K)``). What the
+one-plan planner still fails (1-3% of held-out plans, ``docs/results/planner.md``) is mostly a
+route through an obstacle that small moves cannot repair, and its samples share that route (the
+best of 32 samples barely helps). With K plans per start, each start's loss is that of its best
+hypothesis (plus ``others_weight`` times their mean, so no hypothesis is left untrained): a start
+one hypothesis already satisfies pulls on none, so the others are free to learn the routes it
+misses (multiple-choice learning; Guzman-Rivera et al. 2012, the relaxed form of Rupprecht et al.
+2017). The deployed plan is the hypothesis with the highest exact phi.
 """
 
 from __future__ import annotations
@@ -32,9 +41,11 @@ from dscrl.planner.policy import segment_points
 
 def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_index: torch.Tensor,
                    x0: torch.Tensor, temperature: float, margin: float = 0.03, max_grad_norm: float = 1.0,
-                   avoid_weight: float = 0.0, avoid_margin: float | None = None, avoid_segments: int = 0):
+                   avoid_weight: float = 0.0, avoid_margin: float | None = None, avoid_segments: int = 0,
+                   others_weight: float = 0.05):
     """One step on ``mean(relu(margin - phi_sound(tau))) + avoid_weight * mean_{b,t} relu(avoid_margin - avoid(g_t))``;
-    returns ``(loss, rho)`` (``rho`` detached).
+    returns ``(loss, rho)`` (``rho`` detached). With a multi-hypothesis planner each start's term
+    is ``min_k L_k + others_weight * mean_k L_k`` over its K plans, and ``rho`` is the best of them.
 
     Args:
         planner: a :class:`~dscrl.planner.PlanningPolicy`.
@@ -52,23 +63,38 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
             where the plan's clearance is off by a few centimetres.
         avoid_segments: the hinge also at this many evenly spaced points inside every segment
             (0: at the subgoals only).
+        others_weight: with ``planner.hypotheses > 1``, the weight of the mean over all hypotheses
+            beside the winner's term (the relaxed winner-takes-all).
     """
     avoid_margin = margin if avoid_margin is None else float(avoid_margin)
     starts_per_map = x0.shape[0] // map_index.shape[0]
     if starts_per_map * map_index.shape[0] != x0.shape[0]:
         raise ValueError(f"x0 holds {x0.shape[0]} starts, not a multiple of the {map_index.shape[0]} maps")
     rows = map_index.repeat_interleave(starts_per_map)
-    plans = planner.sample(pool.mask[rows], pool.extent[rows].float(), x0, embedding=embedding[map_index],
-                           sdf=pool.sdf[map_index])
+    k = getattr(planner, "hypotheses", 1)
+    if k > 1:
+        loc, scale = planner.hypothesis_params(pool.mask[rows], pool.extent[rows].float(), x0,
+                                               embedding=embedding[map_index], sdf=pool.sdf[map_index])
+        pre_tanh = loc + scale * torch.randn_like(loc)                               # [B, K, T, 2]
+        plans = planner.plan_from_pretanh(x0.repeat_interleave(k, 0), pre_tanh.flatten(0, 1))
+        rows = rows.repeat_interleave(k)                                             # row b K + h: start b
+    else:
+        plans = planner.sample(pool.mask[rows], pool.extent[rows].float(), x0, embedding=embedding[map_index],
+                               sdf=pool.sdf[map_index])["plan"]
     sdf = pool.sdf_at(rows)
-    rho = task.robustness(plans["plan"], sdf, semantics="sound", temperature=temperature)
-    loss = torch.relu(margin - rho).mean()
+    rho = task.robustness(plans, sdf, semantics="sound", temperature=temperature)
+    per_plan = torch.relu(margin - rho)
     if avoid_weight:
         avoid = task.avoid_predicate(sdf)
-        clearance = avoid(plans["plan"])[:, 1:]  # [B, T]: SDF minus the robot radius; g_0 = x0 is fixed
+        clearance = avoid(plans)[:, 1:]  # [B, T]: SDF minus the robot radius; g_0 = x0 is fixed
         if avoid_segments:
-            clearance = torch.cat([clearance, avoid(segment_points(plans["plan"], avoid_segments))], dim=1)
-        loss = loss + avoid_weight * torch.relu(avoid_margin - clearance).mean()
+            clearance = torch.cat([clearance, avoid(segment_points(plans, avoid_segments))], dim=1)
+        per_plan = per_plan + avoid_weight * torch.relu(avoid_margin - clearance).mean(dim=1)
+    if k > 1:  # each start's best hypothesis, and a little of all of them
+        per_plan, rho = per_plan.view(-1, k), rho.view(-1, k).amax(dim=1)
+        loss = (per_plan.min(dim=1).values + others_weight * per_plan.mean(dim=1)).mean()
+    else:
+        loss = per_plan.mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(planner.decoder_parameters(), max_grad_norm)

@@ -192,6 +192,19 @@ class PlanningPolicy(TensorDictModuleBase):
         exploration_scale: a fixed scale of the Normal in place of the learnt one (``None``: learnt);
             an attribute too, so a policy-gradient phase can set the spread of its samples (the
             head's scale output then gets no gradient).
+        hypotheses: K, plans the decoder proposes per start in one pass (default 1). With K > 1 each
+            hypothesis adds its own learned query offsets to the per-step queries, the K plans are
+            decoded side by side (the map's keys and values are shared), and the one with the
+            highest ``hypothesis_score`` is the policy's plan: its ``loc`` and ``scale`` are what
+            every mode (deterministic, sampled, :meth:`evaluate`) reads. The deterministic mode
+            scores the projected plans. Trained by :func:`dscrl.planner.phi_training.phi_hinge_step`
+            with a winner-takes-all hinge (:meth:`hypothesis_params`), so the K plans learn to
+            cover each other's failures (a route round the other side of an obstacle) instead of
+            all failing together, as the samples of one Normal do.
+        hypothesis_score: with ``hypotheses > 1``, ``(plan [R, T+1, 2], field) -> [R]`` where
+            ``field`` is the rows' :class:`~dscrl.maps.SignedDistanceField`; the task's exact
+            robustness, :func:`dscrl.planner.exact_phi_score`, makes a chosen plan with a positive
+            score a verified one. An attribute, so it can be set after loading weights.
         freeze_encoder: keep the encoder frozen (the paper's setting); ``False`` fine-tunes it.
         same_map: ``None`` detects when all rows share one map (then the map is encoded once and
             its tokens broadcast); ``True`` asserts it without checking; ``False`` never shares.
@@ -227,7 +240,7 @@ class PlanningPolicy(TensorDictModuleBase):
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
                  clearance_iterations: int = 32, clear_segments: bool | int = False,
                  preferred_clearance: float | None = None, project_samples: bool = False,
-                 exploration_scale: float | None = None):
+                 exploration_scale: float | None = None, hypotheses: int = 1, hypothesis_score=None):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -298,6 +311,16 @@ class PlanningPolicy(TensorDictModuleBase):
         self.hparams["preferred_clearance"] = self.preferred_clearance
         self.hparams["min_clearance"] = self.min_clearance
         self.hparams["clearance_iterations"] = self.clearance_iterations
+        if int(hypotheses) != hypotheses or hypotheses < 1:
+            raise ValueError(f"hypotheses must be an integer >= 1, got {hypotheses!r}")
+        if hypothesis_score is not None and not callable(hypothesis_score):
+            raise TypeError(f"hypothesis_score must be callable (plan, field) -> [R], got {type(hypothesis_score)}")
+        self.hypotheses = int(hypotheses)
+        self.hypothesis_score = hypothesis_score
+        self.hparams["hypotheses"] = self.hypotheses
+        if self.hypotheses > 1:
+            # unit scale, like the step queries: the hypotheses must differ from the first step on
+            self.hypothesis_queries = nn.Parameter(torch.randn(1, self.hypotheses, self.num_queries, d_model))
         if self.refine:
             # Refinement pass: each query probes the map at the subgoals of the first pass (a learned
             # projection of the frozen features + the map's clearance and its slope, see _probe)
@@ -354,7 +377,8 @@ class PlanningPolicy(TensorDictModuleBase):
     def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
                             embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
                             project: bool = False):
-        """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]``.
+        """``(loc, scale)`` of the pre-tanh deviations, each ``[B, T, 2]`` (with ``hypotheses > 1``,
+        those of the hypothesis ``hypothesis_score`` ranks first, its projected plan when ``project``).
 
         ``embedding`` (optional, frozen encoder only): ``[M, N, C]`` for M maps with B a multiple
         of M, rows grouped map-major (row b on map ``b // (B / M)``); each map's keys and values
@@ -364,10 +388,23 @@ class PlanningPolicy(TensorDictModuleBase):
         ``("map", "sdf")``, read by the refinement probe; when absent it is computed from the mask
         (an exact distance transform, :func:`dscrl.maps.sdf.signed_distance_grid`).
         """
+        loc, scale, maps = self.hypothesis_params(mask, extent, x0, embedding, sdf, project, _with_maps=True)
+        if self.hypotheses == 1:
+            return loc[:, 0], scale[:, 0]
+        rows = torch.arange(x0.shape[0], device=x0.device)
+        best = self.choose_hypothesis(x0, loc, *maps) if x0.shape[0] else rows
+        return loc[rows, best], scale[rows, best]
+
+    def hypothesis_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
+                          embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
+                          project: bool = False, _with_maps: bool = False):
+        """``(loc, scale)`` of every hypothesis, each ``[B, K, T, 2]`` (K = :attr:`hypotheses`; the
+        arguments are :meth:`distribution_params`'): what a winner-takes-all loss reads."""
         self._check_inputs(mask, extent, x0)
+        k = self.hypotheses
         if x0.shape[0] == 0:  # a collector's reset may plan for no robot at all
-            empty = x0.new_zeros(0, self.horizon, 2)
-            return empty, empty + self.min_scale
+            empty = x0.new_zeros(0, k, self.horizon, 2)
+            return (empty, empty + self.min_scale, (None, None, None)) if _with_maps else (empty, empty + self.min_scale)
         if embedding is None or not self.encoder.frozen:
             embedding = self.encode_maps(mask, extent)
         if x0.shape[0] % embedding.shape[0]:
@@ -377,28 +414,59 @@ class PlanningPolicy(TensorDictModuleBase):
         lo, hi = extent[:, :2], extent[:, 2:]
         x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
         x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
+        # K hypotheses of a start are K consecutive rows, so rows stay grouped map-major
+        x0_rows, lo_rows, hi_rows = x0, lo, hi
+        if k > 1:
+            x = (x.unsqueeze(1) + self.hypothesis_queries).flatten(0, 1)              # [B K, Q, d]
+            x0_rows, lo_rows, hi_rows = (t.repeat_interleave(k, 0) for t in (x0, lo, hi))
         for layer in self.layers:
             x = layer(x, memory)
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
         out = self.head(self.norm_out(x)).view(b, steps, 4)[:, : self.horizon]
         project = project and self.min_clearance is not None
-        if self.refine or project:
-            field = _field_and_slope(self._map_sdf(mask, extent, sdf, embedding.shape[0]), b, lo, hi)
+        map_sdf = field = None
+        if self.refine or project or k > 1:
+            map_sdf = self._map_sdf(mask, extent, sdf, embedding.shape[0])
+            field = _field_and_slope(map_sdf, x0.shape[0], lo, hi)
         if self.refine:
             # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
-            first_plan = self.plan_from_pretanh(x0, out[..., :2].contiguous()).detach()
-            probe = self._probe(embedding, field, first_plan[:, 1:], lo, hi)   # [B, T, P + 3]
+            first_plan = self.plan_from_pretanh(x0_rows, out[..., :2].contiguous()).detach()
+            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [B K, T, P + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
                 x = layer(x, memory)
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
-        loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
-        if project:
-            loc = self._project(x0, loc, field, lo, hi)
+        loc, raw_scale = (part.contiguous().view(x0.shape[0], k, self.horizon, 2) for part in out.split(2, dim=-1))
+        if project:  # one hypothesis at a time: B rows on the maps stay separable for the projection
+            loc = torch.stack([self._project(x0, loc[:, h], field, lo, hi) for h in range(k)], dim=1)
         if self.exploration_scale is not None:
-            return loc, torch.full_like(loc, self.exploration_scale)
-        return loc, F.softplus(raw_scale) + self.min_scale
+            scale = torch.full_like(loc, self.exploration_scale)
+        else:
+            scale = F.softplus(raw_scale) + self.min_scale
+        return (loc, scale, (field, map_sdf, extent)) if _with_maps else (loc, scale)
+
+    @torch.no_grad()
+    def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
+                          extent: torch.Tensor) -> torch.Tensor:
+        """``[B]``: the hypothesis of ``loc [B, K, T, 2]`` whose plan scores highest by
+        ``hypothesis_score`` (the first of equal scores), on the M maps ``map_sdf [M, H, W]`` the
+        rows are grouped on."""
+        if self.hypothesis_score is None:
+            raise ValueError(f"a planner with hypotheses={self.hypotheses} needs hypothesis_score to choose "
+                             "its plan, e.g. PlanningPolicy(..., hypothesis_score=dscrl.planner.exact_phi_score(task))")
+        from dscrl.maps import SignedDistanceField
+
+        b, k = loc.shape[:2]
+        m = map_sdf.shape[0]
+        plans = self.plan_from_pretanh(x0.repeat_interleave(k, 0), loc.flatten(0, 1))
+        maps_extent = extent[torch.arange(m, device=x0.device) * (b // m)]
+        rows_field = SignedDistanceField.from_pool(map_sdf, maps_extent,
+                                                   torch.arange(b * k, device=x0.device) // (b * k // m))
+        score = torch.as_tensor(self.hypothesis_score(plans, rows_field))
+        if score.shape != (b * k,):
+            raise ValueError(f"hypothesis_score must return one score per plan, shape ({b * k},), got {tuple(score.shape)}")
+        return torch.nan_to_num(score.view(b, k).to(loc), nan=-torch.inf).argmax(dim=1)
 
     def project_deployed(self, x0: torch.Tensor, pre_tanh: torch.Tensor, sdf: torch.Tensor,
                          extent: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase, interaction_type
 from dscrl.planner.policy import _DETERMINISTIC, PlanningPolicy, tanh_deviation_log_prob
 from dscrl.planner.policy import segment_points as segment_points_of
 
-__all__ = ["BestOfNPlans", "PlannerWrapper", "plan_score"]
+__all__ = ["BestOfNPlans", "PlannerWrapper", "exact_phi_score", "plan_score"]
 
 
 class PlannerWrapper(TensorDictModuleBase):
@@ -47,10 +47,12 @@ class PlannerWrapper(TensorDictModuleBase):
         return sdf.to(torch.float32)
 
 
-def plan_score(task, segment_points: int = 0):
-    """A ``robustness_fn`` for :class:`BestOfNPlans`: the task's exact phi(tau), and with
-    ``segment_points = K > 0`` the minimum of it and the clearance beyond the robot radius at K
-    evenly spaced points inside every segment.
+def exact_phi_score(task, segment_points: int = 0):
+    """``(plan [R, T+1, 2], field) -> [R]``: the task's exact phi(tau) on the rows'
+    :class:`~dscrl.maps.SignedDistanceField` ``field``, and with ``segment_points = K > 0`` the
+    minimum of it and the clearance beyond the robot radius at K evenly spaced points inside every
+    segment. A :class:`PlanningPolicy`'s ``hypothesis_score``; :func:`plan_score` is the same
+    score for plans with their SDF grids.
 
     Why the segments: phi's ``G avoid`` reads the subgoals only, while the robot drives the straight
     segments between them; among plans that all satisfy phi, the one whose segments keep the most
@@ -58,16 +60,27 @@ def plan_score(task, segment_points: int = 0):
     89.4% with K = 8; ``docs/results.md``). The score stays a lower bound of phi, so a kept plan
     with a positive score still satisfies the spec.
     """
-    from dscrl.maps import SignedDistanceField
-
     if int(segment_points) != segment_points or segment_points < 0:
         raise ValueError(f"segment_points must be an integer >= 0, got {segment_points!r}")
-    def score(plan: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
-        field = SignedDistanceField.from_field(sdf, extent)
+
+    def score(plan: torch.Tensor, field) -> torch.Tensor:
         rho = task.robustness(plan, field, semantics="exact")
         if not segment_points:
             return rho
         return torch.minimum(rho, segment_clearance(task, plan, field, int(segment_points)))
+
+    return score
+
+
+def plan_score(task, segment_points: int = 0):
+    """A ``robustness_fn`` for :class:`BestOfNPlans`, ``(plan, sdf [R, H, W], extent [R, 4]) -> [R]``:
+    :func:`exact_phi_score` on the plans' SDF grids."""
+    from dscrl.maps import SignedDistanceField
+
+    on_field = exact_phi_score(task, segment_points)
+
+    def score(plan: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+        return on_field(plan, SignedDistanceField.from_field(sdf, extent))
 
     return score
 
