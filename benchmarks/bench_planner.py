@@ -84,6 +84,11 @@ def main():
     parser.add_argument("--checkpoint", default="", help="a trained planner_best.pt (examples/train_planner_stl.py): "
                         "also time it as deployed, with and without the projection, on its task's maps")
     parser.add_argument("--task", default="sequence", help="the checkpoint's task (its horizon and region layout)")
+    parser.add_argument("--hypotheses", type=int, default=1,
+                        help="K plans per start in the sweep, the one with the highest exact phi of --task kept "
+                             "(PlanningPolicy(hypotheses=K)); a --checkpoint's own K is read from its weights")
+    parser.add_argument("--projection-only", action="store_true",
+                        help="time the checkpoint without and with the 0.12 m projection only (not the wrappers)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with warnings.catch_warnings():
@@ -106,7 +111,8 @@ def main():
         projection = {"min_clearance": args.min_clearance} if args.min_clearance > 0 else {}
         if projection and args.clearance_iterations:
             projection["clearance_iterations"] = args.clearance_iterations
-        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection).eval()
+        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection,
+                                 **hypotheses_of(args.hypotheses, args.task, T)).eval()
         with torch.inference_mode():
             with torch_threads(args.latency_threads):
                 lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
@@ -122,6 +128,17 @@ def main():
           f"(target >= 10,000); load average now {os.getloadavg()[0]:.2f}")
     if args.checkpoint:
         deployed(args, encoder)
+
+
+def hypotheses_of(k, task_name, horizon=None):
+    """``PlanningPolicy`` arguments for K hypotheses chosen by the task's exact phi (none for K = 1)."""
+    if k <= 1:
+        return {}
+    from dscrl.planner import exact_phi_score
+    from dscrl.tasks import make_task
+
+    return {"hypotheses": k, "hypothesis_score": exact_phi_score(make_task(task_name, **(
+        {"horizon": horizon} if horizon else {})))}
 
 
 def deployed(args, encoder):
@@ -142,7 +159,9 @@ def deployed(args, encoder):
                                  generator=torch.Generator().manual_seed(0))
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
-    print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}):")
+    multi = hypotheses_of(state["hypothesis_queries"].shape[1] if "hypothesis_queries" in state else 1, args.task)
+    print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}"
+          f"{', %d hypotheses' % multi['hypotheses'] if multi else ''}):")
     figures = {}
     radius = task.robot_radius
     variants = (("without projection", {}),
@@ -150,7 +169,7 @@ def deployed(args, encoder):
                 ("0.205 m preferred, K = 3", {"min_clearance": radius + 0.015, "clear_segments": 3,
                                               "preferred_clearance": radius + 0.1}))
     for label, projection in variants:
-        planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, **projection).eval()
+        planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, **projection, **multi).eval()
         planner.load_state_dict(state)
         with torch.inference_mode():
             with torch_threads(args.latency_threads):
@@ -160,13 +179,17 @@ def deployed(args, encoder):
         figures[label] = (statistics.median(per_map), max(per_map), one)
         print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
               f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")
+        if args.projection_only and len(figures) == 2:
+            break
+    if args.projection_only:
+        return
     # the best of 8 plans (`--plan-candidates 8`): the 0.12 m, K = 3 projection on every candidate,
     # scored by plan_score with 8 points per segment
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, min_clearance=radius + 0.015,
-                             clear_segments=3).eval()
+                             clear_segments=3, **multi).eval()
     planner.load_state_dict(state)
     best = BestOfNPlans(planner, plan_score(task, 8), candidates=8, generator=torch.Generator().manual_seed(0))
 

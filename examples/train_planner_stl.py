@@ -53,6 +53,8 @@ class Config:
     hypotheses: int = 1                  # > 1: K plans per start from one decoder pass, trained winner-takes-all,
                                          # the one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))
     others_weight: float = 0.05          # ... with this weight on the mean over all K beside the winner's hinge
+    hypothesis_split: str = "queries"    # ... K rows through the whole decoder ("queries"), or one pass whose
+                                         # last head emits K plans ("heads": the cost of one plan)
     init_scale: float = 0.1              # initial std of the pre-tanh deviations
     plan_clearance: float = 0.015        # metres beyond the robot radius every deterministic subgoal keeps
                                          # (PlanningPolicy's min_clearance; < 0: off) ...
@@ -240,6 +242,7 @@ def main(cfg: Config) -> dict:
                              min_clearance=(clearance + cfg.avoid_inflation + cfg.plan_clearance
                                             if cfg.plan_clearance >= 0 else None),
                              clear_segments=cfg.plan_segments, hypotheses=cfg.hypotheses,
+                             hypothesis_split=cfg.hypothesis_split,
                              hypothesis_score=exact_phi_score(train_task))
     if cfg.init_from:
         planner.load_state_dict(torch.load(cfg.init_from, weights_only=True))

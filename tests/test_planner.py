@@ -555,11 +555,15 @@ def end_closeness(goal):
     return lambda plan, field: -(plan[:, -1] - goal).norm(dim=-1)
 
 
-def test_hypotheses_propose_k_plans_and_the_policy_keeps_the_best_scored(encoder):
+@pytest.mark.parametrize("split, refine", [("queries", True), ("heads", True), ("heads", False)])
+def test_hypotheses_propose_k_plans_and_the_policy_keeps_the_best_scored(encoder, split, refine):
     goal = torch.tensor([0.8, -0.4])
-    planner = make_planner(encoder, 8, hypotheses=3, hypothesis_score=end_closeness(goal), init_scale=0.3)
+    planner = make_planner(encoder, 8, hypotheses=3, hypothesis_score=end_closeness(goal), init_scale=0.3,
+                           hypothesis_split=split, refine=refine)
     with torch.no_grad():  # let the hypotheses' plans differ visibly
         planner.head.weight.normal_(0, 0.5)
+        if refine:
+            planner.refine_head.weight.normal_(0, 0.5)
     td = batch(5)
     loc, scale = planner.hypothesis_params(td["map", "mask"], td["map", "extent"], td["x0"])
     assert loc.shape == scale.shape == (5, 3, 8, 2)
@@ -580,18 +584,20 @@ def test_hypotheses_propose_k_plans_and_the_policy_keeps_the_best_scored(encoder
         sampled["plan_pretanh"], loc[torch.arange(5), best], scale[torch.arange(5), best], planner.delta_g))
 
 
-def test_hypotheses_on_several_maps_match_one_map_at_a_time_and_survive_a_round_trip(encoder, tmp_path):
+@pytest.mark.parametrize("split", ["queries", "heads"])
+def test_hypotheses_on_several_maps_match_one_map_at_a_time_and_survive_a_round_trip(encoder, tmp_path, split):
     goal = torch.tensor([-0.5, 0.5])
-    planner = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal))
+    planner = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split)
     with torch.no_grad():
         planner.head.weight.normal_(0, 0.5)
+        planner.refine_head.weight.normal_(0, 0.5)
     td = batch(4)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         together = planner(td.clone())["plan"]
         alone = torch.cat([planner(td[i:i + 1].clone())["plan"] for i in range(4)])
         torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
         torch.save(planner.state_dict(), tmp_path / "planner.pt")
-        other = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal))
+        other = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split)
         other.load_state_dict(torch.load(tmp_path / "planner.pt", weights_only=True))
         torch.testing.assert_close(other(td.clone())["plan"], together, rtol=0, atol=0)
     assert planner.hparams["hypotheses"] == 4
@@ -600,6 +606,8 @@ def test_hypotheses_on_several_maps_match_one_map_at_a_time_and_survive_a_round_
 def test_hypotheses_need_a_score_and_a_valid_count(encoder):
     with pytest.raises(ValueError, match="hypotheses must be an integer >= 1"):
         make_planner(encoder, 6, hypotheses=0)
+    with pytest.raises(ValueError, match='hypothesis_split must be "queries" or "heads"'):
+        make_planner(encoder, 6, hypotheses=2, hypothesis_split="layers")
     with pytest.raises(TypeError, match="hypothesis_score must be callable"):
         make_planner(encoder, 6, hypotheses=2, hypothesis_score="phi")
     planner = make_planner(encoder, 6, hypotheses=2)

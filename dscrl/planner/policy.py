@@ -201,6 +201,11 @@ class PlanningPolicy(TensorDictModuleBase):
             with a winner-takes-all hinge (:meth:`hypothesis_params`), so the K plans learn to
             cover each other's failures (a route round the other side of an obstacle) instead of
             all failing together, as the samples of one Normal do.
+        hypothesis_split: where the K hypotheses part. ``"queries"`` (default): each has its own
+            query offsets and the whole decoder runs on K rows per start (K times the decoder's
+            cost). ``"heads"``: one decoder pass per start (one first plan, one probe), and the last
+            head (the refinement's, or the first pass's without refinement) emits K sets of
+            deviations - the decoder's cost of one plan, less room for the K plans to differ.
         hypothesis_score: with ``hypotheses > 1``, ``(plan [R, T+1, 2], field) -> [R]`` where
             ``field`` is the rows' :class:`~dscrl.maps.SignedDistanceField`; the task's exact
             robustness, :func:`dscrl.planner.exact_phi_score`, makes a chosen plan with a positive
@@ -240,7 +245,8 @@ class PlanningPolicy(TensorDictModuleBase):
                  refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
                  clearance_iterations: int = 32, clear_segments: bool | int = False,
                  preferred_clearance: float | None = None, project_samples: bool = False,
-                 exploration_scale: float | None = None, hypotheses: int = 1, hypothesis_score=None):
+                 exploration_scale: float | None = None, hypotheses: int = 1, hypothesis_score=None,
+                 hypothesis_split: str = "queries"):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
@@ -315,10 +321,18 @@ class PlanningPolicy(TensorDictModuleBase):
             raise ValueError(f"hypotheses must be an integer >= 1, got {hypotheses!r}")
         if hypothesis_score is not None and not callable(hypothesis_score):
             raise TypeError(f"hypothesis_score must be callable (plan, field) -> [R], got {type(hypothesis_score)}")
+        if hypothesis_split not in ("queries", "heads"):
+            raise ValueError(f'hypothesis_split must be "queries" or "heads", got {hypothesis_split!r}')
         self.hypotheses = int(hypotheses)
         self.hypothesis_score = hypothesis_score
+        self.hypothesis_split = hypothesis_split
         self.hparams["hypotheses"] = self.hypotheses
-        if self.hypotheses > 1:
+        self.hparams["hypothesis_split"] = hypothesis_split
+        # "heads": the last head emits K sets of (loc, scale); "queries": K rows through the decoder
+        head_sets = self.hypotheses if hypothesis_split == "heads" else 1
+        if head_sets > 1 and not self.refine:
+            self.head = nn.Linear(d_model, 4 * self.steps_per_query * head_sets)
+        if self.hypotheses > 1 and hypothesis_split == "queries":
             # unit scale, like the step queries: the hypotheses must differ from the first step on
             self.hypothesis_queries = nn.Parameter(torch.randn(1, self.hypotheses, self.num_queries, d_model))
         if self.refine:
@@ -334,14 +348,14 @@ class PlanningPolicy(TensorDictModuleBase):
             self.refine_layers = nn.ModuleList(_DecoderLayer(d_model, nhead, dim_feedforward)
                                                for _ in range(num_layers))
             self.refine_norm = nn.LayerNorm(d_model)
-            self.refine_head = nn.Linear(d_model, 4 * self.steps_per_query)
+            self.refine_head = nn.Linear(d_model, 4 * self.steps_per_query * head_sets)
             nn.init.zeros_(self.refine_head.weight)  # starts as the identity on the first pass
             nn.init.zeros_(self.refine_head.bias)
         # Start near "stay put, explore a lot": loc ~ 0, scale ~ init_scale.
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
         with torch.no_grad():
-            self.head.bias.view(self.steps_per_query, 4)[:, 2:] = math.log(math.expm1(init_scale - min_scale))
+            self.head.bias.view(-1, 4)[:, 2:] = math.log(math.expm1(init_scale - min_scale))
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -416,13 +430,14 @@ class PlanningPolicy(TensorDictModuleBase):
         x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
         # K hypotheses of a start are K consecutive rows, so rows stay grouped map-major
         x0_rows, lo_rows, hi_rows = x0, lo, hi
-        if k > 1:
+        if k > 1 and self.hypothesis_split == "queries":
             x = (x.unsqueeze(1) + self.hypothesis_queries).flatten(0, 1)              # [B K, Q, d]
             x0_rows, lo_rows, hi_rows = (t.repeat_interleave(k, 0) for t in (x0, lo, hi))
         for layer in self.layers:
             x = layer(x, memory)
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
-        out = self.head(self.norm_out(x)).view(b, steps, 4)[:, : self.horizon]
+        # [rows, T, sets, 4]: one set of (loc, raw scale) per step, K sets from a "heads" split's last head
+        out = self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
         project = project and self.min_clearance is not None
         map_sdf = field = None
         if self.refine or project or k > 1:
@@ -430,14 +445,15 @@ class PlanningPolicy(TensorDictModuleBase):
             field = _field_and_slope(map_sdf, x0.shape[0], lo, hi)
         if self.refine:
             # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
-            first_plan = self.plan_from_pretanh(x0_rows, out[..., :2].contiguous()).detach()
-            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [B K, T, P + 3]
+            first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
+            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
                 x = layer(x, memory)
-            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, 4)[:, : self.horizon]
-        loc, raw_scale = (part.contiguous().view(x0.shape[0], k, self.horizon, 2) for part in out.split(2, dim=-1))
+            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        out = out.transpose(1, 2).reshape(x0.shape[0], k, self.horizon, 4)
+        loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         if project:  # one hypothesis at a time: B rows on the maps stay separable for the projection
             loc = torch.stack([self._project(x0, loc[:, h], field, lo, hi) for h in range(k)], dim=1)
         if self.exploration_scale is not None:
