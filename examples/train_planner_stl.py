@@ -143,9 +143,10 @@ def satisfaction(planner, task, pool, embedding, chunk=250):
 
 @torch.no_grad()
 def hypothesis_satisfaction(planner, task, pool, embedding, chunk=250):
-    """Exact phi(tau) > 0 of each hypothesis' own deterministic plan, ``[N, K]`` bool, and the
-    hypothesis the planner keeps per map ``[N]``: how much the choice among K adds to any one plan."""
-    held, kept = [], []
+    """Exact phi(tau) > 0 of each hypothesis' own deterministic plan, ``[N, K]`` bool, the
+    hypothesis the planner keeps per map ``[N]`` (how much the choice among K adds to any one
+    plan), and the plans ``[N, K, T+1, 2]``."""
+    held, kept, every = [], [], []
     for lo in range(0, len(pool.mask), chunk):
         idx = torch.arange(lo, min(lo + chunk, len(pool.mask)))
         x0, extent = pool.starts[idx].float(), pool.extent[idx].float()
@@ -155,28 +156,39 @@ def hypothesis_satisfaction(planner, task, pool, embedding, chunk=250):
         plans = planner.plan_from_pretanh(x0.repeat_interleave(k, 0), loc.flatten(0, 1))
         held.append(task.robustness(plans, pool.sdf_at(idx.repeat_interleave(k)), semantics="exact").view(-1, k) > 0)
         kept.append(planner.choose_hypothesis(x0, loc, *maps))
-    return torch.cat(held), torch.cat(kept)
+        every.append(plans.view(len(idx), k, *plans.shape[1:]))
+    return torch.cat(held), torch.cat(kept), torch.cat(every)
 
 
-def plot_plans(path, task, pool, plans, rho, n=8):
-    n = min(n, len(pool.mask))
+def plot_plans(path, task, pool, plans, rho, n=8, maps=None, hypotheses=None, held=None):
+    """The kept plan of ``n`` held-out maps (``maps``: which; default the first), green where phi > 0;
+    with ``hypotheses [N, K, T+1, 2]`` and ``held [N, K]`` also every hypothesis, thin (dashed
+    where it violates phi)."""
+    maps = list(range(min(n, len(pool.mask)))) if maps is None else list(maps)[:n]
+    n = len(maps)
     cols = 4
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(3.2 * cols, 3.2 * math.ceil(n / cols)))
-    for k, ax in enumerate(axes.flat):
-        if k >= n:  # a grid cell with no map left to show
+    for cell, ax in enumerate(axes.flat):
+        if cell >= n:  # a grid cell with no map left to show
             ax.axis("off")
             continue
+        k = maps[cell]
         xmin, ymin, xmax, ymax = pool.extent[k].tolist()
         ax.imshow(pool.mask[k].numpy(), extent=(xmin, xmax, ymin, ymax), origin="upper", cmap="Greys")
         for region in task.regions:
             ax.add_patch(plt.Circle(region.center, region.radius, color="tab:blue", alpha=0.35))
             ax.text(*region.center, region.name, ha="center", va="center", fontsize=8)
+        for h in range(0 if hypotheses is None else hypotheses.shape[1]):
+            q = hypotheses[k, h].numpy()
+            ax.plot(q[:, 0], q[:, 1], "-" if held[k, h] else "--", color="tab:gray", lw=0.7, alpha=0.8)
         p = plans[k].numpy()
         ax.plot(p[:, 0], p[:, 1], ".-", color="tab:red" if rho[k] <= 0 else "tab:green", ms=3, lw=1)
         ax.plot(p[0, 0], p[0, 1], "k^", ms=6)
         ax.set_title(f"map {k}: phi = {rho[k]:+.3f}", fontsize=9)
         ax.set_xlim(xmin, xmax), ax.set_ylim(ymin, ymax), ax.set_xticks([]), ax.set_yticks([])
-    fig.suptitle(f"{task.name}: deterministic plans on held-out maps (green: phi > 0)")
+    fig.suptitle(f"{task.name}: deterministic plans on held-out maps (green: phi > 0)" + (
+        "" if hypotheses is None else f"\nthe kept one of {hypotheses.shape[1]} hypotheses (grey; dashed: phi <= 0), "
+                                      "maps where one of them fails (if any)"))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -338,7 +350,7 @@ def main(cfg: Config) -> dict:
                                       task, test_pool, embed["test"])
         t_refined = time.perf_counter() - t_refined
     if cfg.hypotheses > 1:
-        held, kept = hypothesis_satisfaction(planner, task, test_pool, embed["test"])
+        held, kept, every = hypothesis_satisfaction(planner, task, test_pool, embed["test"])
     worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "hypotheses": cfg.hypotheses, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
@@ -362,6 +374,9 @@ def main(cfg: Config) -> dict:
               "load_avg_1min": os.getloadavg()[0]}
     logger.log_scalar("test_satisfaction", result["test_satisfaction"], step)
     plot_plans(out / "plans.png", task, test_pool, plans, rho)
+    if cfg.hypotheses > 1:
+        plot_plans(out / "hypotheses.png", task, test_pool, plans, rho, maps=(~held.all(1)).nonzero().flatten().tolist() or None,
+                   hypotheses=every, held=held)
     plot_learning_curve(out, f"planner-only training on phi: {cfg.task}, {cfg.preset}")
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))

@@ -587,17 +587,22 @@ def test_hypotheses_propose_k_plans_and_the_policy_keeps_the_best_scored(encoder
 @pytest.mark.parametrize("split", ["queries", "heads"])
 def test_hypotheses_on_several_maps_match_one_map_at_a_time_and_survive_a_round_trip(encoder, tmp_path, split):
     goal = torch.tensor([-0.5, 0.5])
-    planner = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split)
+    planner = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split,
+                           min_clearance=0.12)
     with torch.no_grad():
         planner.head.weight.normal_(0, 0.5)
         planner.refine_head.weight.normal_(0, 0.5)
     td = batch(4)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
+        # several maps project one hypothesis at a time, one map all K plans at once: the same plans
         together = planner(td.clone())["plan"]
         alone = torch.cat([planner(td[i:i + 1].clone())["plan"] for i in range(4)])
         torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
+        assert planner.hypothesis_params(td["map", "mask"], td["map", "extent"], td["x0"], project=True)[0].ne(
+            planner.hypothesis_params(td["map", "mask"], td["map", "extent"], td["x0"])[0]).any()  # it projected
         torch.save(planner.state_dict(), tmp_path / "planner.pt")
-        other = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split)
+        other = make_planner(encoder, 6, hypotheses=4, hypothesis_score=end_closeness(goal), hypothesis_split=split,
+                             min_clearance=0.12)
         other.load_state_dict(torch.load(tmp_path / "planner.pt", weights_only=True))
         torch.testing.assert_close(other(td.clone())["plan"], together, rtol=0, atol=0)
     assert planner.hparams["hypotheses"] == 4

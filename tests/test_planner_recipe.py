@@ -86,5 +86,6 @@ def test_planner_recipe_trains_several_hypotheses_and_keeps_the_one_with_the_bes
     assert result["test_satisfaction"] == pytest.approx(result["test_satisfaction_any_hypothesis"])
     assert result["test_satisfaction"] >= max(result["test_satisfaction_per_hypothesis"]) - 1e-6
     assert sum(result["test_kept_share_per_hypothesis"]) == pytest.approx(1.0)
+    assert (Path(cfg.out_dir) / "hypotheses.png").exists()
     best = torch.load(Path(cfg.out_dir) / "planner_best.pt", weights_only=True)
     assert best["hypothesis_queries"].shape[1] == 3

@@ -454,7 +454,10 @@ class PlanningPolicy(TensorDictModuleBase):
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
         out = out.transpose(1, 2).reshape(x0.shape[0], k, self.horizon, 4)
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
-        if project:  # one hypothesis at a time: B rows on the maps stay separable for the projection
+        if project and (k == 1 or field.shape[0] == 1):  # one map (or K = 1): the K B plans project as one batch
+            starts, lo_k, hi_k = (t if k == 1 else t.repeat_interleave(k, 0) for t in (x0, lo, hi))
+            loc = self._project(starts, loc.flatten(0, 1), field, lo_k, hi_k).view_as(loc)
+        elif project:  # one hypothesis at a time: B rows on M maps stay separable for the projection
             loc = torch.stack([self._project(x0, loc[:, h], field, lo, hi) for h in range(k)], dim=1)
         if self.exploration_scale is not None:
             scale = torch.full_like(loc, self.exploration_scale)
