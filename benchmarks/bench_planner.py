@@ -87,6 +87,8 @@ def main():
     parser.add_argument("--hypotheses", type=int, default=1,
                         help="K plans per start in the sweep, the one with the highest exact phi of --task kept "
                              "(PlanningPolicy(hypotheses=K)); a --checkpoint's own K is read from its weights")
+    parser.add_argument("--hypothesis-split", default="queries", choices=["queries", "heads"],
+                        help="where the sweep's K hypotheses part (PlanningPolicy's hypothesis_split)")
     parser.add_argument("--projection-only", action="store_true",
                         help="time the checkpoint without and with the 0.12 m projection only (not the wrappers)")
     args = parser.parse_args()
@@ -112,7 +114,7 @@ def main():
         if projection and args.clearance_iterations:
             projection["clearance_iterations"] = args.clearance_iterations
         planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection,
-                                 **hypotheses_of(args.hypotheses, args.task, T)).eval()
+                                 **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
         with torch.inference_mode():
             with torch_threads(args.latency_threads):
                 lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
@@ -130,15 +132,25 @@ def main():
         deployed(args, encoder)
 
 
-def hypotheses_of(k, task_name, horizon=None):
+def hypotheses_of(k, task_name, horizon=None, split="queries"):
     """``PlanningPolicy`` arguments for K hypotheses chosen by the task's exact phi (none for K = 1)."""
     if k <= 1:
         return {}
     from dscrl.planner import exact_phi_score
     from dscrl.tasks import make_task
 
-    return {"hypotheses": k, "hypothesis_score": exact_phi_score(make_task(task_name, **(
+    return {"hypotheses": k, "hypothesis_split": split, "hypothesis_score": exact_phi_score(make_task(task_name, **(
         {"horizon": horizon} if horizon else {})))}
+
+
+def hypotheses_in(state):
+    """``(K, split)`` of a PlanningPolicy state_dict: K rows of query offsets ("queries"), or a
+    refinement head K times as wide as the first pass's ("heads")."""
+    if "hypothesis_queries" in state:
+        return state["hypothesis_queries"].shape[1], "queries"
+    if "refine_head.weight" in state:
+        return state["refine_head.weight"].shape[0] // state["head.weight"].shape[0], "heads"
+    return 1, "queries"
 
 
 def deployed(args, encoder):
@@ -159,9 +171,9 @@ def deployed(args, encoder):
                                  generator=torch.Generator().manual_seed(0))
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
-    multi = hypotheses_of(state["hypothesis_queries"].shape[1] if "hypothesis_queries" in state else 1, args.task)
+    multi = hypotheses_of(*hypotheses_in(state)[:1], args.task, None, hypotheses_in(state)[1])
     print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}"
-          f"{', %d hypotheses' % multi['hypotheses'] if multi else ''}):")
+          f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if multi else ''}):")
     figures = {}
     radius = task.robot_radius
     variants = (("without projection", {}),

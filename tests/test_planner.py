@@ -621,3 +621,33 @@ def test_hypotheses_need_a_score_and_a_valid_count(encoder):
     bad = make_planner(encoder, 6, hypotheses=2, hypothesis_score=lambda plan, field: plan[:1, 0, 0])
     with pytest.raises(ValueError, match="one score per plan"):
         bad(batch(2))
+
+
+def test_projected_hypotheses_keep_a_plan_that_scores_above_zero_whenever_one_does(encoder):
+    """Deterministic plans with min_clearance: the hypotheses are projected best-ranked first and a row
+    stops at the first projected plan scoring > 0, so the kept plan scores > 0 exactly where one of the
+    K projected plans does, and elsewhere it is the best of them."""
+    from dscrl.maps import SignedDistanceField
+
+    def clearance_score(plan, field):  # the least clearance of the subgoals beyond 15 cm
+        return field(plan[:, 1:]).amin(dim=-1) - 0.15
+
+    planner = make_planner(encoder, 10, hypotheses=3, hypothesis_score=clearance_score, min_clearance=0.12,
+                           hypothesis_split="heads")
+    with torch.no_grad():
+        planner.head.weight.normal_(0, 0.5)
+        planner.refine_head.weight.normal_(0, 1.0)
+    td = batch(12, seed=3)
+    mask, extent, x0 = td["map", "mask"], td["map", "extent"], td["x0"]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        kept = planner(td.clone())["plan"]
+    every = planner.hypothesis_params(mask, extent, x0, project=True)[0]                       # [12, 3, T, 2]
+    sdf = planner._map_sdf(mask, extent, None, 12)
+    scored = clearance_score(planner.plan_from_pretanh(x0.repeat_interleave(3, 0), every.flatten(0, 1)),
+                             SignedDistanceField.from_field(sdf.repeat_interleave(3, 0), extent.repeat_interleave(3, 0)))
+    scored = scored.view(12, 3)
+    kept_score = clearance_score(kept, SignedDistanceField.from_field(sdf, extent))
+    some = (scored > 0).any(dim=1)
+    assert some.any() and (~some).any()          # the case where a plan is found, and the one where none is
+    assert torch.equal(kept_score > 0, some)
+    torch.testing.assert_close(kept_score[~some], scored[~some].amax(dim=1))

@@ -402,12 +402,12 @@ class PlanningPolicy(TensorDictModuleBase):
         ``("map", "sdf")``, read by the refinement probe; when absent it is computed from the mask
         (an exact distance transform, :func:`dscrl.maps.sdf.signed_distance_grid`).
         """
-        loc, scale, maps = self.hypothesis_params(mask, extent, x0, embedding, sdf, project, _with_maps=True)
-        if self.hypotheses == 1:
+        k = self.hypotheses
+        loc, scale, maps = self.hypothesis_params(mask, extent, x0, embedding, sdf, project and k == 1, _with_maps=True)
+        if k == 1 or x0.shape[0] == 0:
             return loc[:, 0], scale[:, 0]
-        rows = torch.arange(x0.shape[0], device=x0.device)
-        best = self.choose_hypothesis(x0, loc, *maps) if x0.shape[0] else rows
-        return loc[rows, best], scale[rows, best]
+        best, chosen = self.choose_hypothesis(x0, loc, *maps, project=project)
+        return chosen, scale[torch.arange(x0.shape[0], device=x0.device), best]
 
     def hypothesis_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
                           embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
@@ -465,12 +465,19 @@ class PlanningPolicy(TensorDictModuleBase):
             scale = F.softplus(raw_scale) + self.min_scale
         return (loc, scale, (field, map_sdf, extent)) if _with_maps else (loc, scale)
 
-    @torch.no_grad()
     def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
-                          extent: torch.Tensor) -> torch.Tensor:
-        """``[B]``: the hypothesis of ``loc [B, K, T, 2]`` whose plan scores highest by
-        ``hypothesis_score`` (the first of equal scores), on the M maps ``map_sdf [M, H, W]`` the
-        rows are grouped on."""
+                          extent: torch.Tensor, project: bool = False):
+        """``(index [B], loc [B, T, 2])``: the hypothesis of ``loc [B, K, T, 2]`` (unprojected) the
+        policy keeps, and its deviations, on the M maps ``map_sdf [M, H, W]`` (``field``: their
+        :func:`_field_and_slope`) the rows are grouped on.
+
+        Unprojected: the highest ``hypothesis_score`` (the first of equal scores). Projected (the
+        deterministic plan with ``min_clearance``): the hypotheses are projected in the order of
+        their unprojected scores, and a row stops at the first whose projected plan scores above 0
+        (with exact phi, a verified plan); a row where none does keeps its best projected plan. So a
+        plan satisfies phi whenever one of the K projected plans does, and a row pays one projection
+        unless its best-ranked plan fails.
+        """
         if self.hypothesis_score is None:
             raise ValueError(f"a planner with hypotheses={self.hypotheses} needs hypothesis_score to choose "
                              "its plan, e.g. PlanningPolicy(..., hypothesis_score=dscrl.planner.exact_phi_score(task))")
@@ -478,14 +485,42 @@ class PlanningPolicy(TensorDictModuleBase):
 
         b, k = loc.shape[:2]
         m = map_sdf.shape[0]
-        plans = self.plan_from_pretanh(x0.repeat_interleave(k, 0), loc.flatten(0, 1))
+        map_of_row = torch.arange(b, device=x0.device) // (b // m)
         maps_extent = extent[torch.arange(m, device=x0.device) * (b // m)]
-        rows_field = SignedDistanceField.from_pool(map_sdf, maps_extent,
-                                                   torch.arange(b * k, device=x0.device) // (b * k // m))
-        score = torch.as_tensor(self.hypothesis_score(plans, rows_field))
-        if score.shape != (b * k,):
-            raise ValueError(f"hypothesis_score must return one score per plan, shape ({b * k},), got {tuple(score.shape)}")
-        return torch.nan_to_num(score.view(b, k).to(loc), nan=-torch.inf).argmax(dim=1)
+
+        def score(rows, starts, deviations):  # rows: each plan's row of the batch
+            with torch.no_grad():
+                plans = self.plan_from_pretanh(starts, deviations)
+                value = torch.as_tensor(self.hypothesis_score(
+                    plans, SignedDistanceField.from_pool(map_sdf, maps_extent, map_of_row[rows])))
+            if value.shape != (rows.numel(),):
+                raise ValueError(f"hypothesis_score must return one score per plan, shape ({rows.numel()},), "
+                                 f"got {tuple(value.shape)}")
+            return torch.nan_to_num(value.to(loc), nan=-torch.inf)
+
+        every = torch.arange(b, device=x0.device)
+        ranked = score(every.repeat_interleave(k), x0.repeat_interleave(k, 0), loc.flatten(0, 1)).view(b, k)
+        if not (project and self.min_clearance is not None):
+            best = ranked.argmax(dim=1)
+            return best, loc[every, best]
+        order = ranked.argsort(dim=1, descending=True, stable=True)
+        index, chosen = order[:, 0].clone(), loc[every, order[:, 0]].clone()
+        kept_score = torch.full((b,), -torch.inf, dtype=loc.dtype, device=x0.device)
+        done = torch.zeros(b, dtype=torch.bool, device=x0.device)
+        lo, hi = extent[:, :2], extent[:, 2:]
+        for rank in range(k):
+            rows = (~done).nonzero().squeeze(-1)
+            if rows.numel() == 0:
+                break
+            # one field for all rows, or one per row: what keeps the projection's rows separable
+            rows_field = field if m == 1 or (m == b and rows.numel() == b) else field[map_of_row[rows]]
+            h = order[rows, rank]
+            candidate = self._project(x0[rows], loc[rows, h], rows_field, lo[rows], hi[rows])
+            value = score(rows, x0[rows], candidate)
+            better = value > kept_score[rows]
+            chosen[rows[better]], kept_score[rows[better]], index[rows[better]] = candidate[better], value[better], h[better]
+            done[rows[value > 0]] = True
+        return index, chosen
 
     def project_deployed(self, x0: torch.Tensor, pre_tanh: torch.Tensor, sdf: torch.Tensor,
                          extent: torch.Tensor) -> torch.Tensor:
