@@ -75,11 +75,12 @@ def test_planner_recipe_starts_from_given_weights_and_trains_on_grown_obstacles(
         recipe.main(bad)
 
 
-def test_planner_recipe_trains_several_hypotheses_and_keeps_the_one_with_the_best_phi(tmp_path):
+@pytest.mark.parametrize("split", ["queries", "heads"])
+def test_planner_recipe_trains_several_hypotheses_and_keeps_the_one_with_the_best_phi(tmp_path, split):
     recipe = _recipe()
     cfg = recipe.Config(task="branch", train_maps=6, val_maps=4, test_maps=5, maps_per_batch=3, starts_per_map=2,
                         max_steps=2, eval_every=2, threads=1, test_refine_steps=0, hypotheses=3,
-                        out_dir=str(tmp_path / "run"), pool_cache=str(tmp_path / "pools"))
+                        hypothesis_split=split, out_dir=str(tmp_path / "run"), pool_cache=str(tmp_path / "pools"))
     result = recipe.main(cfg)
     assert result["hypotheses"] == 3 and result["steps"] == 2
     # the kept plan satisfies phi wherever one of the hypotheses does, and no more often
@@ -88,4 +89,7 @@ def test_planner_recipe_trains_several_hypotheses_and_keeps_the_one_with_the_bes
     assert sum(result["test_kept_share_per_hypothesis"]) == pytest.approx(1.0)
     assert (Path(cfg.out_dir) / "hypotheses.png").exists()
     best = torch.load(Path(cfg.out_dir) / "planner_best.pt", weights_only=True)
-    assert best["hypothesis_queries"].shape[1] == 3
+    if split == "queries":  # K rows of query offsets; "heads": a refinement head three times as wide
+        assert best["hypothesis_queries"].shape[1] == 3
+    else:
+        assert "hypothesis_queries" not in best and best["refine_head.weight"].shape[0] == 3 * best["head.weight"].shape[0]

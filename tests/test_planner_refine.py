@@ -143,3 +143,25 @@ def test_a_segment_that_clips_a_corner_is_pushed_clear_only_when_segments_are_as
     assert not alone["plan_refined"].any()  # phi alone is past its margin: left as it is
     assert segments["plan_refined"].all()
     assert float(inside_seg) > float(inside) + 0.01 and float(phi_seg) >= 0.03 - 1e-6
+
+
+def test_a_planner_with_several_hypotheses_is_refined_and_searched_like_one_plan():
+    from dscrl.planner import exact_phi_score
+
+    torch.manual_seed(0)
+    policy = PlanningPolicy(horizon=12, delta_g=0.2, encoder=MapEncoder(resolution=64, token_grid=4), d_model=16,
+                            nhead=2, init_scale=0.3, min_clearance=TASK.robot_radius + 0.015, hypotheses=3,
+                            hypothesis_split="heads", hypothesis_score=exact_phi_score(TASK))
+    with torch.no_grad():
+        policy.refine_head.weight.normal_(0, 0.5)
+    td = batch(4)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        plain = policy(td.clone())
+        best = BestOfNPlans(policy, plan_score(TASK), candidates=4, generator=torch.Generator().manual_seed(0))(td.clone())
+        alone = BestOfNPlans(policy, plan_score(TASK), candidates=1)(td.clone())
+        refined = RefinedPlans(policy, TASK, steps=20)(td.clone())
+    torch.testing.assert_close(alone["plan"], plain["plan"])         # one candidate: the planner's own plan
+    rho = exact_phi(plain["plan"], td)
+    assert (exact_phi(best["plan"], td) >= rho - 1e-6).all()     # candidate 0 is the kept hypothesis's plan
+    assert (exact_phi(refined["plan"], td) >= rho - 1e-6).all()  # refinement never lowers phi
+    assert refined["plan"].shape == (4, 13, 2)

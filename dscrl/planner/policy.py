@@ -192,15 +192,15 @@ class PlanningPolicy(TensorDictModuleBase):
         exploration_scale: a fixed scale of the Normal in place of the learnt one (``None``: learnt);
             an attribute too, so a policy-gradient phase can set the spread of its samples (the
             head's scale output then gets no gradient).
-        hypotheses: K, plans the decoder proposes per start in one pass (default 1). With K > 1 each
-            hypothesis adds its own learned query offsets to the per-step queries, the K plans are
-            decoded side by side (the map's keys and values are shared), and the one with the
-            highest ``hypothesis_score`` is the policy's plan: its ``loc`` and ``scale`` are what
-            every mode (deterministic, sampled, :meth:`evaluate`) reads. The deterministic mode
-            scores the projected plans. Trained by :func:`dscrl.planner.phi_training.phi_hinge_step`
-            with a winner-takes-all hinge (:meth:`hypothesis_params`), so the K plans learn to
-            cover each other's failures (a route round the other side of an obstacle) instead of
-            all failing together, as the samples of one Normal do.
+        hypotheses: K, plans the decoder proposes per start in one pass (default 1). With K > 1 the
+            K plans are decoded side by side (see ``hypothesis_split``) and the one with the highest
+            ``hypothesis_score`` is the policy's plan: its ``loc`` and ``scale`` are what every mode
+            (deterministic, sampled, :meth:`evaluate`) reads; the deterministic mode keeps the first
+            projected plan, best-ranked first, that scores above 0 (:meth:`choose_hypothesis`).
+            Trained by :func:`dscrl.planner.phi_training.phi_hinge_step` with a winner-takes-all
+            hinge on :meth:`hypothesis_params`, so the K plans learn to cover each other's failures
+            (a route round the other side of an obstacle) instead of all failing together, as the
+            samples of one Normal do.
         hypothesis_split: where the K hypotheses part. ``"queries"`` (default): each has its own
             query offsets and the whole decoder runs on K rows per start (K times the decoder's
             cost). ``"heads"``: one decoder pass per start (one first plan, one probe), and the last
@@ -517,7 +517,7 @@ class PlanningPolicy(TensorDictModuleBase):
             h = order[rows, rank]
             candidate = self._project(x0[rows], loc[rows, h], rows_field, lo[rows], hi[rows])
             value = score(rows, x0[rows], candidate)
-            better = value > kept_score[rows]
+            better = (value > kept_score[rows]) | (rank == 0)  # a row keeps a projected plan, even one scored NaN
             chosen[rows[better]], kept_score[rows[better]], index[rows[better]] = candidate[better], value[better], h[better]
             done[rows[value > 0]] = True
         return index, chosen

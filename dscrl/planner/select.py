@@ -154,6 +154,10 @@ class BestOfNPlans(PlannerWrapper):
         mask, extent, x0, embedding, sdf = planner._read(tensordict)
         with torch.no_grad():
             loc, scale = planner.distribution_params(mask, extent, x0, embedding, sdf)  # not projected yet
+            # with several hypotheses the planner's deterministic plan is chosen after projecting, so it
+            # may be another hypothesis than the one sampled around: candidate 0 is that plan itself
+            own = (planner.distribution_params(mask, extent, x0, embedding, sdf, project=True)[0]
+                   if getattr(planner, "hypotheses", 1) > 1 else None)
             b, n = x0.shape[0], self.candidates
             one_map = planner._is_one_map(mask, extent)
             if sdf is None:  # one distance transform per map (one for all rows when they share it)
@@ -176,6 +180,8 @@ class BestOfNPlans(PlannerWrapper):
                 else:
                     field = field_rows = sdf[maps_of_rows[rows]].to(torch.float32).repeat_interleave(n, 0)
                 pre = planner.project_deployed(starts, pre, field, ext)
+                if own is not None:
+                    pre.view(c, n, *pre.shape[1:])[:, 0] = own[rows]
                 plans = planner.plan_from_pretanh(starts, pre)
                 rho = torch.as_tensor(self.robustness_fn(plans, field_rows, ext))
                 if rho.shape != (c * n,):
