@@ -171,7 +171,8 @@ def deployed(args, encoder):
                                  generator=torch.Generator().manual_seed(0))
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
-    multi = hypotheses_of(*hypotheses_in(state)[:1], args.task, None, hypotheses_in(state)[1])
+    k, split = hypotheses_in(state)
+    multi = hypotheses_of(k, args.task, None, split)
     print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}"
           f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if multi else ''}):")
     figures = {}

@@ -150,12 +150,12 @@ def hypothesis_satisfaction(planner, task, pool, embedding, chunk=250):
     for lo in range(0, len(pool.mask), chunk):
         idx = torch.arange(lo, min(lo + chunk, len(pool.mask)))
         x0, extent = pool.starts[idx].float(), pool.extent[idx].float()
-        loc = planner.hypothesis_params(pool.mask[idx], extent, x0, embedding[idx], pool.sdf[idx], project=True)[0]
-        k = loc.shape[1]
+        raw, _, maps = planner.hypothesis_params(pool.mask[idx], extent, x0, embedding[idx], pool.sdf[idx],
+                                                 with_maps=True)
+        k = raw.shape[1]
+        loc = torch.stack([planner.project_deployed(x0, raw[:, h], pool.sdf[idx], extent) for h in range(k)], dim=1)
         plans = planner.plan_from_pretanh(x0.repeat_interleave(k, 0), loc.flatten(0, 1))
         held.append(task.robustness(plans, pool.sdf_at(idx.repeat_interleave(k)), semantics="exact").view(-1, k) > 0)
-        raw, _, maps = planner.hypothesis_params(pool.mask[idx], extent, x0, embedding[idx], pool.sdf[idx],
-                                                 _with_maps=True)
         kept.append(planner.choose_hypothesis(x0, raw, *maps, project=True)[0])
         every.append(plans.view(len(idx), k, *plans.shape[1:]))
     return torch.cat(held), torch.cat(kept), torch.cat(every)

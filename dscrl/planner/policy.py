@@ -403,7 +403,7 @@ class PlanningPolicy(TensorDictModuleBase):
         (an exact distance transform, :func:`dscrl.maps.sdf.signed_distance_grid`).
         """
         k = self.hypotheses
-        loc, scale, maps = self.hypothesis_params(mask, extent, x0, embedding, sdf, project and k == 1, _with_maps=True)
+        loc, scale, maps = self.hypothesis_params(mask, extent, x0, embedding, sdf, project and k == 1, with_maps=True)
         if k == 1 or x0.shape[0] == 0:
             return loc[:, 0], scale[:, 0]
         best, chosen = self.choose_hypothesis(x0, loc, *maps, project=project)
@@ -411,14 +411,16 @@ class PlanningPolicy(TensorDictModuleBase):
 
     def hypothesis_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
                           embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
-                          project: bool = False, _with_maps: bool = False):
+                          project: bool = False, with_maps: bool = False):
         """``(loc, scale)`` of every hypothesis, each ``[B, K, T, 2]`` (K = :attr:`hypotheses`; the
-        arguments are :meth:`distribution_params`'): what a winner-takes-all loss reads."""
+        arguments are :meth:`distribution_params`'): what a winner-takes-all loss reads. With
+        ``with_maps`` also ``(field, map_sdf, extent)``, the arguments :meth:`choose_hypothesis`
+        takes after ``loc``, so one decoder pass can be chosen from more than once."""
         self._check_inputs(mask, extent, x0)
         k = self.hypotheses
         if x0.shape[0] == 0:  # a collector's reset may plan for no robot at all
             empty = x0.new_zeros(0, k, self.horizon, 2)
-            return (empty, empty + self.min_scale, (None, None, None)) if _with_maps else (empty, empty + self.min_scale)
+            return (empty, empty + self.min_scale, (None, None, None)) if with_maps else (empty, empty + self.min_scale)
         if embedding is None or not self.encoder.frozen:
             embedding = self.encode_maps(mask, extent)
         if x0.shape[0] % embedding.shape[0]:
@@ -463,7 +465,7 @@ class PlanningPolicy(TensorDictModuleBase):
             scale = torch.full_like(loc, self.exploration_scale)
         else:
             scale = F.softplus(raw_scale) + self.min_scale
-        return (loc, scale, (field, map_sdf, extent)) if _with_maps else (loc, scale)
+        return (loc, scale, (field, map_sdf, extent)) if with_maps else (loc, scale)
 
     def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
                           extent: torch.Tensor, project: bool = False):

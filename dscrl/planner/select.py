@@ -153,11 +153,16 @@ class BestOfNPlans(PlannerWrapper):
         planner = self.planner
         mask, extent, x0, embedding, sdf = planner._read(tensordict)
         with torch.no_grad():
-            loc, scale = planner.distribution_params(mask, extent, x0, embedding, sdf)  # not projected yet
-            # with several hypotheses the planner's deterministic plan is chosen after projecting, so it
-            # may be another hypothesis than the one sampled around: candidate 0 is that plan itself
-            own = (planner.distribution_params(mask, extent, x0, embedding, sdf, project=True)[0]
-                   if getattr(planner, "hypotheses", 1) > 1 else None)
+            own = None
+            if getattr(planner, "hypotheses", 1) > 1 and x0.shape[0]:
+                # the planner's deterministic plan is chosen after projecting, so it may be another
+                # hypothesis than the one sampled around: candidate 0 is that plan itself (one decoder pass)
+                every, scales, maps = planner.hypothesis_params(mask, extent, x0, embedding, sdf, with_maps=True)
+                sampled, loc = planner.choose_hypothesis(x0, every, *maps)                # not projected yet
+                scale = scales[torch.arange(x0.shape[0], device=x0.device), sampled]
+                own = planner.choose_hypothesis(x0, every, *maps, project=True)[1]
+            else:
+                loc, scale = planner.distribution_params(mask, extent, x0, embedding, sdf)  # not projected yet
             b, n = x0.shape[0], self.candidates
             one_map = planner._is_one_map(mask, extent)
             if sdf is None:  # one distance transform per map (one for all rows when they share it)
