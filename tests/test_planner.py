@@ -651,3 +651,49 @@ def test_projected_hypotheses_keep_a_plan_that_scores_above_zero_whenever_one_do
     assert some.any() and (~some).any()          # the case where a plan is found, and the one where none is
     assert torch.equal(kept_score > 0, some)
     torch.testing.assert_close(kept_score[~some], scored[~some].amax(dim=1))
+
+
+def test_compiled_decoder_matches_the_eager_one_and_sees_weight_changes(encoder):
+    """compile_decoder(): plans under no_grad come from the torch.compile'd decoder, equal to the
+    eager ones to float rounding; a weight change after compiling reaches the next plan; with grad
+    (evaluate, training) the eager decoder runs and gradients flow."""
+    planner = make_planner(encoder, 8)
+    with torch.no_grad():
+        planner.head.weight.normal_(0, 0.3)
+        planner.refine_head.weight.normal_(0, 0.3)
+    td = batch(3)
+    mask, extent, x0 = td["map", "mask"], td["map", "extent"], td["x0"]
+    eager = planner.plan(mask, extent, x0)
+    planner.compile_decoder()
+    compiled = planner.plan(mask, extent, x0)
+    assert planner._compiled is not None            # the compiled decoder ran
+    torch.testing.assert_close(compiled, eager, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        planner.refine_head.bias.add_(0.5)
+    moved = planner.plan(mask, extent, x0)
+    assert (moved - compiled).abs().max() > 1e-2
+    options, planner._compile_options = planner._compile_options, None
+    torch.testing.assert_close(moved, planner.plan(mask, extent, x0), atol=1e-5, rtol=1e-5)
+    planner._compile_options = options
+    out = planner.evaluate(planner(td.clone()))
+    out["plan"].sum().backward()
+    assert planner.refine_head.weight.grad.abs().sum() > 0
+
+
+def test_a_projected_hypothesis_the_projection_leaves_unmoved_is_not_scored_again(encoder):
+    """choose_hypothesis scores the K plans once to rank them; a best-ranked plan that is already
+    clear comes out of the projection unchanged and keeps its score (one score call, not two)."""
+    calls = []
+
+    def counting_score(plan, field):
+        calls.append(plan.shape[0])
+        return field(plan[:, 1:]).amin(dim=-1)
+
+    planner = make_planner(encoder, 6, hypotheses=2, hypothesis_score=counting_score, min_clearance=0.01,
+                           hypothesis_split="heads", refine=False)
+    td = TensorDict({("map", "mask"): torch.zeros(2, 224, 224, dtype=torch.bool),
+                     ("map", "extent"): EXTENT.expand(2, 4).clone(), "x0": torch.zeros(2, 2)}, [2])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        plan = planner(td)["plan"]                    # stays put in the middle of an empty map: clear
+    assert calls == [4]
+    torch.testing.assert_close(plan, torch.zeros_like(plan))

@@ -28,6 +28,20 @@ def test_circle_is_signed_distance_to_the_circle():
                                torch.tensor([[0.5, -0.5, 0.0]], dtype=torch.float64), atol=1e-12, rtol=0)
 
 
+def test_circle_gives_the_same_values_with_and_without_a_graph():
+    """Without a backward to record, the circle skips its autograd Function; same numbers either way,
+    and the graph path keeps a zero (not NaN) gradient at the centre."""
+    p = CirclePredicate((1.0, 1.0), 0.5)
+    path = torch.tensor([[[1.0, 1.0], [1.0, 2.0], [1.3, 1.4], [-2.0, 0.5]]], dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        plain = p(path)
+    graphed = p(path)
+    assert graphed.requires_grad and not plain.requires_grad
+    torch.testing.assert_close(plain, graphed.detach(), atol=0, rtol=0)
+    graphed.sum().backward()
+    assert torch.isfinite(path.grad).all() and path.grad[0, 0].abs().sum() == 0
+
+
 def test_box_is_exact_euclidean_signed_distance():
     p = BoxPredicate((0.0, 0.0), (2.0, 1.0))
     got = p(points([1.0, 0.5], [0.1, 0.5], [3.0, 0.5], [3.0, 2.0]))

@@ -90,6 +90,19 @@ def _sample_at(image: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: 
             .squeeze(-1).transpose(1, 2).reshape(b, t, -1))
 
 
+_SDF_WORKER = None
+
+
+def _sdf_worker():
+    """One worker thread for the maps' distance transforms (see ``hypothesis_params``)."""
+    global _SDF_WORKER
+    if _SDF_WORKER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _SDF_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dscrl-sdf")
+    return _SDF_WORKER
+
+
 class _FourierFeatures(nn.Module):
     """Sin/cos features of a normalised position in [-1, 1]^2, so an MLP can resolve fine offsets."""
 
@@ -381,12 +394,16 @@ class PlanningPolicy(TensorDictModuleBase):
         """
         if extent is None:
             extent = torch.zeros(mask.shape[0], 4)
-        one = self.same_map if self.same_map is not None else self._is_one_map(mask, extent)
-        m = mask[:1] if one else mask
+        return self._encode(mask[:1] if self._shares_one_map(mask, extent) else mask)
+
+    def _shares_one_map(self, mask: torch.Tensor, extent: torch.Tensor) -> bool:
+        return self.same_map if self.same_map is not None else self._is_one_map(mask, extent)
+
+    def _encode(self, masks: torch.Tensor) -> torch.Tensor:
         if self.encoder.frozen:
             with torch.no_grad():
-                return self.encoder(m)
-        return self.encoder(m)
+                return self.encoder(masks)
+        return self.encoder(masks)
 
     def distribution_params(self, mask: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor,
                             embedding: torch.Tensor | None = None, sdf: torch.Tensor | None = None,
@@ -421,39 +438,30 @@ class PlanningPolicy(TensorDictModuleBase):
         if x0.shape[0] == 0:  # a collector's reset may plan for no robot at all
             empty = x0.new_zeros(0, k, self.horizon, 2)
             return (empty, empty + self.min_scale, (None, None, None)) if with_maps else (empty, empty + self.min_scale)
+        project = project and self.min_clearance is not None
+        needs_field = self.refine or project or k > 1
+        num_maps = embedding.shape[0] if embedding is not None and self.encoder.frozen else None
+        # The distance transform (OpenCV, which releases the GIL) runs on a worker thread while the
+        # encoder runs here: the two are independent per-map work, about equal at batch 1.
+        pending_sdf = None
+        if needs_field and sdf is None:
+            if num_maps is None:
+                num_maps = 1 if self._shares_one_map(mask, extent) else mask.shape[0]
+                embedding = None
+            pending_sdf = _sdf_worker().submit(self._map_sdf, mask, extent, None, num_maps)
         if embedding is None or not self.encoder.frozen:
-            embedding = self.encode_maps(mask, extent)
+            embedding = self._encode(mask[:1] if num_maps == 1 else mask) if num_maps else self.encode_maps(mask, extent)
         if x0.shape[0] % embedding.shape[0]:
             raise ValueError(f"embedding holds {embedding.shape[0]} maps, which does not divide the batch "
                              f"of {x0.shape[0]} starts (rows must be grouped map-major)")
-        memory = self.token_proj(embedding) + self.token_pos
         lo, hi = extent[:, :2], extent[:, 2:]
-        x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
-        x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
-        # K hypotheses of a start are K consecutive rows, so rows stay grouped map-major
-        x0_rows, lo_rows, hi_rows = x0, lo, hi
-        if k > 1 and self.hypothesis_split == "queries":
-            x = (x.unsqueeze(1) + self.hypothesis_queries).flatten(0, 1)              # [B K, Q, d]
-            x0_rows, lo_rows, hi_rows = (t.repeat_interleave(k, 0) for t in (x0, lo, hi))
-        for layer in self.layers:
-            x = layer(x, memory)
-        b, steps = x.shape[0], self.num_queries * self.steps_per_query
-        # [rows, T, sets, 4]: one set of (loc, raw scale) per step, K sets from a "heads" split's last head
-        out = self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
-        project = project and self.min_clearance is not None
         map_sdf = field = None
-        if self.refine or project or k > 1:
-            map_sdf = self._map_sdf(mask, extent, sdf, embedding.shape[0])
+        if needs_field:
+            map_sdf = pending_sdf.result() if pending_sdf is not None else self._map_sdf(mask, extent, sdf,
+                                                                                         embedding.shape[0])
             field = _field_and_slope(map_sdf, x0.shape[0], lo, hi)
-        if self.refine:
-            # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
-            first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
-            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
-            probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
-            x = x + self.probe_embed(probe)
-            for layer in self.refine_layers:
-                x = layer(x, memory)
-            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        decode = self._compiled_decode() or self._decode
+        out = decode(embedding, field, x0, lo, hi)
         out = out.transpose(1, 2).reshape(x0.shape[0], k, self.horizon, 4)
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         if project and (k == 1 or field.shape[0] == 1):  # one map (or K = 1): the K B plans project as one batch
@@ -466,6 +474,63 @@ class PlanningPolicy(TensorDictModuleBase):
         else:
             scale = F.softplus(raw_scale) + self.min_scale
         return (loc, scale, (field, map_sdf, extent)) if with_maps else (loc, scale)
+
+    def _decode(self, embedding: torch.Tensor, field: torch.Tensor | None, x0: torch.Tensor, lo: torch.Tensor,
+                hi: torch.Tensor) -> torch.Tensor:
+        """The decoder of figure 2 on tensors only, ``[rows, T, sets, 4]``: one ``(loc, raw scale)``
+        set per step and hypothesis (rows = B K for the "queries" split, sets = K for "heads").
+        ``field`` is :func:`_field_and_slope` of the M maps (read by the refinement probe)."""
+        k = self.hypotheses
+        memory = self.token_proj(embedding) + self.token_pos
+        x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
+        x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
+        # K hypotheses of a start are K consecutive rows, so rows stay grouped map-major
+        x0_rows, lo_rows, hi_rows = x0, lo, hi
+        if k > 1 and self.hypothesis_split == "queries":
+            x = (x.unsqueeze(1) + self.hypothesis_queries).flatten(0, 1)              # [B K, Q, d]
+            x0_rows, lo_rows, hi_rows = (t.repeat_interleave(k, 0) for t in (x0, lo, hi))
+        for layer in self.layers:
+            x = layer(x, memory)
+        b, steps = x.shape[0], self.num_queries * self.steps_per_query
+        # [rows, T, sets, 4]: one set of (loc, raw scale) per step, K sets from a "heads" split's last head
+        out = self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        if self.refine:
+            # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
+            first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
+            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
+            probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
+            x = x + self.probe_embed(probe)
+            for layer in self.refine_layers:
+                x = layer(x, memory)
+            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        return out
+
+    def compile_decoder(self, **options) -> "PlanningPolicy":
+        """Compile the decoder for deployment with ``torch.compile`` (inductor); returns ``self``.
+
+        The compiled decoder runs only where no gradient is recorded (``torch.no_grad`` /
+        ``inference_mode``: deterministic and sampled plans, :meth:`plan`); training and
+        :meth:`evaluate` keep the eager one. Inductor fuses the elementwise kernels between the
+        matrix products and its host code is C++ (``cpp_wrapper``; ``freezing`` on too): on a CPU
+        at batch 1 the decoder's small kernels are bound by launch overhead, and the compiled one
+        is about twice as fast (``docs/benchmarks.md``). The parameters stay inputs of the compiled graph, so an optimiser
+        step or ``load_state_dict`` after this call is seen by the next plan (tested). The first
+        call at each new input shape compiles (about half a minute on two CPU cores; a second batch
+        size compiles once more with a symbolic batch). ``options`` go to ``torch.compile``'s
+        inductor options and replace the defaults above.
+        """
+        self._compile_options = {"freezing": True, "cpp_wrapper": True, **options}
+        self._compiled = None
+        return self
+
+    def _compiled_decode(self):
+        """The compiled :meth:`_decode` when :meth:`compile_decoder` was called and no gradient is recorded."""
+        options = getattr(self, "_compile_options", None)
+        if options is None or torch.is_grad_enabled():
+            return None
+        if self._compiled is None:
+            self._compiled = torch.compile(self._decode, options=options)
+        return self._compiled
 
     def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
                           extent: torch.Tensor, project: bool = False):
@@ -518,7 +583,11 @@ class PlanningPolicy(TensorDictModuleBase):
             rows_field = field if m == 1 or (m == b and rows.numel() == b) else field[map_of_row[rows]]
             h = order[rows, rank]
             candidate = self._project(x0[rows], loc[rows, h], rows_field, lo[rows], hi[rows])
-            value = score(rows, x0[rows], candidate)
+            # a plan the projection left as it was keeps its ranking score: only moved plans are re-scored
+            value = ranked[rows, h]
+            moved = (candidate != loc[rows, h]).flatten(1).any(dim=1).nonzero().squeeze(-1)
+            if moved.numel():
+                value = value.index_put((moved,), score(rows[moved], x0[rows[moved]], candidate[moved]))
             better = (value > kept_score[rows]) | (rank == 0)  # a row keeps a projected plan, even one scored NaN
             chosen[rows[better]], kept_score[rows[better]], index[rows[better]] = candidate[better], value[better], h[better]
             done[rows[value > 0]] = True

@@ -178,6 +178,9 @@ class CirclePredicate(Predicate):
     def evaluate(self, path):
         if len(self.dims) == 2:
             cx, cy = self.center.tolist()
+            if not (path.requires_grad and torch.is_grad_enabled()):  # no backward: skip the Function's overhead
+                dx, dy = path[..., self.dims[0]] - cx, path[..., self.dims[1]] - cy
+                return self.radius - torch.sqrt(dx * dx + dy * dy)
             return self.radius - _PlanarDistance.apply(path, cx, cy, *self.dims)
         return self.radius - _norm(self._states(path) - self._param(self.center, path))
 
