@@ -11,7 +11,15 @@ No peer planner is installed, so no ratio is printed. Weights do not change the 
 frozen encoder is used when none is cached.
 
     python benchmarks/bench_planner.py [--threads 2] [--latency-threads 1] [--repeats 30] [--no-refine] [--min-clearance 0.12]
-        [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence]
+        [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence] [--compile]
+
+``--compile`` times planners whose decoder runs through ``torch.compile``
+(``PlanningPolicy.compile_decoder()``); the warm-up calls pay the compilation (about half a minute
+per planner and input shape on two cores), which is not timed.
+
+The first line reports this machine's speed on two fixed workloads (a 256 x 256 fp32 matrix
+product and a chain of 200 adds on 64 floats, one thread), so figures from different sessions on
+this shared VM can be compared: the same code ran 2.4x slower in some sessions than in others.
 
 The sweep's batch-1 latency runs on ``--latency-threads`` torch threads (default 1) and the
 batch-1024 throughputs on ``--threads``. Why: one plan is too small a job to split; on two threads
@@ -89,6 +97,8 @@ def main():
                              "(PlanningPolicy(hypotheses=K)); a --checkpoint's own K is read from its weights")
     parser.add_argument("--hypothesis-split", default="queries", choices=["queries", "heads"],
                         help="where the sweep's K hypotheses part (PlanningPolicy's hypothesis_split)")
+    parser.add_argument("--compile", action="store_true",
+                        help="planners with PlanningPolicy.compile_decoder() (torch.compile); compilation is not timed")
     parser.add_argument("--projection-only", action="store_true",
                         help="time the checkpoint without and with the 0.12 m projection only (not the wrappers)")
     args = parser.parse_args()
@@ -104,7 +114,8 @@ def main():
     mask_one = pool.mask[:1].expand(1024, -1, -1).contiguous()  # a real copy: sharing must be detected
     extent_one = pool.extent[:1].float().expand(1024, 4)
     print(f"CPU threads {args.threads} (batch-1 latency: {args.latency_threads}), load average (1 min) {os.getloadavg()[0]:.2f}, "
-          f"torch {torch.__version__}")
+          f"torch {torch.__version__}{', decoder compiled' if args.compile else ''}")
+    print(machine_speed())
     print("wall = measured wall time; cpu = this process's CPU time (a load-robust estimate, see timed())")
     print(f"{'T':>4} | {'batch 1: wall, cpu (ms)':>24} | {'1024 starts, one map: wall, cpu (plans/s)':>42} | "
           f"{'1024 different maps: wall, cpu (plans/s)':>41}")
@@ -115,12 +126,14 @@ def main():
             projection["clearance_iterations"] = args.clearance_iterations
         planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection,
                                  **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
+        if args.compile:
+            planner.compile_decoder()
         with torch.inference_mode():
             with torch_threads(args.latency_threads):
                 lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
             reps = max(3, args.repeats // 5)
-            one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps)]
-            diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2))]
+            one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps, warmup=2)]
+            diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2), warmup=2)]
         rows.append((T, lat, one, diff))
         print(f"{T:>4} | {lat[0] * 1e3:>10.2f}, {lat[1] * 1e3:>10.2f} | {one[0]:>19,.0f}, {one[1]:>19,.0f} | "
               f"{diff[0]:>19,.0f}, {diff[1]:>19,.0f}")
@@ -130,6 +143,24 @@ def main():
           f"(target >= 10,000); load average now {os.getloadavg()[0]:.2f}")
     if args.checkpoint:
         deployed(args, encoder)
+
+
+def machine_speed(repeats=200):
+    """This machine's speed now, one thread: GFLOP/s of a 256 x 256 fp32 matrix product and
+    microseconds per small op (200 chained adds on 64 floats) - the planner's two kinds of work."""
+    a, v = torch.randn(256, 256), torch.zeros(64)
+    with torch_threads(1), torch.inference_mode():
+        product = timed(lambda: a @ a, repeats, warmup=5)[0]
+
+        def chain():
+            x = v
+            for _ in range(200):
+                x = x + 1.0
+            return x
+
+        op = timed(chain, max(10, repeats // 10), warmup=2)[0] / 200
+    return (f"machine (one thread): {2 * 256 ** 3 / product / 1e9:.1f} GFLOP/s on a 256x256 fp32 product, "
+            f"{op * 1e6:.2f} us per small op")
 
 
 def hypotheses_of(k, task_name, horizon=None, split="queries"):
@@ -184,11 +215,13 @@ def deployed(args, encoder):
     for label, projection in variants:
         planner = PlanningPolicy(horizon=task.horizon, encoder=encoder, **projection, **multi).eval()
         planner.load_state_dict(state)
+        if args.compile:
+            planner.compile_decoder()
         with torch.inference_mode():
             with torch_threads(args.latency_threads):
                 per_map = [timed(lambda k=k: planner.plan(pool.mask[k:k + 1], pool.extent[k:k + 1], starts[k:k + 1]),
                                  max(3, args.repeats // 5))[0] for k in range(len(pool.mask))]
-            one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), max(3, args.repeats // 5))[0]
+            one = 1024 / timed(lambda: planner.plan(mask_one, extent_one, x0), max(3, args.repeats // 5), warmup=2)[0]
         figures[label] = (statistics.median(per_map), max(per_map), one)
         print(f"  {label:>24}: batch 1 median {figures[label][0] * 1e3:.2f} ms, max {figures[label][1] * 1e3:.2f} ms "
               f"over 64 maps; 1024 starts on one map {one:,.0f} plans/s")

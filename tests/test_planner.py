@@ -655,8 +655,8 @@ def test_projected_hypotheses_keep_a_plan_that_scores_above_zero_whenever_one_do
 
 def test_compiled_decoder_matches_the_eager_one_and_sees_weight_changes(encoder):
     """compile_decoder(): plans under no_grad come from the torch.compile'd decoder, equal to the
-    eager ones to float rounding; a weight change after compiling reaches the next plan; with grad
-    (evaluate, training) the eager decoder runs and gradients flow."""
+    eager ones to float rounding; a batch above max_batch and anything with grad (evaluate,
+    training) run the eager decoder; a weight change after compiling reaches the next plan."""
     planner = make_planner(encoder, 8)
     with torch.no_grad():
         planner.head.weight.normal_(0, 0.3)
@@ -664,6 +664,11 @@ def test_compiled_decoder_matches_the_eager_one_and_sees_weight_changes(encoder)
     td = batch(3)
     mask, extent, x0 = td["map", "mask"], td["map", "extent"], td["x0"]
     eager = planner.plan(mask, extent, x0)
+    planner.compile_decoder(max_batch=2)
+    torch.testing.assert_close(planner.plan(mask, extent, x0), eager, atol=0, rtol=0)
+    assert planner._compiled is None                # 3 rows > max_batch: the eager decoder ran
+    with pytest.raises(ValueError, match="max_batch"):
+        planner.compile_decoder(max_batch=0)
     planner.compile_decoder()
     compiled = planner.plan(mask, extent, x0)
     assert planner._compiled is not None            # the compiled decoder ran

@@ -21,6 +21,7 @@ of the deviations, the change of variables being the tanh squashing and the ``de
 from __future__ import annotations
 
 import math
+import types
 
 import torch
 import torch.nn.functional as F
@@ -460,7 +461,8 @@ class PlanningPolicy(TensorDictModuleBase):
             map_sdf = pending_sdf.result() if pending_sdf is not None else self._map_sdf(mask, extent, sdf,
                                                                                          embedding.shape[0])
             field = _field_and_slope(map_sdf, x0.shape[0], lo, hi)
-        decode = self._compiled_decode() or self._decode
+        rows = x0.shape[0] * (k if self.hypothesis_split == "queries" else 1)
+        decode = self._compiled_decode(rows) or self._decode
         out = decode(embedding, field, x0, lo, hi)
         out = out.transpose(1, 2).reshape(x0.shape[0], k, self.horizon, 4)
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
@@ -505,7 +507,7 @@ class PlanningPolicy(TensorDictModuleBase):
             out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
         return out
 
-    def compile_decoder(self, **options) -> "PlanningPolicy":
+    def compile_decoder(self, max_batch: int = 64, **options) -> "PlanningPolicy":
         """Compile the decoder for deployment with ``torch.compile`` (inductor); returns ``self``.
 
         The compiled decoder runs only where no gradient is recorded (``torch.no_grad`` /
@@ -513,23 +515,36 @@ class PlanningPolicy(TensorDictModuleBase):
         :meth:`evaluate` keep the eager one. Inductor fuses the elementwise kernels between the
         matrix products and its host code is C++ (``cpp_wrapper``; ``freezing`` on too): on a CPU
         at batch 1 the decoder's small kernels are bound by launch overhead, and the compiled one
-        is about twice as fast (``docs/benchmarks.md``). The parameters stay inputs of the compiled graph, so an optimiser
-        step or ``load_state_dict`` after this call is seen by the next plan (tested). The first
-        call at each new input shape compiles (about half a minute on two CPU cores; a second batch
-        size compiles once more with a symbolic batch). ``options`` go to ``torch.compile``'s
-        inductor options and replace the defaults above.
+        is about twice as fast (``docs/benchmarks.md``). The parameters stay inputs of the compiled
+        graph, so an optimiser step or ``load_state_dict`` after this call is seen by the next plan
+        (tested). The first call at each new input shape compiles (about half a minute on two CPU
+        cores; a second batch size compiles once more with a symbolic batch). ``options`` go to
+        ``torch.compile``'s inductor options and replace the defaults above.
+
+        ``max_batch``: the compiled decoder runs for batches of at most this many rows (decoder
+        rows: starts, times K with the "queries" split); larger ones keep the eager decoder. At
+        1,024 starts the matrix products and attention dominate, and the compiled graph (symbolic
+        in the batch) planned slower than eager (session 15: 2,474 against 3,522 plans/s at T = 100).
         """
+        if int(max_batch) != max_batch or max_batch < 1:
+            raise ValueError(f"max_batch must be an integer >= 1, got {max_batch!r}")
         self._compile_options = {"freezing": True, "cpp_wrapper": True, **options}
+        self._compile_max_batch = int(max_batch)
         self._compiled = None
         return self
 
-    def _compiled_decode(self):
-        """The compiled :meth:`_decode` when :meth:`compile_decoder` was called and no gradient is recorded."""
+    def _compiled_decode(self, rows: int):
+        """The compiled :meth:`_decode` when :meth:`compile_decoder` was called, no gradient is
+        recorded and the decoder runs on at most ``max_batch`` rows."""
         options = getattr(self, "_compile_options", None)
-        if options is None or torch.is_grad_enabled():
+        if options is None or torch.is_grad_enabled() or rows > self._compile_max_batch:
             return None
         if self._compiled is None:
-            self._compiled = torch.compile(self._decode, options=options)
+            # a code object of this planner's own: dynamo keeps at most recompile_limit (8) graphs per
+            # code object, so planners sharing the class's would evict each other's shapes into eager
+            decode = PlanningPolicy._decode
+            own = types.FunctionType(decode.__code__.replace(), decode.__globals__, decode.__name__)
+            self._compiled = torch.compile(types.MethodType(own, self), options=options)
         return self._compiled
 
     def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
