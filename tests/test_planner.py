@@ -702,3 +702,4 @@ def test_a_projected_hypothesis_the_projection_leaves_unmoved_is_not_scored_agai
         plan = planner(td)["plan"]                    # stays put in the middle of an empty map: clear
     assert calls == [4]
     torch.testing.assert_close(plan, torch.zeros_like(plan))
+

@@ -21,6 +21,7 @@ of the deviations, the change of variables being the tanh squashing and the ``de
 from __future__ import annotations
 
 import math
+import os
 import types
 
 import torch
@@ -102,6 +103,16 @@ def _sdf_worker():
 
         _SDF_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dscrl-sdf")
     return _SDF_WORKER
+
+
+def _forget_sdf_worker():
+    global _SDF_WORKER
+    _SDF_WORKER = None
+
+
+# a forked child (a collector's worker process) has the executor but not its thread: work
+# submitted there would never run, so the child starts its own
+os.register_at_fork(after_in_child=_forget_sdf_worker)
 
 
 class _FourierFeatures(nn.Module):
@@ -448,7 +459,6 @@ class PlanningPolicy(TensorDictModuleBase):
         if needs_field and sdf is None:
             if num_maps is None:
                 num_maps = 1 if self._shares_one_map(mask, extent) else mask.shape[0]
-                embedding = None
             pending_sdf = _sdf_worker().submit(self._map_sdf, mask, extent, None, num_maps)
         if embedding is None or not self.encoder.frozen:
             embedding = self._encode(mask[:1] if num_maps == 1 else mask) if num_maps else self.encode_maps(mask, extent)
@@ -514,8 +524,9 @@ class PlanningPolicy(TensorDictModuleBase):
         ``inference_mode``: deterministic and sampled plans, :meth:`plan`); training and
         :meth:`evaluate` keep the eager one. Inductor fuses the elementwise kernels between the
         matrix products and its host code is C++ (``cpp_wrapper``; ``freezing`` on too): on a CPU
-        at batch 1 the decoder's small kernels are bound by launch overhead, and the compiled one
-        is about twice as fast (``docs/benchmarks.md``). The parameters stay inputs of the compiled
+        at batch 1 the decoder's small kernels are bound by launch overhead (session 15: its four
+        layers 2.2x faster compiled, a whole deployed plan of the four-hypothesis planner 1.25x;
+        ``docs/benchmarks.md``). The parameters stay inputs of the compiled
         graph, so an optimiser step or ``load_state_dict`` after this call is seen by the next plan
         (tested). The first call at each new input shape compiles (about half a minute on two CPU
         cores; a second batch size compiles once more with a symbolic batch). ``options`` go to
