@@ -452,16 +452,15 @@ class PlanningPolicy(TensorDictModuleBase):
             return (empty, empty + self.min_scale, (None, None, None)) if with_maps else (empty, empty + self.min_scale)
         project = project and self.min_clearance is not None
         needs_field = self.refine or project or k > 1
-        num_maps = embedding.shape[0] if embedding is not None and self.encoder.frozen else None
+        encode = embedding is None or not self.encoder.frozen
+        num_maps = (1 if self._shares_one_map(mask, extent) else mask.shape[0]) if encode else embedding.shape[0]
         # The distance transform (OpenCV, which releases the GIL) runs on a worker thread while the
         # encoder runs here: the two are independent per-map work, about equal at batch 1.
         pending_sdf = None
         if needs_field and sdf is None:
-            if num_maps is None:
-                num_maps = 1 if self._shares_one_map(mask, extent) else mask.shape[0]
             pending_sdf = _sdf_worker().submit(self._map_sdf, mask, extent, None, num_maps)
-        if embedding is None or not self.encoder.frozen:
-            embedding = self._encode(mask[:1] if num_maps == 1 else mask) if num_maps else self.encode_maps(mask, extent)
+        if encode:
+            embedding = self._encode(mask[:1] if num_maps == 1 else mask)
         if x0.shape[0] % embedding.shape[0]:
             raise ValueError(f"embedding holds {embedding.shape[0]} maps, which does not divide the batch "
                              f"of {x0.shape[0]} starts (rows must be grouped map-major)")
