@@ -97,6 +97,9 @@ def main():
                              "(PlanningPolicy(hypotheses=K)); a --checkpoint's own K is read from its weights")
     parser.add_argument("--hypothesis-split", default="queries", choices=["queries", "heads"],
                         help="where the sweep's K hypotheses part (PlanningPolicy's hypothesis_split)")
+    parser.add_argument("--num-layers", type=int, default=2,
+                        help="decoder layers per pass in the sweep (PlanningPolicy's num_layers); a --checkpoint's "
+                             "own count is read from its weights")
     parser.add_argument("--compile", action="store_true",
                         help="planners with PlanningPolicy.compile_decoder() (torch.compile); compilation is not timed")
     parser.add_argument("--projection-only", action="store_true",
@@ -124,8 +127,8 @@ def main():
         projection = {"min_clearance": args.min_clearance} if args.min_clearance > 0 else {}
         if projection and args.clearance_iterations:
             projection["clearance_iterations"] = args.clearance_iterations
-        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, **projection,
-                                 **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
+        planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, num_layers=args.num_layers,
+                                 **projection, **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
         if args.compile:
             planner.compile_decoder()
         with torch.inference_mode():
@@ -184,6 +187,11 @@ def hypotheses_in(state):
     return 1, "queries"
 
 
+def layers_in(state):
+    """Decoder layers per pass of a PlanningPolicy state_dict (``layers.0.``, ``layers.1.``, ...)."""
+    return 1 + max(int(key.split(".")[1]) for key in state if key.startswith("layers."))
+
+
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
@@ -203,9 +211,9 @@ def deployed(args, encoder):
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
     k, split = hypotheses_in(state)
-    multi = hypotheses_of(k, args.task, None, split)
-    print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}"
-          f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if multi else ''}):")
+    multi = {**hypotheses_of(k, args.task, None, split), "num_layers": layers_in(state)}
+    print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}, {multi['num_layers']} decoder layers per pass"
+          f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if k > 1 else ''}):")
     figures = {}
     radius = task.robot_radius
     variants = (("without projection", {}),
