@@ -88,6 +88,9 @@ class MapEncoder(nn.Module):
         # Pre-training head: each token predicts the SDF on a 4x4 patch (pixel shuffle), linearly,
         # so the frozen features must carry the clearance themselves.
         self.sdf_head = nn.Conv2d(c[4], 16, 1)
+        # Channels-last convolutions: oneDNN's kernels for these few channels run faster on
+        # pixel-major data (session 16: the encoder x0.94 at batch 1, the same values to 2e-7).
+        self.to(memory_format=torch.channels_last)
         self.freeze()
 
     # ------------------------------------------------------------------ freezing
@@ -121,7 +124,7 @@ class MapEncoder(nn.Module):
             x = F.interpolate(x, size=(self.resolution, self.resolution), mode="area")
         # A second, constant channel lets the zero-padded borders be told from free space:
         # the map boundary is itself something the planner must not leave.
-        return torch.cat([x, torch.ones_like(x)], dim=1)
+        return torch.cat([x, torch.ones_like(x)], dim=1).contiguous(memory_format=torch.channels_last)
 
     def feature_map(self, mask: torch.Tensor) -> torch.Tensor:
         """``[B, C, g, g]`` feature grid of the masks (True = obstacle)."""
@@ -132,7 +135,7 @@ class MapEncoder(nn.Module):
 
     def forward(self, mask: torch.Tensor) -> torch.Tensor:
         """Map embedding ``E``: ``[B, N, C]`` tokens in row-major order (row 0 = top of the map)."""
-        return self.feature_map(mask).flatten(2).transpose(1, 2)
+        return self.feature_map(mask).permute(0, 2, 3, 1).flatten(1, 2)  # a view of channels-last features
 
     def predict_sdf(self, mask: torch.Tensor) -> torch.Tensor:
         """Pre-training prediction: SDF / map width on a ``4 g x 4 g`` grid, ``[B, 4g, 4g]``."""
