@@ -11,7 +11,11 @@ No peer planner is installed, so no ratio is printed. Weights do not change the 
 frozen encoder is used when none is cached.
 
     python benchmarks/bench_planner.py [--threads 2] [--latency-threads 1] [--repeats 30] [--no-refine] [--min-clearance 0.12]
-        [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence] [--compile]
+        [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence] [--compile] [--num-layers 1]
+        [--hypotheses 4 --hypothesis-split heads]
+
+``--num-layers 1 --hypotheses 4 --hypothesis-split heads`` is the planner that meets issue 6's
+99% on all five tasks since session 16 (one decoder layer per pass, four plans from the last head).
 
 ``--compile`` times planners whose decoder runs through ``torch.compile``
 (``PlanningPolicy.compile_decoder()``); the warm-up calls pay the compilation (about half a minute

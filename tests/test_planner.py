@@ -685,35 +685,6 @@ def test_compiled_decoder_matches_the_eager_one_and_sees_weight_changes(encoder)
     assert planner.refine_head.weight.grad.abs().sum() > 0
 
 
-def test_the_first_decoder_pass_runs_while_the_distance_transform_is_pending(encoder, monkeypatch):
-    """The first pass reads no SDF, so hypothesis_params runs it before it waits for the worker's
-    distance transform: a transform that only finishes once the first pass has started must not
-    hold the plan up (it would wait forever if the plan waited for it first)."""
-    import threading
-
-    planner = make_planner(encoder, 8)
-    td = batch(2)
-    mask, extent, x0 = td["map", "mask"], td["map", "extent"], td["x0"]
-    expected = planner.plan(mask, extent, x0)
-    first_pass_started = threading.Event()
-    first_pass = planner._first_pass
-
-    def watched_first_pass(*args):
-        first_pass_started.set()
-        return first_pass(*args)
-
-    transform = PlanningPolicy._map_sdf
-
-    def transform_after_the_first_pass(*args):
-        assert first_pass_started.wait(timeout=20), "the plan waited for the SDF before the first pass"
-        return transform(*args)
-
-    monkeypatch.setattr(planner, "_first_pass", watched_first_pass)
-    monkeypatch.setattr(PlanningPolicy, "_map_sdf", staticmethod(transform_after_the_first_pass))
-    torch.testing.assert_close(planner.plan(mask, extent, x0), expected, atol=0, rtol=0)
-    assert first_pass_started.is_set()
-
-
 def test_a_projected_hypothesis_the_projection_leaves_unmoved_is_not_scored_again(encoder):
     """choose_hypothesis scores the K plans once to rank them; a best-ranked plan that is already
     clear comes out of the projection unchanged and keeps its score (one score call, not two)."""

@@ -465,17 +465,14 @@ class PlanningPolicy(TensorDictModuleBase):
             raise ValueError(f"embedding holds {embedding.shape[0]} maps, which does not divide the batch "
                              f"of {x0.shape[0]} starts (rows must be grouped map-major)")
         lo, hi = extent[:, :2], extent[:, 2:]
-        rows = x0.shape[0] * (k if self.hypothesis_split == "queries" else 1)
-        first_pass, refine_pass = self._compiled_passes(rows) or (self._first_pass, self._refine_pass)
-        # the first pass reads no SDF: it runs while the worker may still be on the distance transform
-        x, memory, out = first_pass(embedding, x0, lo, hi)
         map_sdf = field = None
         if needs_field:
             map_sdf = pending_sdf.result() if pending_sdf is not None else self._map_sdf(mask, extent, sdf,
                                                                                          embedding.shape[0])
             field = _field_and_slope(map_sdf, x0.shape[0], lo, hi)
-        if self.refine:
-            out = refine_pass(x, memory, out, embedding, field, x0, lo, hi)
+        rows = x0.shape[0] * (k if self.hypothesis_split == "queries" else 1)
+        decode = self._compiled_decode(rows) or self._decode
+        out = decode(embedding, field, x0, lo, hi)
         out = out.transpose(1, 2).reshape(x0.shape[0], k, self.horizon, 4)
         loc, raw_scale = (part.contiguous() for part in out.split(2, dim=-1))
         if project and (k == 1 or field.shape[0] == 1):  # one map (or K = 1): the K B plans project as one batch
@@ -489,47 +486,40 @@ class PlanningPolicy(TensorDictModuleBase):
             scale = F.softplus(raw_scale) + self.min_scale
         return (loc, scale, (field, map_sdf, extent)) if with_maps else (loc, scale)
 
-    def _rows(self, *per_start: torch.Tensor):
-        """Per-start tensors repeated for the decoder's rows: K consecutive rows per start with the
-        "queries" split (so rows stay grouped map-major), one row per start otherwise."""
-        if self.hypotheses > 1 and self.hypothesis_split == "queries":
-            return tuple(t.repeat_interleave(self.hypotheses, 0) for t in per_start)
-        return per_start
-
-    def _first_pass(self, embedding: torch.Tensor, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
-        """The decoder of figure 2 on tensors only, its first pass: ``(x [rows, Q, d], memory [M, N, d],
-        out [rows, T, sets, 4])``, one ``(loc, raw scale)`` set per step and hypothesis in ``out``
-        (rows = B K for the "queries" split, sets = K for "heads")."""
+    def _decode(self, embedding: torch.Tensor, field: torch.Tensor | None, x0: torch.Tensor, lo: torch.Tensor,
+                hi: torch.Tensor) -> torch.Tensor:
+        """The decoder of figure 2 on tensors only, ``[rows, T, sets, 4]``: one ``(loc, raw scale)``
+        set per step and hypothesis (rows = B K for the "queries" split, sets = K for "heads").
+        ``field`` is :func:`_field_and_slope` of the M maps (read by the refinement probe)."""
+        k = self.hypotheses
         memory = self.token_proj(embedding) + self.token_pos
         x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
         x = self.step_queries + self.start_embed(self.fourier(x0_normalised)).unsqueeze(1)
-        if self.hypotheses > 1 and self.hypothesis_split == "queries":
+        # K hypotheses of a start are K consecutive rows, so rows stay grouped map-major
+        x0_rows, lo_rows, hi_rows = x0, lo, hi
+        if k > 1 and self.hypothesis_split == "queries":
             x = (x.unsqueeze(1) + self.hypothesis_queries).flatten(0, 1)              # [B K, Q, d]
+            x0_rows, lo_rows, hi_rows = (t.repeat_interleave(k, 0) for t in (x0, lo, hi))
         for layer in self.layers:
             x = layer(x, memory)
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
         # [rows, T, sets, 4]: one set of (loc, raw scale) per step, K sets from a "heads" split's last head
-        return x, memory, self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
-
-    def _refine_pass(self, x: torch.Tensor, memory: torch.Tensor, out: torch.Tensor, embedding: torch.Tensor,
-                     field: torch.Tensor, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """The refinement pass on the first pass's ``(x, memory, out)``: the first plan probed on the
-        map (``field``, :func:`_field_and_slope` of the M maps), corrected deviations ``[rows, T, sets, 4]``."""
-        x0_rows, lo_rows, hi_rows = self._rows(x0, lo, hi)
-        b, steps = x.shape[0], self.num_queries * self.steps_per_query
-        # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
-        first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
-        probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
-        probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
-        x = x + self.probe_embed(probe)
-        for layer in self.refine_layers:
-            x = layer(x, memory)
-        return out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        out = self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        if self.refine:
+            # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
+            first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
+            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
+            probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
+            x = x + self.probe_embed(probe)
+            for layer in self.refine_layers:
+                x = layer(x, memory)
+            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+        return out
 
     def compile_decoder(self, max_batch: int = 64, **options) -> "PlanningPolicy":
         """Compile the decoder for deployment with ``torch.compile`` (inductor); returns ``self``.
 
-        The compiled decoder (its two passes, each one graph) runs only where no gradient is recorded (``torch.no_grad`` /
+        The compiled decoder runs only where no gradient is recorded (``torch.no_grad`` /
         ``inference_mode``: deterministic and sampled plans, :meth:`plan`); training and
         :meth:`evaluate` keep the eager one. Inductor fuses the elementwise kernels between the
         matrix products and its host code is C++ (``cpp_wrapper``; ``freezing`` on too): on a CPU
@@ -553,21 +543,18 @@ class PlanningPolicy(TensorDictModuleBase):
         self._compiled = None
         return self
 
-    def _compiled_passes(self, rows: int):
-        """The compiled ``(first pass, refinement pass)`` when :meth:`compile_decoder` was called, no
-        gradient is recorded and the decoder runs on at most ``max_batch`` rows; else ``None``."""
+    def _compiled_decode(self, rows: int):
+        """The compiled :meth:`_decode` when :meth:`compile_decoder` was called, no gradient is
+        recorded and the decoder runs on at most ``max_batch`` rows."""
         options = getattr(self, "_compile_options", None)
         if options is None or torch.is_grad_enabled() or rows > self._compile_max_batch:
             return None
         if self._compiled is None:
-            # code objects of this planner's own: dynamo keeps at most recompile_limit (8) graphs per
+            # a code object of this planner's own: dynamo keeps at most recompile_limit (8) graphs per
             # code object, so planners sharing the class's would evict each other's shapes into eager
-            def own(method):
-                code = method.__code__.replace()
-                return torch.compile(types.MethodType(types.FunctionType(code, method.__globals__, method.__name__),
-                                                      self), options=options)
-
-            self._compiled = (own(PlanningPolicy._first_pass), own(PlanningPolicy._refine_pass))
+            decode = PlanningPolicy._decode
+            own = types.FunctionType(decode.__code__.replace(), decode.__globals__, decode.__name__)
+            self._compiled = torch.compile(types.MethodType(own, self), options=options)
         return self._compiled
 
     def choose_hypothesis(self, x0: torch.Tensor, loc: torch.Tensor, field: torch.Tensor, map_sdf: torch.Tensor,
