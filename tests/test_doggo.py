@@ -60,16 +60,33 @@ def test_build_model_places_the_layout_obstacles_and_walls_as_static_geoms():
     np.testing.assert_allclose(model.geom_size[cylinder.id][0], 0.15)
     box = model.geom("obstacle_geom_1")
     np.testing.assert_allclose(model.geom_size[box.id][:2], (0.2, 0.1))
-    # Padding: disabled geoms that neither collide nor reflect a LiDAR ray.
+    # Padding: geoms no LiDAR ray sees, far below the floor where nothing can touch them.
     for k in range(2, 6):
         geom = model.geom(f"obstacle_geom_{k}")
-        assert model.geom_contype[geom.id] == 0 and model.geom_conaffinity[geom.id] == 0
         assert model.geom_group[geom.id] != doggo_model.OBSTACLE_GROUP
+        assert model.geom_pos[geom.id][2] < -5.0 and model.geom_rgba[geom.id][3] == 0.0
     # The inner face of the east wall lies on xmax.
     wall = model.geom("wall_east")
     assert model.geom_pos[wall.id][0] - model.geom_size[wall.id][0] == pytest.approx(EXTENT[2])
     with pytest.raises(ValueError, match="num_geoms"):
         doggo_model.build_model(layout.extent, obstacles, num_geoms=1)
+
+
+def test_models_of_different_maps_share_one_mjdata_layout():
+    """mujoco.rollout steps every map's model with the same per-thread MjData, so the padded models
+    of maps with different obstacle counts must have the same mjData size (mujoco 4.2 checks it;
+    the bounding-volume hierarchy, which counts collidable geoms per body, used to differ)."""
+    layouts = [Layout(EXTENT, (Circle((0.5, -0.3), 0.15),)),
+               Layout(EXTENT, (Circle((0.5, -0.3), 0.15), RotatedRectangle((-0.6, 0.4), (0.2, 0.1), 0.3),
+                               Circle((-0.5, -0.5), 0.1)))]
+    obstacles = [doggo_model.primitives_from_layout(layout) for layout in layouts]
+    bodies = 5
+    geoms = max(doggo_model.geom_slots(groups, bodies) for groups in obstacles)
+    models = [doggo_model.build_model(EXTENT, groups, bodies, geoms) for groups in obstacles]
+    assert models[0].ngeom == models[1].ngeom
+    assert models[0].nbvh == models[1].nbvh and models[0].nbuffer == models[1].nbuffer
+    with pytest.raises(ValueError, match="geom slots"):
+        doggo_model.build_model(EXTENT, obstacles[1], bodies, doggo_model.geom_slots(obstacles[1], bodies) - 1)
 
 
 def test_polygon_and_mask_obstacles_become_solid_geoms_covering_the_mask():

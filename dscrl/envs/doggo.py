@@ -206,7 +206,7 @@ class DoggoEnv(EnvBase):
         # Obstacle primitives of every map, so that all models get the same body and geom counts.
         self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
         self.num_obstacle_bodies = max(1, max(len(groups) for groups in self._primitives))
-        self.num_obstacle_geoms = max(1, max(sum(len(g) for g in groups) for groups in self._primitives))
+        self.num_obstacle_geoms = max(doggo_model.geom_slots(groups, self.num_obstacle_bodies) for groups in self._primitives)
         self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         model, _ = self._map_model(0)
         self._standing_qpos = doggo_model.standing_pose(doggo_model.load_robot_spec().compile())

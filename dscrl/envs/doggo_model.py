@@ -12,9 +12,9 @@ This module owns everything that turns a map into a compiled ``mujoco.MjModel``:
   ``cv2.approxPolyDP`` (tolerance one pixel) and treated as a polygon the same way;
 * :func:`build_model` adds the four arena walls (their inner faces on the map's extent) to the
   static body ``"obstacles"`` and each obstacle as a static child body of it (geom group 3, the
-  group the LiDAR sees), then pads bodies and geoms to fixed counts with empty bodies and disabled,
-  invisible geoms, so that every map's model has the same size signature and ``mujoco.rollout`` can
-  step robots on different maps in one call;
+  group the LiDAR sees), then pads bodies and geoms to fixed counts with invisible padding geoms
+  out of every robot's reach, so that every map's model has the same size signature and ``mjData``
+  layout and ``mujoco.rollout`` can step robots on different maps in one call;
 * :func:`standing_pose` finds the pose the robot settles in under the zero action, used at reset.
 
 Nothing here imports torch; the env (``dscrl/envs/doggo.py``) does the batching.
@@ -43,6 +43,7 @@ __all__ = [
     "primitives_from_layout",
     "primitives_from_mask",
     "build_model",
+    "geom_slots",
     "standing_pose",
 ]
 
@@ -185,6 +186,13 @@ def _add_box(body, name, center, half_size, yaw, rgba):
     return geom
 
 
+def geom_slots(obstacles: list[list[Primitive]], num_bodies: int) -> int:
+    """Obstacle geom slots a map needs in :func:`build_model` with ``num_bodies`` obstacle bodies:
+    its primitives, one padding slot per obstacle body it leaves empty, and one spare padding slot
+    (so the ``"unused"`` body is never empty either)."""
+    return sum(len(group) for group in obstacles) + max(0, int(num_bodies) - len(obstacles)) + 1
+
+
 def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None = None, num_geoms: int | None = None) -> mujoco.MjModel:
     """Compile the robot in an arena of ``extent`` with ``obstacles`` as static geoms.
 
@@ -194,10 +202,11 @@ def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None
         num_bodies: number of obstacle bodies (``"obstacle_<k>"``, one per obstacle, so that the
             broadphase prunes far obstacles by their own bounding boxes); extra ones stay empty.
             Default: ``len(obstacles)``.
-        num_geoms: number of obstacle geoms; the unused ones are disabled (contype = conaffinity = 0,
-            group :data:`UNUSED_GROUP`, below the floor) in the body ``"unused"``. Default: the
-            number of primitives. Models with the same ``num_bodies`` and ``num_geoms`` have the same
-            size signature, so ``mujoco.rollout`` can step them together.
+        num_geoms: number of obstacle geom slots; the unused ones are padding (group
+            :data:`UNUSED_GROUP`, far below the floor, see :func:`_add_padding`), one in each obstacle
+            body the map leaves empty and the rest in the body ``"unused"``. Default and minimum:
+            :func:`geom_slots`. Models with the same ``num_bodies`` and ``num_geoms`` have the same
+            size signature and ``mjData`` layout, so ``mujoco.rollout`` can step them together.
 
     Returns:
         The compiled model. The walls ``"wall_<side>"`` are geoms of the body ``"obstacles"``, the
@@ -206,13 +215,14 @@ def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None
     xmin, ymin, xmax, ymax = (float(e) for e in extent)
     if not (xmax > xmin and ymax > ymin):
         raise ValueError(f"extent must be (xmin, ymin, xmax, ymax) with xmax > xmin and ymax > ymin, got {extent}")
-    used = sum(len(group) for group in obstacles)
     bodies = len(obstacles) if num_bodies is None else int(num_bodies)
-    geoms = used if num_geoms is None else int(num_geoms)
     if bodies < len(obstacles):
         raise ValueError(f"num_bodies={bodies} is smaller than the {len(obstacles)} obstacles of this map")
-    if geoms < used:
-        raise ValueError(f"num_geoms={geoms} is smaller than the {used} obstacle primitives of this map")
+    needed = geom_slots(obstacles, bodies)
+    geoms = needed if num_geoms is None else int(num_geoms)
+    if geoms < needed:
+        raise ValueError(f"num_geoms={geoms} is smaller than the {needed} geom slots of this map (its obstacle "
+                         f"primitives, one padding slot per unused obstacle body and one spare)")
     spec = load_robot_spec()
     arena = spec.body("obstacles")
     half_t = 0.5 * WALL_THICKNESS
@@ -232,6 +242,9 @@ def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None
     for k in range(bodies):
         body = arena.add_body()
         body.name = f"obstacle_{k}"
+        if k >= len(obstacles):  # an obstacle body this map does not use holds one padding slot
+            _add_padding(body, f"obstacle_geom_{count}")
+            count += 1
         for p in obstacles[k] if k < len(obstacles) else ():
             name = f"obstacle_geom_{count}"
             if p.kind == "cylinder":
@@ -251,12 +264,24 @@ def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None
     unused = spec.worldbody.add_body()
     unused.name = "unused"
     for k in range(count, geoms):
-        # A disabled slot: below the floor, invisible, outside every collision and ray group.
-        geom = _add_box(unused, f"obstacle_geom_{k}", (0.0, 0.0), (0.01, 0.01), 0.0, (0.0, 0.0, 0.0, 0.0))
-        geom.pos = [0.0, 0.0, -1.0]
-        geom.group = UNUSED_GROUP
-        geom.contype, geom.conaffinity = 0, 0
+        _add_padding(unused, f"obstacle_geom_{k}")
     return spec.compile()
+
+
+def _add_padding(body, name: str):
+    """A padding slot: a small invisible box far below the floor, outside every ray group.
+
+    It takes part in collisions like an obstacle (contype 0, conaffinity 1) though nothing can reach
+    it. Why: MuJoCo's bounding-volume hierarchy, and with it the size of ``mjData``, counts only the
+    geoms that can collide, per body. With every body holding at least one such geom and every map
+    the same number of them, all maps' models share one ``mjData`` layout, which ``mujoco.rollout``
+    needs to step them with the same per-thread data (mujoco 4.2 checks it; older versions did not).
+    """
+    geom = _add_box(body, name, (0.0, 0.0), (0.01, 0.01), 0.0, (0.0, 0.0, 0.0, 0.0))
+    geom.pos = [0.0, 0.0, -10.0]
+    geom.group = UNUSED_GROUP
+    geom.contype, geom.conaffinity = 0, 1
+    return geom
 
 
 def standing_pose(model: mujoco.MjModel, seconds: float = 2.0) -> np.ndarray:
