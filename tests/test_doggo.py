@@ -166,6 +166,30 @@ def test_batched_rollout_matches_sequential_mj_step_including_the_sensors(pool):
     np.testing.assert_allclose(obs[OBSERVATION_BLOCKS["foot_touch"]], touch, rtol=1e-4, atol=1e-4)
 
 
+def test_lidar_cast_on_two_threads_equals_one_thread_on_many_maps(pool):
+    """With 8 or more robots the LiDAR rays are cast on two threads. Each thread needs its own
+    MjData of a map (mujoco 4.2's mj_multiRay crashed when two threads shared one); the readings
+    must not depend on the split."""
+    from torchrl.envs.utils import step_mdp
+
+    env = DoggoEnv(num_envs=16, map_pool=pool, seed=5, max_episode_steps=None, num_threads=2)
+    td = env.reset()
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(40):
+        td = step_mdp(env.step(td.set("action", torch.rand(16, 12, generator=generator) * 2 - 1)))
+    assert len({id(model) for model in env._robot_models}) > 1  # robots on several maps
+    rows, qpos = np.arange(16), env._state[:, 1 : 1 + env._nq].copy()
+    threaded = env._lidar(rows, qpos)
+    for _ in range(2000):  # a shared data crashed within a few hundred threaded casts (not every run)
+        np.testing.assert_array_equal(env._lidar(rows, qpos), threaded)
+    ray_pool, env._ray_pool = env._ray_pool, None
+    try:
+        np.testing.assert_array_equal(threaded, env._lidar(rows, qpos))
+    finally:
+        env._ray_pool = ray_pool
+    env.close()
+
+
 def test_lidar_measures_the_distance_to_a_known_obstacle_and_the_walls(one_circle_pool):
     env = DoggoEnv(num_envs=1, map_pool=one_circle_pool, seed=0, lidar_max_range=3.0)
     env.reset()

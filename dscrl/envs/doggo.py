@@ -234,7 +234,7 @@ class DoggoEnv(EnvBase):
         self._position = torch.zeros(n, 2, dtype=torch.float32, device=self.device)
         self._heading = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._step_count = torch.zeros(n, dtype=torch.int64, device=self.device)
-        self._robot_ray_data: list[mujoco.MjData] = [self._models[0][1]] * n
+        self._robot_ray_data: list[tuple[mujoco.MjData, mujoco.MjData]] = [self._models[0][1]] * n
         self._ray_pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
         self._ray_group = np.zeros(6, dtype=np.uint8)
         self._ray_group[doggo_model.OBSTACLE_GROUP] = 1
@@ -245,15 +245,17 @@ class DoggoEnv(EnvBase):
         self._set_seed(seed)
 
     # ------------------------------------------------------------------ model bookkeeping
-    def _map_model(self, index: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        """The compiled model of map ``index`` and a data whose static geom poses are computed (for rays)."""
+    def _map_model(self, index: int) -> tuple[mujoco.MjModel, tuple[mujoco.MjData, mujoco.MjData]]:
+        """The compiled model of map ``index`` and two datas whose static geom poses are computed,
+        one per ray-casting thread (see :meth:`_lidar`)."""
         entry = self._models.get(index)
         if entry is None:
             extent = np.asarray(self.maps.extent[index].cpu(), dtype=np.float64)
             model = doggo_model.build_model(extent, self._primitives[index], self.num_obstacle_bodies, self.num_obstacle_geoms)
-            data = mujoco.MjData(model)
-            mujoco.mj_kinematics(model, data)
-            entry = (model, data)
+            datas = (mujoco.MjData(model), mujoco.MjData(model))
+            for data in datas:
+                mujoco.mj_kinematics(model, data)
+            entry = (model, datas)
             self._models[index] = entry
         return entry
 
@@ -337,23 +339,25 @@ class DoggoEnv(EnvBase):
         dirs[..., 1] = np.sin(angles)
         origins = np.ascontiguousarray(qpos[:, 0:3])
 
-        def cast(start: int, stop: int) -> None:
+        def cast(start: int, stop: int, thread: int) -> None:
+            # Each thread casts on its own MjData of the map: mj_multiRay works in the data's stack,
+            # so two threads on one data crash (seen with mujoco 4.2).
             geomid = np.empty(LIDAR_BEAMS, dtype=np.int32)
             for k in range(start, stop):
                 row = rows[k]
                 mujoco.mj_multiRay(
-                    self._robot_models[row], self._robot_ray_data[row], origins[k], dirs[k].reshape(-1),
+                    self._robot_models[row], self._robot_ray_data[row][thread], origins[k], dirs[k].reshape(-1),
                     self._ray_group, 1, -1, geomid, out[k], None, LIDAR_BEAMS, self.lidar_max_range,
                 )
 
         if self._ray_pool is not None and count >= 8:
             # mj_multiRay releases the interpreter lock: cast half of the robots on a second thread.
             half = count // 2
-            pending = self._ray_pool.submit(cast, half, count)
-            cast(0, half)
+            pending = self._ray_pool.submit(cast, half, count, 1)
+            cast(0, half, 0)
             pending.result()
         else:
-            cast(0, count)
+            cast(0, count, 0)
         return np.where(out >= 0.0, np.minimum(out, self.lidar_max_range) / self.lidar_max_range, 1.0)
 
     def relative_goal(self, goal: torch.Tensor) -> torch.Tensor:
