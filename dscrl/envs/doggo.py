@@ -207,7 +207,7 @@ class DoggoEnv(EnvBase):
         self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
         self.num_obstacle_bodies = max(1, max(len(groups) for groups in self._primitives))
         self.num_obstacle_geoms = max(doggo_model.geom_slots(groups, self.num_obstacle_bodies) for groups in self._primitives)
-        self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        self._models: dict[int, tuple[mujoco.MjModel, tuple[mujoco.MjData, mujoco.MjData]]] = {}
         model, _ = self._map_model(0)
         self._standing_qpos = doggo_model.standing_pose(doggo_model.load_robot_spec().compile())
         self._index_model(model)

@@ -200,8 +200,8 @@ def build_model(extent, obstacles: list[list[Primitive]], num_bodies: int | None
         extent: ``(xmin, ymin, xmax, ymax)`` metres; the walls' inner faces lie on it.
         obstacles: the map's obstacles, each a list of primitives (see :func:`obstacle_primitives`).
         num_bodies: number of obstacle bodies (``"obstacle_<k>"``, one per obstacle, so that the
-            broadphase prunes far obstacles by their own bounding boxes); extra ones stay empty.
-            Default: ``len(obstacles)``.
+            broadphase prunes far obstacles by their own bounding boxes); each extra one holds a
+            padding slot. Default: ``len(obstacles)``.
         num_geoms: number of obstacle geom slots; the unused ones are padding (group
             :data:`UNUSED_GROUP`, far below the floor, see :func:`_add_padding`), one in each obstacle
             body the map leaves empty and the rest in the body ``"unused"``. Default and minimum:
