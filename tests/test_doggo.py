@@ -64,6 +64,7 @@ def test_build_model_places_the_layout_obstacles_and_walls_as_static_geoms():
     for k in range(2, 6):
         geom = model.geom(f"obstacle_geom_{k}")
         assert model.geom_group[geom.id] != doggo_model.OBSTACLE_GROUP
+        assert model.geom_contype[geom.id] == 0  # like an obstacle: it never starts a contact itself
         assert model.geom_pos[geom.id][2] < -5.0 and model.geom_rgba[geom.id][3] == 0.0
     # The inner face of the east wall lies on xmax.
     wall = model.geom("wall_east")

@@ -207,15 +207,16 @@ class DoggoEnv(EnvBase):
         self._primitives = [doggo_model.obstacle_primitives(map_pool, k) for k in range(self.maps.num_maps)]
         self.num_obstacle_bodies = max(1, max(len(groups) for groups in self._primitives))
         self.num_obstacle_geoms = max(doggo_model.geom_slots(groups, self.num_obstacle_bodies) for groups in self._primitives)
-        self._models: dict[int, tuple[mujoco.MjModel, tuple[mujoco.MjData, mujoco.MjData]]] = {}
-        model, _ = self._map_model(0)
-        self._standing_qpos = doggo_model.standing_pose(doggo_model.load_robot_spec().compile())
-        self._index_model(model)
-
         threads = min(2, os.cpu_count() or 1) if num_threads is None else int(num_threads)
         if threads < 1:
             raise ValueError(f"num_threads must be >= 1, got {num_threads!r}")
         self.num_threads = threads
+        self._ray_threads = 2 if threads > 1 else 1  # see _lidar: rays are cast on at most two threads
+        self._models: dict[int, tuple[mujoco.MjModel, tuple[mujoco.MjData, ...]]] = {}
+        model, _ = self._map_model(0)
+        self._standing_qpos = doggo_model.standing_pose(doggo_model.load_robot_spec().compile())
+        self._index_model(model)
+
         self._rollout = mj_rollout.Rollout(nthread=threads if threads > 1 else 0)
         self._thread_data = [mujoco.MjData(model) for _ in range(threads)]
 
@@ -234,7 +235,7 @@ class DoggoEnv(EnvBase):
         self._position = torch.zeros(n, 2, dtype=torch.float32, device=self.device)
         self._heading = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._step_count = torch.zeros(n, dtype=torch.int64, device=self.device)
-        self._robot_ray_data: list[tuple[mujoco.MjData, mujoco.MjData]] = [self._models[0][1]] * n
+        self._robot_ray_data: list[tuple[mujoco.MjData, ...]] = [self._models[0][1]] * n
         self._ray_pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
         self._ray_group = np.zeros(6, dtype=np.uint8)
         self._ray_group[doggo_model.OBSTACLE_GROUP] = 1
@@ -245,14 +246,14 @@ class DoggoEnv(EnvBase):
         self._set_seed(seed)
 
     # ------------------------------------------------------------------ model bookkeeping
-    def _map_model(self, index: int) -> tuple[mujoco.MjModel, tuple[mujoco.MjData, mujoco.MjData]]:
-        """The compiled model of map ``index`` and two datas whose static geom poses are computed,
-        one per ray-casting thread (see :meth:`_lidar`)."""
+    def _map_model(self, index: int) -> tuple[mujoco.MjModel, tuple[mujoco.MjData, ...]]:
+        """The compiled model of map ``index`` and a data whose static geom poses are computed for
+        each ray-casting thread (see :meth:`_lidar`)."""
         entry = self._models.get(index)
         if entry is None:
             extent = np.asarray(self.maps.extent[index].cpu(), dtype=np.float64)
             model = doggo_model.build_model(extent, self._primitives[index], self.num_obstacle_bodies, self.num_obstacle_geoms)
-            datas = (mujoco.MjData(model), mujoco.MjData(model))
+            datas = tuple(mujoco.MjData(model) for _ in range(self._ray_threads))
             for data in datas:
                 mujoco.mj_kinematics(model, data)
             entry = (model, datas)
