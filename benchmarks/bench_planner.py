@@ -181,21 +181,6 @@ def hypotheses_of(k, task_name, horizon=None, split="queries"):
         {"horizon": horizon} if horizon else {})))}
 
 
-def hypotheses_in(state):
-    """``(K, split)`` of a PlanningPolicy state_dict: K rows of query offsets ("queries"), or a
-    refinement head K times as wide as the first pass's ("heads")."""
-    if "hypothesis_queries" in state:
-        return state["hypothesis_queries"].shape[1], "queries"
-    if "refine_head.weight" in state:
-        return state["refine_head.weight"].shape[0] // state["head.weight"].shape[0], "heads"
-    return 1, "queries"
-
-
-def layers_in(state):
-    """Decoder layers per pass of a PlanningPolicy state_dict (``layers.0.``, ``layers.1.``, ...)."""
-    return 1 + max(int(key.split(".")[1]) for key in state if key.startswith("layers."))
-
-
 def deployed(args, encoder):
     """The trained planner of ``--checkpoint`` at its horizon, with the recipes' projection (robot
     radius + 1.5 cm), with the wider margin of ``--plan-preferred-clearance 0.1 --plan-segments 3``,
@@ -214,8 +199,9 @@ def deployed(args, encoder):
                                  generator=torch.Generator().manual_seed(0))
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
-    k, split = hypotheses_in(state)
-    multi = {**hypotheses_of(k, args.task, None, split), "num_layers": layers_in(state)}
+    shape = PlanningPolicy.architecture(state)
+    k, split = shape["hypotheses"], shape["hypothesis_split"]
+    multi = {**hypotheses_of(k, args.task, None, split), "num_layers": shape["num_layers"]}
     print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}, {multi['num_layers']} decoder layers per pass"
           f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if k > 1 else ''}):")
     figures = {}

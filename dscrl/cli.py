@@ -121,7 +121,7 @@ def _eval(argv):
 
     from dscrl.eval import EvalResult, episode_outcomes, format_table, run_episodes, summarize
     from dscrl.planner import plan_score
-    from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
+    from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair, load_planner
 
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     cfg = config_from_checkpoint(state)
@@ -137,7 +137,7 @@ def _eval(argv):
     except FileNotFoundError as missing:
         raise SystemExit(f"dscrl eval --unaligned: {missing}") from None
     if args.planner_checkpoint:
-        planner.load_state_dict(_state_dict_from(args.planner_checkpoint, "planner"))
+        planner = load_planner(cfg, task, _state_dict_from(args.planner_checkpoint, "planner"))
     if args.control_checkpoint:
         actor.load_state_dict(_state_dict_from(args.control_checkpoint, "actor"))
 

@@ -20,7 +20,7 @@ import torch
 from dscrl.eval import run_episodes, success_flags, summarize
 from dscrl.planner import plan_score
 from dscrl.planner.policy import segment_points
-from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair
+from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair, load_planner
 
 # ----------------------------------------------------------------------------- config
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -42,7 +42,7 @@ cfg = config_from_checkpoint(state)
 task, env, planner, actor = held_out_pair(run, cfg, state, args.episodes, args.seed, unaligned=not args.aligned)
 robot = getattr(env, "base_env", env)  # behind the collision monitor when the run used it
 if args.planner_checkpoint:
-    planner.load_state_dict(torch.load(args.planner_checkpoint, weights_only=False))
+    planner = load_planner(cfg, task, torch.load(args.planner_checkpoint, weights_only=False))
 
 # ----------------------------------------------------------------------------- episodes
 records, paths = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor, cfg.subgoal_budget,

@@ -29,7 +29,7 @@ from dscrl.eval import run_episodes
 from dscrl.losses import PIDLagrangian, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
-from dscrl.recipes.colearn import config_from_checkpoint, make_controller, make_env, make_planner, reward_h_scale
+from dscrl.recipes.colearn import config_from_checkpoint, load_planner, make_controller, make_env, reward_h_scale
 from dscrl.tasks import make_task
 
 
@@ -61,8 +61,7 @@ def gradient_agreement(argv=None) -> dict:
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=max(1, args.batch // args.group_size) * 2, resolution=cfg.resolution,
                             seed=args.seed, progress=False)
-    planner = make_planner(cfg, task)
-    planner.load_state_dict(state["planner"])
+    planner = load_planner(cfg, task, state["planner"])
     planner.project_samples = args.projected_samples == "on"
     planner.exploration_scale = args.exploration_scale or None
     env = make_env(cfg, pool, args.batch, seed=args.seed, start_groups=args.group_size)

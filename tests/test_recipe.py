@@ -274,3 +274,40 @@ def test_continuing_a_finished_run_restarts_lambda_and_keeps_the_original(tmp_pa
     assert (tmp_path / "agree.json").exists()
     with pytest.raises(SystemExit):
         agreement.parse_args([str(new), "--batch", "4", "--group-size", "3"])
+
+
+def test_a_one_layer_multi_hypothesis_planner_aligns_and_any_planner_checkpoint_evaluates(tmp_path):
+    """The decoder session 16 recommends (one layer, K plans split at the heads) co-learns, and
+    `dscrl eval` and `--planner-checkpoint` rebuild whatever decoder a planner file holds."""
+    from dscrl.cli import _eval
+    from dscrl.planner import PlanningPolicy
+
+    run = tmp_path / "k2"
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--planner-layers", "1",
+                                       "--planner-hypotheses", "2", "--out-dir", str(run)]))
+    assert report["iteration"] == 1 and report["results"]["aligned"]["episodes"] == 4
+    saved = torch.load(run / "checkpoint.pt", weights_only=False)
+    expected = {"num_layers": 1, "hypotheses": 2, "hypothesis_split": "heads"}
+    assert PlanningPolicy.architecture(saved["planner"]) == expected
+    assert PlanningPolicy.architecture(torch.load(run / "planner_phi.pt", weights_only=False)) == expected
+    # the run's own pairs, then a two-layer one-plan planner swapped into it
+    deployment = ["--episodes", "2", "--plan-min-room", "0"]
+    for extra in ([], ["--unaligned"]):
+        assert _eval([str(run), *deployment, *extra]).episodes == 2
+    other = PlanningPolicy(horizon=8, num_layers=2)
+    torch.save(other.state_dict(), tmp_path / "two_layers.pt")
+    assert _eval([str(run), *deployment, "--planner-checkpoint", str(tmp_path / "two_layers.pt")]).episodes == 2
+    # a run started from a phi-trained planner takes its decoder, whatever the command line says
+    started = tmp_path / "from_k2"
+    main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",
+                              "--planner-checkpoint", str(run / "planner_phi.pt"), "--out-dir", str(started)]))
+    resumed = torch.load(started / "checkpoint.pt", weights_only=False)
+    assert resumed["config"]["planner_layers"] == 1 and resumed["config"]["planner_hypotheses"] == 2
+    assert PlanningPolicy.architecture(resumed["planner"]) == expected
+
+
+def test_a_state_dict_that_is_not_a_planner_is_named():
+    from dscrl.planner import PlanningPolicy
+
+    with pytest.raises(ValueError, match="not a PlanningPolicy state_dict"):
+        PlanningPolicy.architecture({"actor.weight": torch.zeros(2)})

@@ -384,6 +384,34 @@ class PlanningPolicy(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
+    def architecture(state_dict: dict) -> dict:
+        """The decoder's shape options a saved ``state_dict`` was built with, read from its weights:
+        ``{"num_layers", "hypotheses", "hypothesis_split"}``, to pass to the constructor (with the
+        horizon and deployment options) before ``load_state_dict``. K comes from the query offsets
+        of a "queries" split, or from a refinement head K times as wide as the first pass's for
+        "heads" (a "heads" planner without its refinement pass reads as K = 1, and loading it then
+        fails on the head's size).
+
+        Example:
+            >>> import warnings; warnings.simplefilter("ignore")
+            >>> saved = PlanningPolicy(horizon=8, num_layers=1, hypotheses=4, hypothesis_split="heads").state_dict()
+            >>> PlanningPolicy.architecture(saved)
+            {'num_layers': 1, 'hypotheses': 4, 'hypothesis_split': 'heads'}
+        """
+        layers = {int(key.split(".")[1]) for key in state_dict if key.startswith("layers.")}
+        if not layers or "head.weight" not in state_dict:
+            raise ValueError("not a PlanningPolicy state_dict: it has no decoder layers ('layers.0. ...') or no "
+                             f"'head.weight' (keys: {sorted(state_dict)[:6]} ...)")
+        if "hypothesis_queries" in state_dict:
+            hypotheses, split = state_dict["hypothesis_queries"].shape[1], "queries"
+        elif "refine_head.weight" in state_dict:
+            hypotheses = state_dict["refine_head.weight"].shape[0] // state_dict["head.weight"].shape[0]
+            split = "heads" if hypotheses > 1 else "queries"
+        else:
+            hypotheses, split = 1, "queries"
+        return {"num_layers": 1 + max(layers), "hypotheses": int(hypotheses), "hypothesis_split": split}
+
+    @staticmethod
     def _is_one_map(mask: torch.Tensor, extent: torch.Tensor) -> bool:
         if mask.shape[0] == 0:
             return False

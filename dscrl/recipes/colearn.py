@@ -39,7 +39,7 @@ from dscrl.eval import format_table, run_episodes, samples_to_converge, success_
 from dscrl.losses import ESTIMATORS, PIDLagrangian, planner_step, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import (BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, WidePassagePlans,
-                           make_control_modules, plan_score)
+                           exact_phi_score, make_control_modules, plan_score)
 from dscrl.planner.phi_training import phi_hinge_step
 from dscrl.plots import episode_panels, plot_training_curves, read_scalar, save_episodes
 from dscrl.tasks import TASK_NAMES, make_task
@@ -65,6 +65,9 @@ class Config:
     resolution: int = 224
     horizon: int = 0  # 0: the task's default
     delta_g: float = 0.2
+    planner_layers: int = 2  # decoder layers per pass (1 plans x1.7 faster and met 99% phi on all five tasks)
+    planner_hypotheses: int = 1  # > 1: K plans per start, the one with the highest exact phi kept ...
+    planner_hypothesis_split: str = "heads"  # ... parting at the last head (one decoder pass) or at the queries
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
     plan_segments: int = 3  # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
     plan_preferred_clearance: float = 0.1  # the wider margin kept where the map allows it (<= plan_clearance: off)
@@ -157,7 +160,8 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range"
 CONFIG_TYPES = {"int": int, "float": float, "str": str}
 CONFIG_CHOICES = {"task": TASK_NAMES, "robot": ("turtlebot3", "doggo"), "mode": ("two-stage", "colearn", "unaligned"),
                   "loss": tuple(PLANNER_LOSSES), "logger": ("csv", "tensorboard"), "control_actions": ("mean", "sample"),
-                  "semantics": ("sound", "logsumexp", "exact"), "planner_estimator": ESTIMATORS}
+                  "semantics": ("sound", "logsumexp", "exact"), "planner_estimator": ESTIMATORS,
+                  "planner_hypothesis_split": ("heads", "queries")}
 
 
 def config_from_checkpoint(state: dict) -> Config:
@@ -183,16 +187,39 @@ def parse_config(argv=None) -> Config:
 
 # ----------------------------------------------------------------------------- the parts
 def make_planner(cfg: Config, task) -> PlanningPolicy:
-    """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder; its
-    deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
+    """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder, with
+    ``cfg.planner_layers`` decoder layers per pass and ``cfg.planner_hypotheses`` plans per start
+    (more than one: the one with the highest exact phi is kept, :func:`~dscrl.planner.exact_phi_score`);
+    its deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
     ``cfg.plan_segments`` points inside every segment, and ``robot radius +
     cfg.plan_preferred_clearance`` where the map allows it."""
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     preferred = (task.robot_radius + cfg.plan_preferred_clearance
                  if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
+    hypotheses = {}
+    if cfg.planner_hypotheses > 1:
+        hypotheses = {"hypotheses": cfg.planner_hypotheses, "hypothesis_split": cfg.planner_hypothesis_split,
+                      "hypothesis_score": exact_phi_score(task)}
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
                           init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments,
-                          preferred_clearance=preferred)
+                          preferred_clearance=preferred, num_layers=cfg.planner_layers, **hypotheses)
+
+
+def planner_config(state_dict: dict) -> dict:
+    """The :class:`Config` fields of the decoder a saved planner ``state_dict`` was built with
+    (:meth:`PlanningPolicy.architecture`): ``dataclasses.replace(cfg, **planner_config(state))``
+    builds a planner its weights load into."""
+    shape = PlanningPolicy.architecture(state_dict)
+    return {"planner_layers": shape["num_layers"], "planner_hypotheses": shape["hypotheses"],
+            "planner_hypothesis_split": shape["hypothesis_split"] if shape["hypotheses"] > 1 else "heads"}
+
+
+def load_planner(cfg: Config, task, state_dict: dict) -> PlanningPolicy:
+    """:func:`make_planner` for ``cfg``'s deployment options and the decoder of ``state_dict``
+    (whatever layers and hypotheses it has), with those weights loaded."""
+    planner = make_planner(dataclasses.replace(cfg, **planner_config(state_dict)), task)
+    planner.load_state_dict(state_dict)
+    return planner
 
 
 def deployed_planner(cfg: Config, planner: PlanningPolicy, task, seed: int = 0):
@@ -259,17 +286,16 @@ def held_out_pair(run_dir, cfg: Config, state: dict, episodes: int, seed: int, u
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
                             num_maps=episodes, resolution=cfg.resolution, seed=seed)
     env = make_env(cfg, pool, episodes, seed=seed)
-    planner = make_planner(cfg, task)
     actor, _ = make_controller(cfg, env)
     if unaligned:
         control = Path(cfg.control_checkpoint) if cfg.control_checkpoint else run_dir / "control_random_goals.pt"
         for needed in (run_dir / "planner_phi.pt", control):
             if not needed.exists():
                 raise FileNotFoundError(f"{needed} is missing (a run writes it before alignment)")
-        planner.load_state_dict(torch.load(run_dir / "planner_phi.pt", weights_only=False))
+        planner = load_planner(cfg, task, torch.load(run_dir / "planner_phi.pt", weights_only=False))
         actor.load_state_dict(torch.load(control, weights_only=False)["actor"])
     else:
-        planner.load_state_dict(state["planner"])
+        planner = load_planner(cfg, task, state["planner"])
         actor.load_state_dict(state["actor"])
     return task, env, planner, actor
 
@@ -327,6 +353,12 @@ def main(cfg: Config) -> dict:
     robustness_fn = plan_score(task)  # exact phi(tau), written to every plan record
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
+    if cfg.planner_checkpoint:
+        # the phi-trained planner brings its own decoder (layers, hypotheses); the run records it
+        decoder = planner_config(torch.load(cfg.planner_checkpoint, weights_only=False))
+        if any(getattr(cfg, key) != value for key, value in decoder.items()):
+            print(f"the planner's decoder is {cfg.planner_checkpoint}'s: {decoder}")
+        cfg = dataclasses.replace(cfg, **decoder)
     planner = make_planner(cfg, task)
     actor, critic = make_controller(cfg, env)
 
