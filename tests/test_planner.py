@@ -703,3 +703,25 @@ def test_a_projected_hypothesis_the_projection_leaves_unmoved_is_not_scored_agai
     assert calls == [4]
     torch.testing.assert_close(plan, torch.zeros_like(plan))
 
+
+
+@pytest.mark.parametrize("side", [224, 100])
+def test_the_folded_stem_is_the_two_channel_convolution(side):
+    """MapEncoder._stem runs the stem as a product of patches with the ones channel in its bias:
+    the same values and gradients as the convolution of [mask, ones] it replaces."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    enc = MapEncoder().unfreeze()
+    mask = torch.rand(3, side, side) > 0.7
+    x = mask.float().unsqueeze(1)
+    if side != enc.resolution:
+        x = F.interpolate(x, size=(enc.resolution, enc.resolution), mode="area")
+    stem = enc.features[0]
+    reference = stem(torch.cat([x, torch.ones_like(x)], dim=1))
+    folded = enc._stem(mask)
+    assert folded.shape == reference.shape == (3, 16, 56, 56)
+    torch.testing.assert_close(folded, reference, atol=2e-6, rtol=1e-5)
+    (grad_ref,) = torch.autograd.grad(reference.square().sum(), stem.weight)
+    (grad_folded,) = torch.autograd.grad(folded.square().sum(), stem.weight)
+    torch.testing.assert_close(grad_folded, grad_ref, atol=1e-3, rtol=1e-4)

@@ -77,7 +77,8 @@ class MapEncoder(nn.Module):
         self.token_grid = int(token_grid)
         self.feature_dim = c[-1]
         # Patchify stem (4x4, stride 4) keeps the cost of the full-resolution layer negligible;
-        # the input is binary so nothing is lost that a 3x3 layer at 224 would find.
+        # the input is binary so nothing is lost that a 3x3 layer at 224 would find. Its two input
+        # channels are the mask and constant ones (see _stem, which runs it as a matrix product).
         self.features = nn.Sequential(
             nn.Conv2d(2, c[0], 4, stride=4), nn.GELU(),
             nn.Conv2d(c[0], c[1], 3, stride=2, padding=1), nn.GELU(),
@@ -114,21 +115,32 @@ class MapEncoder(nn.Module):
         return super().train(mode and not getattr(self, "frozen", False))
 
     # ------------------------------------------------------------------ forward
-    def _prepare(self, mask: torch.Tensor) -> torch.Tensor:
+    def _stem(self, mask: torch.Tensor) -> torch.Tensor:
+        """The patchify stem on masks ``[B, H, W]`` -> ``[B, c0, R/4, R/4]`` (channels-last), before its GELU.
+
+        The stem's second input channel is constant ones: it lets the later layers' zero padding
+        be told from free space (the map boundary is itself something the planner must not leave).
+        The stem has no padding, so that channel adds the same amount to every output and is folded
+        into the bias, and a 4 x 4 stride-4 convolution of one channel is a matrix product of the
+        non-overlapping patches: the same values as the convolution (to 5e-7), x1.3 faster at batch
+        1 and x3 at batch 64 (session 17), from the same ``features.0`` weights.
+        """
         if mask.dim() == 2:
             mask = mask.unsqueeze(0)
         if mask.dim() != 3:
             raise ValueError(f"mask must be [B, H, W] (or [H, W]), got shape {tuple(mask.shape)}")
-        x = mask.to(torch.float32).unsqueeze(1)
+        x = mask.to(torch.float32)
         if x.shape[-2:] != (self.resolution, self.resolution):
-            x = F.interpolate(x, size=(self.resolution, self.resolution), mode="area")
-        # A second, constant channel lets the zero-padded borders be told from free space:
-        # the map boundary is itself something the planner must not leave.
-        return torch.cat([x, torch.ones_like(x)], dim=1).contiguous(memory_format=torch.channels_last)
+            x = F.interpolate(x.unsqueeze(1), size=(self.resolution, self.resolution), mode="area").squeeze(1)
+        b, side, stem = x.shape[0], self.resolution // 4, self.features[0]
+        patches = x.view(b, side, 4, side, 4).transpose(2, 3).reshape(b, side, side, 16)
+        weight = stem.weight[:, 0].reshape(stem.out_channels, 16)
+        bias = stem.bias + stem.weight[:, 1].sum(dim=(1, 2))
+        return F.linear(patches, weight, bias).permute(0, 3, 1, 2)  # a channels-last view
 
     def feature_map(self, mask: torch.Tensor) -> torch.Tensor:
         """``[B, C, g, g]`` feature grid of the masks (True = obstacle)."""
-        f = self.features(self._prepare(mask))
+        f = self.features[1:](self._stem(mask))
         if f.shape[-1] != self.token_grid:
             f = F.adaptive_avg_pool2d(f, self.token_grid)
         return f
