@@ -12,7 +12,7 @@ frozen encoder is used when none is cached.
 
     python benchmarks/bench_planner.py [--threads 2] [--latency-threads 1] [--repeats 30] [--no-refine] [--min-clearance 0.12]
         [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence] [--compile] [--num-layers 1]
-        [--hypotheses 4 --hypothesis-split heads]
+        [--hypotheses 4 --hypothesis-split heads] [--max-queries 6] [--d-model 48 --dim-feedforward 96]
 
 ``--num-layers 1 --hypotheses 4 --hypothesis-split heads`` is the planner that meets issue 6's
 99% on all five tasks since session 16 (one decoder layer per pass, four plans from the last head).
@@ -104,6 +104,10 @@ def main():
     parser.add_argument("--num-layers", type=int, default=2,
                         help="decoder layers per pass in the sweep (PlanningPolicy's num_layers); a --checkpoint's "
                              "own count is read from its weights")
+    parser.add_argument("--max-queries", type=int, default=12,
+                        help="learned step queries at most in the sweep (PlanningPolicy's max_queries)")
+    parser.add_argument("--d-model", type=int, default=64, help="decoder width in the sweep")
+    parser.add_argument("--dim-feedforward", type=int, default=128, help="decoder feed-forward width in the sweep")
     parser.add_argument("--compile", action="store_true",
                         help="planners with PlanningPolicy.compile_decoder() (torch.compile); compilation is not timed")
     parser.add_argument("--projection-only", action="store_true",
@@ -132,6 +136,7 @@ def main():
         if projection and args.clearance_iterations:
             projection["clearance_iterations"] = args.clearance_iterations
         planner = PlanningPolicy(horizon=T, encoder=encoder, refine=not args.no_refine, num_layers=args.num_layers,
+                                 max_queries=args.max_queries, d_model=args.d_model, dim_feedforward=args.dim_feedforward,
                                  **projection, **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
         if args.compile:
             planner.compile_decoder()
@@ -200,8 +205,8 @@ def deployed(args, encoder):
     mask_one, extent_one = pool.mask[:1].expand(1024, -1, -1).contiguous(), pool.extent[:1].float().expand(1024, 4)
     state = torch.load(args.checkpoint, weights_only=True)
     shape = PlanningPolicy.architecture(state)
-    k, split = shape["hypotheses"], shape["hypothesis_split"]
-    multi = {**hypotheses_of(k, args.task, None, split), "num_layers": shape["num_layers"]}
+    k, split = shape.pop("hypotheses"), shape.pop("hypothesis_split")
+    multi = {**hypotheses_of(k, args.task, None, split), **shape}
     print(f"\ntrained planner {args.checkpoint} ({args.task}, T = {task.horizon}, {multi['num_layers']} decoder layers per pass"
           f"{', %d hypotheses split at the %s' % (multi['hypotheses'], multi['hypothesis_split']) if k > 1 else ''}):")
     figures = {}

@@ -49,7 +49,9 @@ class Config:
     horizon: int = 0                     # 0: the task's default horizon
     delta_g: float = 0.2                 # max deviation per coordinate between subgoals (eq. 6)
     d_model: int = 64
+    dim_feedforward: int = 128
     num_layers: int = 2
+    max_queries: int = 12                # learned step queries at most (each decodes ceil(T / this) steps)
     hypotheses: int = 1                  # > 1: K plans per start from one decoder pass, trained winner-takes-all,
                                          # the one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))
     others_weight: float = 0.05          # ... with this weight on the mean over all K beside the winner's hinge
@@ -251,7 +253,8 @@ def main(cfg: Config) -> dict:
     # --- planner: frozen pre-trained encoder, so each map's embedding is computed once
     encoder = MapEncoder.pretrained(on_missing="pretrain")
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
-                             d_model=cfg.d_model, num_layers=cfg.num_layers, init_scale=cfg.init_scale,
+                             d_model=cfg.d_model, dim_feedforward=cfg.dim_feedforward, num_layers=cfg.num_layers,
+                             max_queries=cfg.max_queries, init_scale=cfg.init_scale,
                              min_clearance=(clearance + cfg.avoid_inflation + cfg.plan_clearance
                                             if cfg.plan_clearance >= 0 else None),
                              clear_segments=cfg.plan_segments, hypotheses=cfg.hypotheses,

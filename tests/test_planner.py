@@ -725,3 +725,28 @@ def test_the_folded_stem_is_the_two_channel_convolution(side):
     (grad_ref,) = torch.autograd.grad(reference.square().sum(), stem.weight)
     (grad_folded,) = torch.autograd.grad(folded.square().sum(), stem.weight)
     torch.testing.assert_close(grad_folded, grad_ref, atol=1e-3, rtol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [{}, {"num_layers": 1, "hypotheses": 4, "hypothesis_split": "heads"},
+                                   {"hypotheses": 3, "hypothesis_split": "queries", "d_model": 32, "dim_feedforward": 40},
+                                   {"max_queries": 6, "num_layers": 3}, {"refine": False, "num_layers": 1}])
+def test_the_architecture_read_from_weights_rebuilds_a_planner_they_load_into(encoder, shape):
+    saved = PlanningPolicy(horizon=20, encoder=encoder, **shape).state_dict()
+    read = PlanningPolicy.architecture(saved)
+    for key in ("num_layers", "d_model", "hypotheses", "refine"):
+        if key in shape:
+            assert read[key] == shape[key]
+    rebuilt = PlanningPolicy(horizon=20, encoder=encoder, **read)
+    rebuilt.load_state_dict(saved)  # strict: every key and shape matches
+    assert rebuilt.num_queries == PlanningPolicy(horizon=20, encoder=encoder, **shape).num_queries
+
+
+@pytest.mark.parametrize("side", [224, 30])  # whole int64 words of cells, and not
+def test_one_map_detection_sees_a_single_cell_that_differs(side):
+    mask = (torch.rand(1, side, side) > 0.8).expand(6, -1, -1).contiguous()
+    extent = torch.tensor([[-1.0, -1.0, 1.0, 1.0]]).expand(6, 4)
+    assert PlanningPolicy._is_one_map(mask, extent)
+    for row in (1, 5):
+        changed = mask.clone()
+        changed[row, side - 1, side - 2] ^= True
+        assert not PlanningPolicy._is_one_map(changed, extent)

@@ -287,16 +287,18 @@ def test_a_one_layer_multi_hypothesis_planner_aligns_and_any_planner_checkpoint_
                                        "--planner-hypotheses", "2", "--out-dir", str(run)]))
     assert report["iteration"] == 1 and report["results"]["aligned"]["episodes"] == 4
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
-    expected = {"num_layers": 1, "hypotheses": 2, "hypothesis_split": "heads"}
+    expected = {"d_model": 64, "dim_feedforward": 128, "num_layers": 1, "refine": True, "hypotheses": 2,
+                "hypothesis_split": "heads", "steps_per_query": 1}
     assert PlanningPolicy.architecture(saved["planner"]) == expected
     assert PlanningPolicy.architecture(torch.load(run / "planner_phi.pt", weights_only=False)) == expected
-    # the run's own pairs, then a two-layer one-plan planner swapped into it
+    # the run's own pairs ...
     deployment = ["--episodes", "2", "--plan-min-room", "0"]
     for extra in ([], ["--unaligned"]):
         assert _eval([str(run), *deployment, *extra]).episodes == 2
-    other = PlanningPolicy(horizon=8, num_layers=2)
-    torch.save(other.state_dict(), tmp_path / "two_layers.pt")
-    assert _eval([str(run), *deployment, "--planner-checkpoint", str(tmp_path / "two_layers.pt")]).episodes == 2
+    # ... and a two-layer one-plan planner of other sizes (narrower, two steps per query) swapped into it
+    other = PlanningPolicy(horizon=8, num_layers=2, d_model=32, dim_feedforward=48, max_queries=4)
+    torch.save(other.state_dict(), tmp_path / "other.pt")
+    assert _eval([str(run), *deployment, "--planner-checkpoint", str(tmp_path / "other.pt")]).episodes == 2
     # a run started from a phi-trained planner takes its decoder, whatever the command line says
     started = tmp_path / "from_k2"
     main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--control-batches", "0",

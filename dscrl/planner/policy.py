@@ -385,31 +385,41 @@ class PlanningPolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def architecture(state_dict: dict) -> dict:
-        """The decoder's shape options a saved ``state_dict`` was built with, read from its weights:
-        ``{"num_layers", "hypotheses", "hypothesis_split"}``, to pass to the constructor (with the
-        horizon and deployment options) before ``load_state_dict``. K comes from the query offsets
-        of a "queries" split, or from a refinement head K times as wide as the first pass's for
-        "heads" (a "heads" planner without its refinement pass reads as K = 1, and loading it then
-        fails on the head's size).
+        """The decoder's shape a saved ``state_dict`` was built with, read from its weights: the
+        constructor arguments ``d_model``, ``dim_feedforward``, ``num_layers``, ``refine``, ``hypotheses``,
+        ``hypothesis_split`` and, for a planner with its refinement pass, ``steps_per_query``; pass
+        them (with the horizon and the deployment options) before ``load_state_dict``. K comes from
+        the query offsets of a "queries" split, or from a refinement head K times as wide as the
+        first pass's for "heads". ``nhead`` does not show in the weights (the default is assumed);
+        nor do K "heads" and the steps per query of a planner without its refinement pass (read as
+        K = 1 and the default: loading then fails on the head's size).
 
         Example:
             >>> import warnings; warnings.simplefilter("ignore")
             >>> saved = PlanningPolicy(horizon=8, num_layers=1, hypotheses=4, hypothesis_split="heads").state_dict()
             >>> PlanningPolicy.architecture(saved)
-            {'num_layers': 1, 'hypotheses': 4, 'hypothesis_split': 'heads'}
+            {'d_model': 64, 'dim_feedforward': 128, 'num_layers': 1, 'refine': True, 'hypotheses': 4, 'hypothesis_split': 'heads', 'steps_per_query': 1}
         """
         layers = {int(key.split(".")[1]) for key in state_dict if key.startswith("layers.")}
-        if not layers or "head.weight" not in state_dict:
-            raise ValueError("not a PlanningPolicy state_dict: it has no decoder layers ('layers.0. ...') or no "
-                             f"'head.weight' (keys: {sorted(state_dict)[:6]} ...)")
+        needed = ("head.weight", "step_queries", "layers.0.ff.0.weight")
+        if not layers or any(key not in state_dict for key in needed):
+            raise ValueError(f"not a PlanningPolicy state_dict: it lacks decoder layers or one of {needed} "
+                             f"(keys: {sorted(state_dict)[:6]} ...)")
+        shape = {"d_model": int(state_dict["step_queries"].shape[-1]),
+                 "dim_feedforward": int(state_dict["layers.0.ff.0.weight"].shape[0]), "num_layers": 1 + max(layers),
+                 "refine": "refine_head.weight" in state_dict}
+        head_rows = state_dict["head.weight"].shape[0]
         if "hypothesis_queries" in state_dict:
             hypotheses, split = state_dict["hypothesis_queries"].shape[1], "queries"
         elif "refine_head.weight" in state_dict:
-            hypotheses = state_dict["refine_head.weight"].shape[0] // state_dict["head.weight"].shape[0]
+            hypotheses = state_dict["refine_head.weight"].shape[0] // head_rows
             split = "heads" if hypotheses > 1 else "queries"
         else:
             hypotheses, split = 1, "queries"
-        return {"num_layers": 1 + max(layers), "hypotheses": int(hypotheses), "hypothesis_split": split}
+        shape.update(hypotheses=int(hypotheses), hypothesis_split=split)
+        if "refine_head.weight" in state_dict:
+            shape["steps_per_query"] = int(head_rows // 4)
+        return shape
 
     @staticmethod
     def _is_one_map(mask: torch.Tensor, extent: torch.Tensor) -> bool:
@@ -421,10 +431,11 @@ class PlanningPolicy(TensorDictModuleBase):
             return False
         flat = mask.reshape(mask.shape[0], mask.shape[1] * mask.shape[2])
         if flat.shape[1] % 8 == 0 and flat.is_contiguous():
-            # 8 mask cells per int64 word: a 1024-map batch costs ~4 ms, not ~30.
-            words = flat.view(torch.uint8).view(torch.int64)
-            return bool((words == words[:1]).all())
-        return bool((flat == flat[:1]).all())
+            # 8 mask cells per int64 word; torch.equal stops at the first difference, so a batch
+            # of different maps costs microseconds and one of copies of a map one pass over it
+            # (session 17, 1,024 maps: x1.5 faster than comparing every word into a mask)
+            flat = flat.view(torch.uint8).view(torch.int64)
+        return torch.equal(flat[1:], flat[:1].expand(flat.shape[0] - 1, -1))
 
     def encode_maps(self, mask: torch.Tensor, extent: torch.Tensor | None = None) -> torch.Tensor:
         """Map embedding ``E`` ``[1 or B, N, C]`` from the encoder; one encoding when all rows share a map.

@@ -186,38 +186,30 @@ def parse_config(argv=None) -> Config:
 
 
 # ----------------------------------------------------------------------------- the parts
-def make_planner(cfg: Config, task) -> PlanningPolicy:
+def make_planner(cfg: Config, task, architecture: dict | None = None) -> PlanningPolicy:
     """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder, with
     ``cfg.planner_layers`` decoder layers per pass and ``cfg.planner_hypotheses`` plans per start
-    (more than one: the one with the highest exact phi is kept, :func:`~dscrl.planner.exact_phi_score`);
-    its deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
+    (more than one: the one with the highest exact phi is kept, :func:`~dscrl.planner.exact_phi_score`),
+    or the decoder ``architecture`` (:meth:`PlanningPolicy.architecture` of saved weights); its
+    deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
     ``cfg.plan_segments`` points inside every segment, and ``robot radius +
     cfg.plan_preferred_clearance`` where the map allows it."""
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     preferred = (task.robot_radius + cfg.plan_preferred_clearance
                  if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
-    hypotheses = {}
-    if cfg.planner_hypotheses > 1:
-        hypotheses = {"hypotheses": cfg.planner_hypotheses, "hypothesis_split": cfg.planner_hypothesis_split,
-                      "hypothesis_score": exact_phi_score(task)}
+    decoder = {"num_layers": cfg.planner_layers, "hypotheses": cfg.planner_hypotheses,
+               "hypothesis_split": cfg.planner_hypothesis_split, **(architecture or {})}
+    if decoder["hypotheses"] > 1:
+        decoder["hypothesis_score"] = exact_phi_score(task)
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
                           init_scale=0.1, min_clearance=clearance, clear_segments=cfg.plan_segments,
-                          preferred_clearance=preferred, num_layers=cfg.planner_layers, **hypotheses)
-
-
-def planner_config(state_dict: dict) -> dict:
-    """The :class:`Config` fields of the decoder a saved planner ``state_dict`` was built with
-    (:meth:`PlanningPolicy.architecture`): ``dataclasses.replace(cfg, **planner_config(state))``
-    builds a planner its weights load into."""
-    shape = PlanningPolicy.architecture(state_dict)
-    return {"planner_layers": shape["num_layers"], "planner_hypotheses": shape["hypotheses"],
-            "planner_hypothesis_split": shape["hypothesis_split"] if shape["hypotheses"] > 1 else "heads"}
+                          preferred_clearance=preferred, **decoder)
 
 
 def load_planner(cfg: Config, task, state_dict: dict) -> PlanningPolicy:
     """:func:`make_planner` for ``cfg``'s deployment options and the decoder of ``state_dict``
-    (whatever layers and hypotheses it has), with those weights loaded."""
-    planner = make_planner(dataclasses.replace(cfg, **planner_config(state_dict)), task)
+    (whatever its sizes, layers and hypotheses), with those weights loaded."""
+    planner = make_planner(cfg, task, PlanningPolicy.architecture(state_dict))
     planner.load_state_dict(state_dict)
     return planner
 
@@ -353,13 +345,17 @@ def main(cfg: Config) -> dict:
     robustness_fn = plan_score(task)  # exact phi(tau), written to every plan record
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
+    decoder = None
     if cfg.planner_checkpoint:
-        # the phi-trained planner brings its own decoder (layers, hypotheses); the run records it
-        decoder = planner_config(torch.load(cfg.planner_checkpoint, weights_only=False))
-        if any(getattr(cfg, key) != value for key, value in decoder.items()):
+        # the phi-trained planner brings its own decoder; the run's config records its layers and K
+        decoder = PlanningPolicy.architecture(torch.load(cfg.planner_checkpoint, weights_only=False))
+        recorded = {"planner_layers": decoder["num_layers"], "planner_hypotheses": decoder["hypotheses"],
+                    "planner_hypothesis_split": decoder["hypothesis_split"] if decoder["hypotheses"] > 1
+                    else cfg.planner_hypothesis_split}
+        if any(getattr(cfg, key) != value for key, value in recorded.items()):
             print(f"the planner's decoder is {cfg.planner_checkpoint}'s: {decoder}")
-        cfg = dataclasses.replace(cfg, **decoder)
-    planner = make_planner(cfg, task)
+        cfg = dataclasses.replace(cfg, **recorded)
+    planner = make_planner(cfg, task, decoder)
     actor, critic = make_controller(cfg, env)
 
     ppo = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
