@@ -284,19 +284,21 @@ def test_a_one_layer_multi_hypothesis_planner_aligns_and_any_planner_checkpoint_
 
     run = tmp_path / "k2"
     report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--planner-layers", "1",
-                                       "--planner-hypotheses", "2", "--out-dir", str(run)]))
+                                       "--planner-hypotheses", "2", "--planner-max-queries", "4",
+                                       "--planner-d-model", "32", "--planner-dim-feedforward", "48",
+                                       "--out-dir", str(run)]))
     assert report["iteration"] == 1 and report["results"]["aligned"]["episodes"] == 4
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
-    expected = {"d_model": 64, "dim_feedforward": 128, "num_layers": 1, "refine": True, "hypotheses": 2,
-                "hypothesis_split": "heads", "steps_per_query": 1}
+    expected = {"d_model": 32, "dim_feedforward": 48, "num_layers": 1, "refine": True, "hypotheses": 2,
+                "hypothesis_split": "heads", "steps_per_query": 2}  # 8 steps from at most 4 queries
     assert PlanningPolicy.architecture(saved["planner"]) == expected
     assert PlanningPolicy.architecture(torch.load(run / "planner_phi.pt", weights_only=False)) == expected
     # the run's own pairs ...
     deployment = ["--episodes", "2", "--plan-min-room", "0"]
     for extra in ([], ["--unaligned"]):
         assert _eval([str(run), *deployment, *extra]).episodes == 2
-    # ... and a two-layer one-plan planner of other sizes (narrower, two steps per query) swapped into it
-    other = PlanningPolicy(horizon=8, num_layers=2, d_model=32, dim_feedforward=48, max_queries=4)
+    # ... and a two-layer one-plan planner of other sizes swapped into it
+    other = PlanningPolicy(horizon=8, num_layers=2, d_model=16, dim_feedforward=24)
     torch.save(other.state_dict(), tmp_path / "other.pt")
     assert _eval([str(run), *deployment, "--planner-checkpoint", str(tmp_path / "other.pt")]).episodes == 2
     # a run started from a phi-trained planner takes its decoder, whatever the command line says
@@ -305,6 +307,7 @@ def test_a_one_layer_multi_hypothesis_planner_aligns_and_any_planner_checkpoint_
                               "--planner-checkpoint", str(run / "planner_phi.pt"), "--out-dir", str(started)]))
     resumed = torch.load(started / "checkpoint.pt", weights_only=False)
     assert resumed["config"]["planner_layers"] == 1 and resumed["config"]["planner_hypotheses"] == 2
+    assert resumed["config"]["planner_d_model"] == 32
     assert PlanningPolicy.architecture(resumed["planner"]) == expected
 
 

@@ -66,6 +66,9 @@ class Config:
     horizon: int = 0  # 0: the task's default
     delta_g: float = 0.2
     planner_layers: int = 2  # decoder layers per pass (1 plans x1.7 faster and met 99% phi on all five tasks)
+    planner_max_queries: int = 12  # learned step queries at most (6: half the decoder's tokens at T = 60)
+    planner_d_model: int = 64  # decoder width ...
+    planner_dim_feedforward: int = 128  # ... and its feed-forward width
     planner_hypotheses: int = 1  # > 1: K plans per start, the one with the highest exact phi kept ...
     planner_hypothesis_split: str = "heads"  # ... parting at the last head (one decoder pass) or at the queries
     plan_clearance: float = 0.015  # metres beyond the robot radius every deterministic subgoal keeps (< 0: off)
@@ -188,7 +191,8 @@ def parse_config(argv=None) -> Config:
 # ----------------------------------------------------------------------------- the parts
 def make_planner(cfg: Config, task, architecture: dict | None = None) -> PlanningPolicy:
     """The planning policy of eq. 6 for ``task``, on the cached pre-trained frozen encoder, with
-    ``cfg.planner_layers`` decoder layers per pass and ``cfg.planner_hypotheses`` plans per start
+    ``cfg.planner_layers`` decoder layers per pass of ``cfg.planner_d_model`` features,
+    ``cfg.planner_max_queries`` step queries at most, and ``cfg.planner_hypotheses`` plans per start
     (more than one: the one with the highest exact phi is kept, :func:`~dscrl.planner.exact_phi_score`),
     or the decoder ``architecture`` (:meth:`PlanningPolicy.architecture` of saved weights); its
     deterministic plans keep ``robot radius + cfg.plan_clearance`` of SDF at every subgoal and
@@ -197,7 +201,8 @@ def make_planner(cfg: Config, task, architecture: dict | None = None) -> Plannin
     clearance = task.robot_radius + cfg.plan_clearance if cfg.plan_clearance >= 0 else None
     preferred = (task.robot_radius + cfg.plan_preferred_clearance
                  if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
-    decoder = {"num_layers": cfg.planner_layers, "hypotheses": cfg.planner_hypotheses,
+    decoder = {"num_layers": cfg.planner_layers, "max_queries": cfg.planner_max_queries, "d_model": cfg.planner_d_model,
+               "dim_feedforward": cfg.planner_dim_feedforward, "hypotheses": cfg.planner_hypotheses,
                "hypothesis_split": cfg.planner_hypothesis_split, **(architecture or {})}
     if decoder["hypotheses"] > 1:
         decoder["hypothesis_score"] = exact_phi_score(task)
@@ -347,9 +352,10 @@ def main(cfg: Config) -> dict:
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     decoder = None
     if cfg.planner_checkpoint:
-        # the phi-trained planner brings its own decoder; the run's config records its layers and K
+        # the phi-trained planner brings its own decoder; the run's config records its sizes and K
         decoder = PlanningPolicy.architecture(torch.load(cfg.planner_checkpoint, weights_only=False))
         recorded = {"planner_layers": decoder["num_layers"], "planner_hypotheses": decoder["hypotheses"],
+                    "planner_d_model": decoder["d_model"], "planner_dim_feedforward": decoder["dim_feedforward"],
                     "planner_hypothesis_split": decoder["hypothesis_split"] if decoder["hypotheses"] > 1
                     else cfg.planner_hypothesis_split}
         if any(getattr(cfg, key) != value for key, value in recorded.items()):
