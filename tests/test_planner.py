@@ -725,6 +725,9 @@ def test_the_folded_stem_is_the_two_channel_convolution(side):
     (grad_ref,) = torch.autograd.grad(reference.square().sum(), stem.weight)
     (grad_folded,) = torch.autograd.grad(folded.square().sum(), stem.weight)
     torch.testing.assert_close(grad_folded, grad_ref, atol=1e-3, rtol=1e-4)
+    # a float mask that is an expanded view (no copy of its own) reads the same
+    shared = mask[:1].float().expand(3, -1, -1)
+    torch.testing.assert_close(enc._stem(shared), enc._stem(mask[:1]).expand(3, -1, -1, -1))
 
 
 @pytest.mark.parametrize("shape", [{}, {"num_layers": 1, "hypotheses": 4, "hypothesis_split": "heads"},

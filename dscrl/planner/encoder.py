@@ -133,7 +133,7 @@ class MapEncoder(nn.Module):
         if x.shape[-2:] != (self.resolution, self.resolution):
             x = F.interpolate(x.unsqueeze(1), size=(self.resolution, self.resolution), mode="area").squeeze(1)
         b, side, stem = x.shape[0], self.resolution // 4, self.features[0]
-        patches = x.view(b, side, 4, side, 4).transpose(2, 3).reshape(b, side, side, 16)
+        patches = x.reshape(b, side, 4, side, 4).transpose(2, 3).reshape(b, side, side, 16)
         weight = stem.weight[:, 0].reshape(stem.out_channels, 16)
         bias = stem.bias + stem.weight[:, 1].sum(dim=(1, 2))
         return F.linear(patches, weight, bias).permute(0, 3, 1, 2)  # a channels-last view
