@@ -619,11 +619,18 @@ class PlanningPolicy(TensorDictModuleBase):
         map_of_row = torch.arange(b, device=x0.device) // (b // m)
         maps_extent = extent[torch.arange(m, device=x0.device) * (b // m)]
 
+        def field_of_rows(rows):
+            # one map: its own field, read by one grid_sample of a copy with the wall ring built in
+            # (the same values; at 1,024 starts x 4 plans x 201 steps x2.4 faster than gathering
+            # per row from the stack, session 17)
+            if m == 1:
+                return SignedDistanceField.from_field(map_sdf[0], maps_extent[0])
+            return SignedDistanceField.from_pool(map_sdf, maps_extent, map_of_row[rows])
+
         def score(rows, starts, deviations):  # rows: each plan's row of the batch
             with torch.no_grad():
                 plans = self.plan_from_pretanh(starts, deviations)
-                value = torch.as_tensor(self.hypothesis_score(
-                    plans, SignedDistanceField.from_pool(map_sdf, maps_extent, map_of_row[rows])))
+                value = torch.as_tensor(self.hypothesis_score(plans, field_of_rows(rows)))
             if value.shape != (rows.numel(),):
                 raise ValueError(f"hypothesis_score must return one score per plan, shape ({rows.numel()},), "
                                  f"got {tuple(value.shape)}")
