@@ -12,10 +12,16 @@ frozen encoder is used when none is cached.
 
     python benchmarks/bench_planner.py [--threads 2] [--latency-threads 1] [--repeats 30] [--no-refine] [--min-clearance 0.12]
         [--checkpoint runs/planner_v5/sequence/planner_best.pt --task sequence] [--compile] [--num-layers 1]
-        [--hypotheses 4 --hypothesis-split heads] [--max-queries 6] [--d-model 48 --dim-feedforward 96]
+        [--hypotheses 4 --hypothesis-split heads] [--max-queries 6] [--d-model 48 --dim-feedforward 96] [--interleave]
 
 ``--num-layers 1 --hypotheses 4 --hypothesis-split heads`` is the planner that meets issue 6's
 99% on all five tasks since session 16 (one decoder layer per pass, four plans from the last head).
+
+``--interleave`` times the T rows alternately (all rows built and warmed first, then one call per
+row per round, column by column) instead of one row after another. This shared VM's speed moves
+by 2-3x within seconds (session 17: consecutive rows of one sweep at 3.0 and 8.8 ms), so rows timed
+one after another compare machine phases as much as horizons; interleaved, every row sees the same
+phases, which is what "flat in T" asks.
 
 ``--compile`` times planners whose decoder runs through ``torch.compile``
 (``PlanningPolicy.compile_decoder()``); the warm-up calls pay the compilation (about half a minute
@@ -108,6 +114,9 @@ def main():
                         help="learned step queries at most in the sweep (PlanningPolicy's max_queries)")
     parser.add_argument("--d-model", type=int, default=64, help="decoder width in the sweep")
     parser.add_argument("--dim-feedforward", type=int, default=128, help="decoder feed-forward width in the sweep")
+    parser.add_argument("--interleave", action="store_true",
+                        help="time the T rows alternately, one call per row per round, instead of one row after "
+                             "another: on a VM whose speed moves within seconds every row then sees the same phases")
     parser.add_argument("--compile", action="store_true",
                         help="planners with PlanningPolicy.compile_decoder() (torch.compile); compilation is not timed")
     parser.add_argument("--projection-only", action="store_true",
@@ -130,7 +139,7 @@ def main():
     print("wall = measured wall time; cpu = this process's CPU time (a load-robust estimate, see timed())")
     print(f"{'T':>4} | {'batch 1: wall, cpu (ms)':>24} | {'1024 starts, one map: wall, cpu (plans/s)':>42} | "
           f"{'1024 different maps: wall, cpu (plans/s)':>41}")
-    rows = []
+    planners = {}
     for T in args.horizons:
         projection = {"min_clearance": args.min_clearance} if args.min_clearance > 0 else {}
         if projection and args.clearance_iterations:
@@ -140,12 +149,39 @@ def main():
                                  **projection, **hypotheses_of(args.hypotheses, args.task, T, args.hypothesis_split)).eval()
         if args.compile:
             planner.compile_decoder()
-        with torch.inference_mode():
-            with torch_threads(args.latency_threads):
-                lat = timed(lambda: planner.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, warmup=3)
-            reps = max(3, args.repeats // 5)
-            one = [1024 / v for v in timed(lambda: planner.plan(mask_one, extent_one, x0), reps, warmup=2)]
-            diff = [1024 / v for v in timed(lambda: planner.plan(masks_diff, extent_diff, x0), max(2, reps // 2), warmup=2)]
+        planners[T] = planner
+    reps = max(3, args.repeats // 5)
+    # the three workloads of a row, each (call, repeats, warm-up calls, torch threads)
+    workloads = {T: ((lambda p=p: p.plan(pool.mask[:1], pool.extent[:1], x0[:1]), args.repeats, 3, args.latency_threads),
+                     (lambda p=p: p.plan(mask_one, extent_one, x0), reps, 2, args.threads),
+                     (lambda p=p: p.plan(masks_diff, extent_diff, x0), max(2, reps // 2), 2, args.threads))
+                 for T, p in planners.items()}
+    with torch.inference_mode():
+        if args.interleave:
+            samples = {T: [[] for _ in range(3)] for T in planners}
+            for column in range(3):
+                for T in planners:  # warm-up (and, compiled, the compilation) of every row first
+                    call, _, warm, threads = workloads[T][column]
+                    with torch_threads(threads):
+                        for _ in range(warm):
+                            call()
+                for _ in range(workloads[args.horizons[0]][column][1]):
+                    for T in planners:  # one call per row per round: the machine's phases hit every row alike
+                        call, _, _, threads = workloads[T][column]
+                        with torch_threads(threads):
+                            samples[T][column].append(timed(call, 1, warmup=0))
+            measured = {T: [tuple(statistics.median(v[i] for v in samples[T][c]) for i in range(2)) for c in range(3)]
+                        for T in planners}
+        else:
+            measured = {}
+            for T in planners:
+                measured[T] = []
+                for call, repeats, warm, threads in workloads[T]:
+                    with torch_threads(threads):
+                        measured[T].append(timed(call, repeats, warmup=warm))
+    rows = []
+    for T, (lat, one, diff) in measured.items():
+        one, diff = [1024 / v for v in one], [1024 / v for v in diff]
         rows.append((T, lat, one, diff))
         print(f"{T:>4} | {lat[0] * 1e3:>10.2f}, {lat[1] * 1e3:>10.2f} | {one[0]:>19,.0f}, {one[1]:>19,.0f} | "
               f"{diff[0]:>19,.0f}, {diff[1]:>19,.0f}")
