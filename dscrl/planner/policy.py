@@ -621,8 +621,8 @@ class PlanningPolicy(TensorDictModuleBase):
 
         def field_of_rows(rows):
             # one map: its own field, read by one grid_sample of a copy with the wall ring built in
-            # (the same values; at 1,024 starts x 4 plans x 201 steps x2.4 faster than gathering
-            # per row from the stack, session 17)
+            # (the same values; for 1,024 starts x 4 plans x 201 steps 21-26 ms against 61-91 ms
+            # gathering per row from the stack, session 17)
             if m == 1:
                 return SignedDistanceField.from_field(map_sdf[0], maps_extent[0])
             return SignedDistanceField.from_pool(map_sdf, maps_extent, map_of_row[rows])
