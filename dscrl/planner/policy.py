@@ -619,12 +619,14 @@ class PlanningPolicy(TensorDictModuleBase):
         map_of_row = torch.arange(b, device=x0.device) // (b // m)
         maps_extent = extent[torch.arange(m, device=x0.device) * (b // m)]
 
+        # one map: its own field, read by one grid_sample of a copy with the wall ring built in, made
+        # once and kept by the field for every score below (the same values; for 1,024 starts x 4
+        # plans x 201 steps 21-26 ms against 61-91 ms gathering per row from the stack, session 17)
+        one_map_field = SignedDistanceField.from_field(map_sdf[0], maps_extent[0]) if m == 1 else None
+
         def field_of_rows(rows):
-            # one map: its own field, read by one grid_sample of a copy with the wall ring built in
-            # (the same values; for 1,024 starts x 4 plans x 201 steps 21-26 ms against 61-91 ms
-            # gathering per row from the stack, session 17)
-            if m == 1:
-                return SignedDistanceField.from_field(map_sdf[0], maps_extent[0])
+            if one_map_field is not None:
+                return one_map_field
             return SignedDistanceField.from_pool(map_sdf, maps_extent, map_of_row[rows])
 
         def score(rows, starts, deviations):  # rows: each plan's row of the batch

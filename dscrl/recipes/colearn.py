@@ -350,10 +350,11 @@ def main(cfg: Config) -> dict:
     robustness_fn = plan_score(task)  # exact phi(tau), written to every plan record
 
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
-    decoder = None
+    decoder = phi_trained = None
     if cfg.planner_checkpoint:
         # the phi-trained planner brings its own decoder; the run's config records its sizes and K
-        decoder = PlanningPolicy.architecture(torch.load(cfg.planner_checkpoint, weights_only=False))
+        phi_trained = torch.load(cfg.planner_checkpoint, weights_only=False)
+        decoder = PlanningPolicy.architecture(phi_trained)
         recorded = {"planner_layers": decoder["num_layers"], "planner_hypotheses": decoder["hypotheses"],
                     "planner_d_model": decoder["d_model"], "planner_dim_feedforward": decoder["dim_feedforward"],
                     "planner_hypothesis_split": decoder["hypothesis_split"] if decoder["hypotheses"] > 1
@@ -422,8 +423,8 @@ def main(cfg: Config) -> dict:
     # ---- stage 1: pre-training (the unaligned pair) --------------------------------------
     if cfg.mode in ("two-stage", "unaligned") and counters["stage"] == "pretrain":
         embeddings = encode_pool_maps(planner, train_pool.mask)
-        if cfg.planner_checkpoint:
-            planner.load_state_dict(torch.load(cfg.planner_checkpoint, weights_only=False))
+        if phi_trained is not None:
+            planner.load_state_dict(phi_trained)
         starts_per_map = 8
         for step in tqdm(range(0 if cfg.planner_checkpoint else cfg.planner_pretrain_steps), desc="planner on phi"):
             maps = torch.randint(len(train_pool), (max(1, cfg.planner_pretrain_batch // starts_per_map),), generator=generator)
