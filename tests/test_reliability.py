@@ -1,6 +1,7 @@
 """Checkpoints that cannot run code, saves that survive a kill, protected run folders, exact resume."""
 
 import csv
+import json
 import os
 import pickle
 import signal
@@ -119,14 +120,23 @@ def test_a_run_killed_during_a_save_resumes_and_logs_no_row_twice(tmp_path):
     assert len(steps) == len(set(steps)) == 4
 
 
-@pytest.mark.xfail(strict=False, reason="CPU float kernels do not always round alike from one run to the next: "
-                   "evaluating the same weights in two processes differs at 1.5e-8, and a resumed run's weights "
-                   "sometimes part from the uninterrupted run's at that level")
-def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, monkeypatch):
+WHOLE_RUN = """
+import sys
+from dscrl.recipes.colearn import main, parse_config
+main(parse_config(sys.argv[1:]))
+"""
+
+
+def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one_in_another_process(tmp_path, monkeypatch):
+    """The uninterrupted run in a process of its own, the interrupted one and its resume here: the
+    weights, frames, evaluation and logs agree bit for bit (the maps' distance transforms round
+    alike in every process, :func:`dscrl.maps.sdf.precise_distance_transform`)."""
     from dscrl.recipes.run_folder import RunFolder
 
     args = TINY + ["--mode", "two-stage", "--iterations", "3", "--planner-updates", "1"]
-    whole = main(parse_config(args + ["--out-dir", str(tmp_path / "whole")]))
+    subprocess.run([sys.executable, "-c", WHOLE_RUN, *args, "--out-dir", str(tmp_path / "whole")], check=True,
+                   stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    whole = json.loads((tmp_path / "whole" / "results.json").read_text())
 
     real_save, saves = RunFolder.save, []
 
@@ -148,7 +158,8 @@ def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, monk
         for name, value in a[key].items():
             assert torch.equal(value, b[key][name]), f"{key}.{name} differs after the resume"
     assert resumed["frames"] == whole["frames"]
-    assert resumed["results"]["aligned"] == whole["results"]["aligned"]
+    same = [json.dumps(r["results"]["aligned"], sort_keys=True, default=float) for r in (resumed, whole)]
+    assert same[0] == same[1]  # as text: NaN (no success, no time to reach) equals itself
     assert _rows(tmp_path / "whole", "train/success_rate") == _rows(tmp_path / "cut", "train/success_rate")
 
 

@@ -21,6 +21,7 @@ from typing import Iterable, Sequence, Union
 import cv2
 import numpy as np
 
+from .sdf import precise_distance_transform
 from .transforms import check_extent, pixel_centres, world_to_pixel
 
 __all__ = [
@@ -318,7 +319,7 @@ def _free_components(layout: Layout, robot_radius: float, resolution: int):
     shape = layout.shape_for(resolution)
     mask = layout.rasterize(shape)
     free = np.pad(~mask, 1, constant_values=False).astype(np.uint8)  # the wall is obstacle
-    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    dist = precise_distance_transform(free)[1:-1, 1:-1]  # the same bits every call (IPP's do not)
     cell = layout.size[0] / shape[1]
     reachable = (dist * cell - 0.5 * cell) > robot_radius
     _, labels = cv2.connectedComponents(reachable.astype(np.uint8), connectivity=8)

@@ -36,7 +36,8 @@ import torch.nn.functional as F
 from .limits import check_map_pixels
 from .transforms import check_extent, check_square_cells, grid_affine, pixel_to_world, world_to_pixel
 
-__all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance", "indexed_signed_distance"]
+__all__ = ["SignedDistanceField", "as_mask_batch", "signed_distance_grid", "box_signed_distance", "indexed_signed_distance",
+           "precise_distance_transform"]
 
 _METHODS = ("grid", "kdtree")
 
@@ -87,6 +88,25 @@ _FREE_OFFSET = 0.5
 _INSIDE_OFFSET = 0.35
 
 
+def precise_distance_transform(image: np.ndarray) -> np.ndarray:
+    """``cv2.distanceTransform(image, DIST_L2, DIST_MASK_PRECISE)`` (pixels to the nearest zero pixel,
+    float32), the same bits from one call to the next.
+
+    Why not the plain call: with Intel IPP enabled (OpenCV's default) the precise transform runs
+    ``ippiTrueDistanceTransform``, whose result depends on the buffers' memory alignment: the same
+    mask gave ``sqrt(50)`` as 7.071068 or 7.0710683 from one call to the next, so two runs of the
+    same seed trained on different fields and parted at rounding level. OpenCV's own
+    implementation is as fast here and rounds every distance correctly (measured: no value other than
+    ``float32(sqrt(integer))`` on the TurtleBot3 layouts at 256 px).
+    """
+    use_ipp = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)
+    try:
+        return cv2.distanceTransform(image, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    finally:
+        cv2.ipp.setUseIPP(use_ipp)
+
+
 def signed_distance_grid(mask: np.ndarray) -> np.ndarray:
     """Signed distance in **pixels** at every pixel centre of one mask ``[H, W]`` (eq. 7 on the grid).
 
@@ -98,10 +118,10 @@ def signed_distance_grid(mask: np.ndarray) -> np.ndarray:
     # In place where possible (measured peak with the caller's result: 9.3 bytes per pixel, against
     # 23 with float temporaries), so a map at the size limit stays affordable.
     padded = np.pad(mask, 1, constant_values=True).view(np.uint8)
-    outside = cv2.distanceTransform(1 - padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = precise_distance_transform(1 - padded)
     np.subtract(outside, np.float32(_FREE_OFFSET), out=outside)
     if mask.any():
-        inside = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        inside = precise_distance_transform(padded)
         del padded
         np.subtract(np.float32(_INSIDE_OFFSET), inside, out=inside)
         np.copyto(outside[1:-1, 1:-1], inside[1:-1, 1:-1], where=mask)
