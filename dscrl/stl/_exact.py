@@ -16,6 +16,8 @@ import math
 
 import torch
 
+from dscrl.stl._until import until_sources, window_sources
+
 __all__ = ["exact_selection"]
 
 
@@ -32,12 +34,19 @@ def _widest_window(node, horizon) -> int:
         return _widest_window(node[1], horizon)
     if kind == "win":
         _, _, a, b, child = node
-        # A window that reaches the end is backtracked by a suffix scan: no gather of its width.
-        width = 1 if b is None or b >= horizon else min(b - a + 1, horizon + 1)
+        # A window that reaches the end is backtracked by a suffix scan: no gather of its width;
+        # wide windows asked at many steps by one pass (_by_scan): at most 4 values per step.
+        width = 1 if b is None or b >= horizon else min(b - a + 1, horizon + 1, 4)
         return max(width, _widest_window(child, horizon))
     _, _, a, b, left, right = node
-    width = horizon + 1 if b is None else min(b, horizon) + 1
+    width = min(horizon + 1 if b is None else min(b, horizon) + 1, 4)  # until_sources: a few per step
     return max(width, _widest_window(left, horizon), _widest_window(right, horizon))
+
+
+def _by_scan(queries, width, trace) -> bool:
+    """Whether ``queries`` look-ups in windows of ``width`` are cheaper as one pass over every
+    step of ``trace`` (``[B, L]``) than as a gather of ``queries x width`` values."""
+    return queries * width > 4 * trace.numel()
 
 
 def _first(match: torch.Tensor, dim: int) -> torch.Tensor:
@@ -176,9 +185,14 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
         _backtrack(child, record, b, suffix[b, last - start], pos, sources, names, batch, steps)
         return
     if kind == "win":
-        _, _, a, upper, child = node
+        _, op, a, upper, child = node
         trace = record[id(child)]
         last = trace.shape[-1] - 1
+        if _by_scan(t.numel(), min(upper - a + 1, last + 1), trace):
+            # Many queries: the deciding step of every window at once, O(B T).
+            step = window_sources(trace, a, upper, op)[b, t]
+            _backtrack(child, record, b, step, pos, sources, names, batch, steps)
+            return
         start = (t + a).clamp(max=last)
         end = torch.full_like(t, last) if upper is None else (t + upper).clamp(max=last)
         width = (last + 1) if upper is None else min(upper - a + 1, last + 1)
@@ -193,6 +207,14 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
         last = left_trace.shape[-1] - 1
         upper = last if upper is None else min(upper, last)
         width = max(upper, a) + 1
+        if _by_scan(t.numel(), width, left_trace):
+            # Many queries: the deciding sample of every step at once, O(B T log w).
+            code = until_sources(left_trace, right_trace, a, upper, release)[b, t]
+            by_right = code <= last
+            for child, chosen, step in ((right, by_right, code), (left, ~by_right, code - (last + 1))):
+                chosen = chosen.nonzero(as_tuple=True)[0]
+                _backtrack(child, record, b[chosen], step[chosen], pos[chosen], sources, names, batch, steps)
+            return
         offsets = torch.arange(width, device=t.device)
         index = (t[:, None] + offsets).clamp(max=last)
         left_w, right_w = left_trace[b[:, None], index], right_trace[b[:, None], index]

@@ -42,7 +42,8 @@ alone. For exact semantics this is the same as holding the path at its last stat
 No Python loop over batch or time: a bounded window is a van Herk / Gil-Werman pass (one
 within-block prefix scan and one suffix scan, ``O(B T)`` whatever the width) with ``cummax`` /
 ``cummin`` (exact) or ``logcumsumexp`` (smooth); unbounded windows are one scan of the
-time-reversed trace; a bounded Until is one gather of width ``b + 1`` (``O(B T b)``).
+time-reversed trace; an exact Until is ``O(B T log(b - a))`` windows of composed clamps
+(:mod:`dscrl.stl._until`), a smooth one a gather of width ``b + 1`` (``O(B T b)``).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from dscrl.stl import _means
+from dscrl.stl import _means, _until
 from dscrl.stl._means import MEAN_NAMES as _MEAN_NAMES
 
 __all__ = ["Semantics", "semantics", "get_semantics", "resolve_semantics", "SEMANTICS_NAMES"]
@@ -265,14 +266,29 @@ class Semantics:
         Release: ``y[t] = min_{t' in [t+a, t+b]} max(right[t'], max_{t <= s < t'} left[s])``,
         so that ``~(l U r) = (~l) R (~r)``. Windows are cut at ``T``; when ``t + a > T`` the
         only ``t'`` is the final step, held from ``t + a`` on: ``min(right[T], min left[t..T])``.
-        Cost ``O(B T (b + 1))``; an unbounded interval is ``b = T``. ``out_len`` limits the
-        output to the first steps (all ``T + 1`` by default).
+        ``out_len`` limits the output to the first steps (all ``T + 1`` by default).
+
+        Exact (and cumulative Release, which is the exact one): ``O(B T log(b - a + 1))`` by
+        windows of composed clamps (:mod:`dscrl.stl._until`), or one gather of the windows when
+        few steps are asked for; an unbounded interval is ``b = T``. The smooth and mean-based
+        semantics nest their operators over a prefix that depends on both ``t`` and ``t'``, so
+        they take the gather, ``O(B T (b + 1))``.
         """
         if self.mean_based:
+            if self.name == "cumulative" and release:  # cumulative keeps the exact min for R
+                return _EXACT.until(left, right, a, b, release, out_len)
             return _means.until(self, left, right, a, b, release, out_len)
-        outer, inner = ("min", "max") if release else ("max", "min")
         horizon = left.shape[-1] - 1
         left, right = torch.broadcast_tensors(left, right)
+        if self.name == "exact" and not _until_by_gather(left.shape[-1], a, b, out_len):
+            return _until.until_exact(left, right, a, b, release, out_len, _EXACT.window)
+        return self._until_by_gather(left, right, a, b, release, out_len)
+
+    def _until_by_gather(self, left, right, a, b, release, out_len):
+        """:meth:`until` by one gather of the windows, ``O(B out_len (b + 1))``: the direct
+        formula (every semantics; for exact, the cheaper way when few steps are asked for)."""
+        outer, inner = ("min", "max") if release else ("max", "min")
+        horizon = left.shape[-1] - 1
         b = horizon if b is None else min(b, horizon)
         b = max(b, a)
         width = b + 1  # offsets k = t' - t in 0..b
@@ -310,6 +326,18 @@ class Semantics:
 
 
 _EXACT = Semantics("exact")
+
+
+def _until_by_gather(length, a, b, out_len) -> bool:
+    """Whether an exact Until over a trace of ``length`` steps is cheaper by one gather of its
+    windows (``out_len (b + 1)`` elements, a few ops each) than by clamp windows (about
+    ``2 log2(w) + 3`` ops over ``length`` elements): true for the few steps ``robustness`` asks."""
+    horizon = length - 1
+    out_len = length if out_len is None else min(out_len, length)
+    b = horizon if b is None else min(b, horizon)
+    width = max(b, a) + 1
+    w = max(b, a) - min(a, horizon)
+    return out_len * width <= length * (math.log2(w + 1) + 2)
 
 
 def _has_infinity(x: torch.Tensor) -> bool:
