@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dscrl.stl import (
-    MAX_DEPTH, Atom, CirclePredicate, F, FormulaTooDeepError, G, LinearPredicate, STLSyntaxError,
+    MAX_DEPTH, Atom, CirclePredicate, F, FormulaTooDeepError, LinearPredicate, STLSyntaxError,
     Until, parse,
 )
 

@@ -278,7 +278,6 @@ class Semantics:
             if self.name == "cumulative" and release:  # cumulative keeps the exact min for R
                 return _EXACT.until(left, right, a, b, release, out_len)
             return _means.until(self, left, right, a, b, release, out_len)
-        horizon = left.shape[-1] - 1
         left, right = torch.broadcast_tensors(left, right)
         if self.name == "exact" and not _until_by_gather(left.shape[-1], a, b, out_len):
             return _until.until_exact(left, right, a, b, release, out_len, _EXACT.window)
