@@ -42,6 +42,7 @@ from dscrl.checkpoint import load_checkpoint, load_file, previous_path, save_ato
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals
 from dscrl.envs.doggo import DoggoEnv
 from dscrl.eval import run_episodes
+from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner.gait import TrotGait, make_gait_modules
 from dscrl.tasks import TASK_PRESETS
@@ -72,6 +73,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--delta-g", type=float, default=0.2, help="subgoal spacing per coordinate (the planner's)")
     p.add_argument("--goal-clearance", type=float, default=TASK_PRESETS["doggo"].robot_radius + 0.015,
                    help="metres of SDF every random subgoal keeps (robot radius + the recipe's plan clearance)")
+    p.add_argument("--segment-checks", type=int, default=4,
+                   help="points of each random segment (its end included) that keep --goal-clearance; 1: the subgoal only")
     p.add_argument("--subgoal-budget", type=int, default=40)
     p.add_argument("--collision-penalty", type=float, default=5.0)
     p.add_argument("--stuck-penalty", type=float, default=0.25)
@@ -165,27 +168,6 @@ def subgoal_stats(batch: TensorDict) -> dict:
     return counts
 
 
-def ppo_update(batch: TensorDict, loss: ClipPPOLoss, gae: GAE, optimizer, epochs: int, minibatch: int) -> dict:
-    """GAE, then ``epochs`` passes of clipped-surrogate minibatch steps; the mean of every loss output."""
-    with torch.no_grad():
-        gae(batch)
-    flat = batch.reshape(-1)
-    outputs = []
-    for _ in range(epochs):
-        for index in torch.randperm(flat.numel()).split(minibatch):
-            out = loss(flat[index])
-            total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-            optimizer.zero_grad()
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(loss.parameters(), 1.0)
-            optimizer.step()
-            out = out.detach()
-            out.set("grad_norm", grad_norm.detach())
-            outputs.append(out.apply(lambda x: x.float().mean()))
-    stacked = torch.stack(outputs)
-    return {key: float(stacked[key].mean()) for key in stacked.keys()}
-
-
 # ----------------------------------------------------------------------------- evaluation
 def summarize_subgoal_episodes(records: TensorDict, horizon: int) -> dict:
     """Subgoal-reach rate of random subgoal episodes: subgoals reached before any fall, collision or
@@ -213,13 +195,14 @@ def summarize_subgoal_episodes(records: TensorDict, horizon: int) -> dict:
 
 def evaluate(actor, model: dict, episodes: int, horizon: int, seed: int = 0, subgoal_budget: int = 40,
              delta_g: float = 0.2, goal_clearance: float = 0.165, resolution: int = 224, progress: bool = True,
-             threads=None, **env_kwargs) -> dict:
+             threads=None, segment_checks: int = 4, **env_kwargs) -> dict:
     """One random subgoal episode per held-out map (``MapPool.generate(seed=10_000 + seed)``), the
     policy's deterministic actions; :func:`summarize_subgoal_episodes` of the records."""
     pool = MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=episodes, resolution=resolution,
                             seed=10_000 + seed)
     env = make_env(pool, episodes, 10_000 + seed, model, threads=threads, **env_kwargs)
-    planner = RandomSubgoals(horizon, delta_g, goal_clearance, generator=torch.Generator().manual_seed(10_000 + seed))
+    planner = RandomSubgoals(horizon, delta_g, goal_clearance, generator=torch.Generator().manual_seed(10_000 + seed),
+                             segment_checks=segment_checks)
     records, _ = run_episodes(env, planner, actor, subgoal_budget, progress=progress)
     env.close()
     return summarize_subgoal_episodes(records, horizon)
@@ -267,7 +250,8 @@ def train(args) -> dict:
         fit_scaler(env, scaler, args.scaler_steps, args.seed)
 
     subgoal_generator = torch.Generator()
-    planner = RandomSubgoals(args.horizon, args.delta_g, args.goal_clearance, generator=subgoal_generator)
+    planner = RandomSubgoals(args.horizon, args.delta_g, args.goal_clearance, generator=subgoal_generator,
+                             segment_checks=args.segment_checks)
     frames_per_batch = args.num_envs * args.steps
     collector = PlanFollowCollector(env, planner, actor, frames_per_batch=frames_per_batch, total_frames=-1,
                                     subgoal_budget=args.subgoal_budget, collision_penalty=args.collision_penalty,
@@ -376,7 +360,8 @@ def main(argv=None):
         counters = state.get("counters", {})
         result = evaluate(actor, model, args.episodes, args.eval_horizon, seed=args.eval_seed,
                           subgoal_budget=args.subgoal_budget, delta_g=args.delta_g, goal_clearance=args.goal_clearance,
-                          resolution=args.resolution, progress=not args.no_progress, threads=args.threads)
+                          resolution=args.resolution, progress=not args.no_progress, threads=args.threads,
+                          segment_checks=args.segment_checks)
         result["checkpoint"] = str(args.eval)
         result["trained_frames"] = counters.get("frames")
         print(json.dumps(result, indent=2))

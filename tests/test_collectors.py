@@ -246,3 +246,30 @@ def test_proximity_penalty_grows_into_the_band_around_obstacles(pool):
     assert (charged == 0).any() and (charged == 0.5).any() and ((charged > 0) & (charged < 0.5)).any()
     with pytest.raises(ValueError, match="proximity_range"):
         PlanFollowTransform(FixedOffsetPlanner([0.0, 0.0]), proximity_penalty=1.0, proximity_range=0.0)
+
+
+def test_random_subgoals_with_segment_checks_keep_clearance_along_each_segment():
+    from tensordict import TensorDict
+
+    from dscrl.collectors import RandomSubgoals
+    from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
+
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=8, resolution=64, seed=3)
+    maps = torch.arange(8).repeat_interleave(16)
+    x0 = torch.as_tensor(pool.sample_free_points(maps, 0.15, torch.Generator().manual_seed(0)), dtype=torch.float32)
+    td = TensorDict({"x0": x0, "map": {"sdf": pool.sdf[maps], "extent": pool.extent[maps]}}, [len(maps)])
+    sdf = SignedDistanceField.from_field(pool.sdf[maps], pool.extent[maps])
+
+    def worst_inner_clearance(checks):
+        goals = RandomSubgoals(12, 0.2, clearance=0.12, generator=torch.Generator().manual_seed(1),
+                               segment_checks=checks)(td.clone())
+        plan = goals["plan"]
+        fractions = torch.linspace(0, 1, 17)[1:-1]
+        inner = plan[:, :-1, None] + (plan[:, 1:] - plan[:, :-1])[:, :, None] * fractions[:, None]
+        return torch.stack([sdf(inner[:, :, k]) for k in range(len(fractions))], -1).amin(-1)
+
+    loose, tight = worst_inner_clearance(1), worst_inner_clearance(8)
+    assert (tight < 0.10).float().mean() < (loose < 0.10).float().mean()
+    assert (tight < 0.10).float().mean() < 0.01  # a few where no candidate was clear: the most clear one
+    with pytest.raises(ValueError, match="segment_checks"):
+        RandomSubgoals(4, segment_checks=0)

@@ -290,3 +290,12 @@ def test_pathwise_estimator_is_the_gradient_of_the_fitted_length_model(toy):
     learned = STLConstrainedPGLoss(planner, task, lagrangian=1.0, estimator="pathwise", baseline="learned")(td)
     assert "loss_baseline" not in learned.keys() and "advantage_std" not in learned.keys()
     assert "advantage_std" in score.keys()
+
+
+def test_ppo_update_docstring_runs():
+    import doctest
+
+    from dscrl.losses import ppo
+
+    result = doctest.testmod(ppo)
+    assert result.attempted > 0 and result.failed == 0

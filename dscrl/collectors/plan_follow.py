@@ -159,19 +159,22 @@ class RandomSubgoals(torch.nn.Module):
     Each step draws ``candidates`` deviations ``tanh(u) * delta_g`` (``u ~ N(0, 1)`` per
     coordinate: the shape of the planning policy's eq. 6 before any training) and keeps the first
     whose subgoal has at least ``clearance`` metres to the nearest obstacle on the robot's map (the
-    one farthest from obstacles when none has). It writes a planning policy's keys, so
+    one farthest from obstacles when none has). With ``segment_checks = n > 1`` the clearance is
+    asked of ``n`` evenly spaced points of the segment from the previous subgoal (its end included),
+    as a planner's plans keep clearance along each segment, not only at its ends. It writes a planning policy's keys, so
     :class:`PlanFollowTransform` feeds these subgoals exactly as it feeds a plan: this is the
     paper's "control policy trained on random goals", with goals at the spacing a planner uses.
     """
 
     def __init__(self, horizon: int, delta_g: float = 0.2, clearance: float = 0.15, candidates: int = 8,
-                 generator: torch.Generator | None = None):
+                 generator: torch.Generator | None = None, segment_checks: int = 1):
         super().__init__()
-        if horizon < 1 or delta_g <= 0 or candidates < 1:
-            raise ValueError(f"need horizon >= 1, delta_g > 0 and candidates >= 1, got "
-                             f"horizon={horizon}, delta_g={delta_g}, candidates={candidates}")
+        if horizon < 1 or delta_g <= 0 or candidates < 1 or segment_checks < 1:
+            raise ValueError(f"need horizon >= 1, delta_g > 0, candidates >= 1 and segment_checks >= 1, got "
+                             f"horizon={horizon}, delta_g={delta_g}, candidates={candidates}, "
+                             f"segment_checks={segment_checks}")
         self.horizon, self.delta_g, self.clearance = int(horizon), float(delta_g), float(clearance)
-        self.candidates, self.generator = int(candidates), generator
+        self.candidates, self.generator, self.segment_checks = int(candidates), generator, int(segment_checks)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from dscrl.maps import SignedDistanceField
@@ -183,8 +186,12 @@ class RandomSubgoals(torch.nn.Module):
         plan = [x0]
         for _ in range(self.horizon):
             noise = torch.randn(batch, self.candidates, 2, generator=self.generator).to(x0)
-            candidates = plan[-1].unsqueeze(1) + torch.tanh(noise) * self.delta_g
+            step = torch.tanh(noise) * self.delta_g
+            candidates = plan[-1].unsqueeze(1) + step
             clearance = sdf(candidates)
+            for k in range(1, self.segment_checks):  # the segment's inner points
+                inner = plan[-1].unsqueeze(1) + step * (k / self.segment_checks)
+                clearance = torch.minimum(clearance, sdf(inner))
             free = clearance >= self.clearance
             # first free candidate, else the one with the most clearance
             pick = torch.where(free.any(1), free.float().argmax(1), clearance.argmax(1))
