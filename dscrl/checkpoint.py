@@ -43,8 +43,9 @@ def previous_path(path: Path) -> Path:
     return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
-def save_atomic(obj, path, keep_previous: bool = True) -> None:
+def save_atomic(obj, path, keep_previous: bool = True, writer=None) -> None:
     """``torch.save(obj)`` to ``path`` atomically: temporary file, fsync, :func:`os.replace`.
+    (``writer(obj, handle)`` writes something else the same way, e.g. bytes: ``lambda b, h: h.write(b)``.)
 
     With ``keep_previous`` the file being replaced is kept as :func:`previous_path` (by a hard link
     where the file system allows it, so that at every moment at least one complete copy exists).
@@ -55,7 +56,7 @@ def save_atomic(obj, path, keep_previous: bool = True) -> None:
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as out:
-            torch.save(obj, out)
+            (writer or torch.save)(obj, out)
             out.flush()
             os.fsync(out.fileno())
         if keep_previous and path.exists():
@@ -94,12 +95,12 @@ def load_file(path, what: str = "checkpoint"):
 
     Raises :class:`CheckpointError` when the file is missing, is a folder, holds objects other than
     tensors and plain containers (a pickle that could run code: refused, never executed), or is
-    not a torch file at all (truncated, corrupted).
+    not a torch file at all (truncated, corrupted). ``path`` may also be a binary file object.
     """
-    path = Path(path)
-    if not path.exists():
+    path = path if hasattr(path, "read") else Path(path)
+    if isinstance(path, Path) and not path.exists():
         raise CheckpointError(f"{what} {path} does not exist")
-    if path.is_dir():
+    if isinstance(path, Path) and path.is_dir():
         raise CheckpointError(f"{what} {path} is a folder, not a file")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)

@@ -49,14 +49,56 @@ def _train(argv, prog="dscrl train", defaults=None):
 
 
 def _quickstart(argv):
-    """``dscrl train`` with the settings of ``configs/quickstart.yaml`` as its defaults."""
+    """``dscrl train`` with the settings of ``configs/quickstart.yaml`` as its defaults, then the
+    pairs shipped with dscrl evaluated on every task (:func:`_evaluate_shipped`)."""
     from dscrl.recipes.config import config_from_file
 
     if not QUICKSTART_CONFIG.exists():
         raise SystemExit(f"dscrl quickstart: {QUICKSTART_CONFIG} is missing (run it from a clone: pip install -e .)")
-    print("dscrl quickstart: a small TurtleBot3 Sequence pair, trained end to end (the planner on phi, the "
-          "controller on random goals, then alignment) and evaluated on 200 held-out maps")
-    return _train(argv, "dscrl quickstart", config_from_file(QUICKSTART_CONFIG))
+    probe = argparse.ArgumentParser(add_help=False)
+    probe.add_argument("--shipped-episodes", type=int, default=100)
+    known, argv = probe.parse_known_args(argv)
+    if "-h" in argv or "--help" in argv:
+        print("dscrl quickstart [--shipped-episodes N (default 100; 0: skip)] [dscrl train options over "
+              f"{QUICKSTART_CONFIG.name}]\n")
+    elif known.shipped_episodes < 0:
+        raise SystemExit(f"dscrl quickstart: --shipped-episodes must be >= 0, got {known.shipped_episodes}")
+    print("dscrl quickstart, part 1 of 2: a small TurtleBot3 Sequence pair trained end to end (the planner on phi, "
+          "the controller on random goals, then alignment) and evaluated on 200 held-out maps")
+    report = _train(argv, "dscrl quickstart", config_from_file(QUICKSTART_CONFIG))
+    if known.shipped_episodes:
+        report["shipped"] = _evaluate_shipped(known.shipped_episodes, Path(report["config"]["out_dir"]))
+    return report
+
+
+def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
+    """Both pairs of every task shipped with dscrl (``dscrl.pretrained``), on ``episodes`` held-out
+    maps of ``seed`` under the paper's deployment; the table goes to ``out/shipped_pairs.md``."""
+    from dscrl.eval import format_table
+    from dscrl.pretrained import available, evaluate, load_pair
+
+    names = available()
+    if not names:
+        print("dscrl quickstart, part 2 of 2: skipped (no trained pairs are shipped with this copy of dscrl)")
+        return {}
+    print(f"dscrl quickstart, part 2 of 2: the trained pairs shipped with dscrl ({', '.join(names)}), each without "
+          f"and with alignment, on {episodes} held-out maps per task, the plan as the planner gives it")
+    tables: dict = {}
+    for name in names:
+        pair = load_pair(name)
+        robot = pair.config["robot"]
+        tables.setdefault(robot, {})[pair.config["task"]] = {
+            column: evaluate(pair.config, *pair.state_dicts(column), episodes, seed, "paper", progress=False)
+            for column in ("unaligned", "aligned")}
+    text = []
+    for robot, results in tables.items():
+        title = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[robot]
+        text += [f"Shipped {title} pairs, {episodes} held-out maps per task (seed {seed}), the paper's deployment:",
+                 format_table(results, robot=title), ""]
+    print("\n".join(text))
+    (out / "shipped_pairs.md").write_text("\n".join(text))
+    return {robot: {task: {c: r.as_dict() for c, r in pair.items()} for task, pair in results.items()}
+            for robot, results in tables.items()}
 
 
 def _eval_parser() -> argparse.ArgumentParser:
@@ -64,7 +106,11 @@ def _eval_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
                                      "mean robustness over one episode per held-out map (paper section 5-B).")
-    parser.add_argument("run", help="the run folder (its checkpoint.pt is loaded)")
+    parser.add_argument("run", nargs="?", default=None, help="the run folder (its checkpoint.pt is loaded)")
+    parser.add_argument("--pretrained", default=None, metavar="ROBOT/TASK",
+                        help="evaluate a pair shipped with dscrl instead of a run folder (e.g. turtlebot3/loop; "
+                        "dscrl eval --list-pretrained lists them)")
+    parser.add_argument("--list-pretrained", action="store_true", help="list the shipped pairs and exit")
     parser.add_argument("--episodes", type=int, default=1000, help="number of episodes (default: 1000)")
     parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out maps (default: 20000; "
                         "a run's own evaluation used 10000 + its --seed)")
@@ -105,19 +151,42 @@ def _eval(argv):
     import dataclasses
 
     from dscrl.checkpoint import load_checkpoint, state_dict_from
-    from dscrl.eval import EvalResult, episode_outcomes, format_table, run_episodes, summarize
-    from dscrl.planner import plan_score
-    from dscrl.planner.deployment import deployed_planner, deployment_for
-    from dscrl.recipes.build import held_out_pair, load_planner
+    from dscrl.eval import EvalResult, episode_outcomes, format_table
+    from dscrl.planner.deployment import deployment_for
+    from dscrl.recipes.build import evaluate_held_out, run_weights
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, ConfigError, check_option, config_from_checkpoint
 
+    if args.list_pretrained:
+        from dscrl.pretrained import read_index
+
+        for name, entry in read_index().items():
+            check = entry.get("check", {})
+            sr = ", ".join(f"{column} SR {100 * check[column]['sr_shipped']:.1f}%" for column in ("unaligned", "aligned")
+                           if column in check)
+            print(f"{name:20s} {entry['bytes']:>9,} bytes  {sr} ({check.get('episodes')} episodes, seed "
+                  f"{check.get('seed')}, {check.get('deployment')} deployment)")
+        return None
     if args.episodes < 1:
         raise SystemExit(f"dscrl eval: --episodes must be >= 1, got {args.episodes}")
-    run = Path(args.run)
-    if not run.is_dir():
-        raise SystemExit(f"dscrl eval: {run} is not a run folder" + ("" if run.exists() else " (it does not exist)"))
-    state = load_checkpoint(run / "checkpoint.pt")
-    cfg = config_from_checkpoint(state)
+    if (args.run is None) == (args.pretrained is None):
+        raise SystemExit("dscrl eval: give a run folder or --pretrained ROBOT/TASK (one of them)")
+    column = "unaligned" if args.unaligned else "aligned"
+    if args.pretrained:
+        from dscrl.pretrained import load_pair
+
+        pair = load_pair(args.pretrained)
+        cfg = config_from_checkpoint({"config": pair.config})
+        weights = pair.state_dicts(column)
+    else:
+        run = Path(args.run)
+        if not run.is_dir():
+            raise SystemExit(f"dscrl eval: {run} is not a run folder" + ("" if run.exists() else " (it does not exist)"))
+        state = load_checkpoint(run / "checkpoint.pt")
+        cfg = config_from_checkpoint(state)
+        try:
+            weights = run_weights(run, cfg, state, args.unaligned)
+        except FileNotFoundError as missing:
+            raise SystemExit(f"dscrl eval --unaligned: {missing}") from None
     if args.deployment != "run":
         cfg = dataclasses.replace(cfg, **deployment_for(args.deployment, cfg.robot))
     for name in DEPLOYMENT_OPTIONS:
@@ -129,25 +198,14 @@ def _eval(argv):
             check_option(cfg, name)
         except ConfigError as problem:
             raise SystemExit(f"dscrl eval: {problem}") from None
-    try:
-        task, env, planner, actor = held_out_pair(args.run, cfg, state, args.episodes, args.seed, args.unaligned)
-    except FileNotFoundError as missing:
-        raise SystemExit(f"dscrl eval --unaligned: {missing}") from None
+    planner_weights, actor_weights = weights
     if args.planner_checkpoint:
-        planner = load_planner(cfg, task, state_dict_from(args.planner_checkpoint, "planner", "--planner-checkpoint"))
+        planner_weights = state_dict_from(args.planner_checkpoint, "planner", "--planner-checkpoint")
     if args.control_checkpoint:
-        weights = state_dict_from(args.control_checkpoint, "actor", "--control-checkpoint")
-        try:
-            actor.load_state_dict(weights)
-        except RuntimeError as wrong:
-            raise SystemExit(f"dscrl eval: --control-checkpoint {args.control_checkpoint} does not fit this run's "
-                             f"controller: {str(wrong).splitlines()[0]}") from None
-
-    panels = 8 if args.plot_out else 0
-    records, paths = run_episodes(env, deployed_planner(cfg, planner, task, args.seed), actor,
-                                  cfg.subgoal_budget, plan_score(task), trajectories=min(panels, args.episodes),
-                                  progress=True, sample_actions=cfg.control_actions == "sample", seed=args.seed)
-    result = summarize(records, env.control_period)
+        actor_weights = state_dict_from(args.control_checkpoint, "actor", "--control-checkpoint")
+    panels = min(8 if args.plot_out else 0, args.episodes)
+    result, records, paths, task, env = evaluate_held_out(cfg, planner_weights, actor_weights, args.episodes,
+                                                          args.seed, trajectories=panels)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
@@ -157,14 +215,14 @@ def _eval(argv):
             writer = csv.DictWriter(out, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
-    column = "unaligned" if args.unaligned else "aligned"
     if args.plot_out:
         from dscrl.plots import episode_panels, save_episodes
 
         save_episodes(args.plot_out, episode_panels(records, paths, task.regions, panels),
                       suptitle=f"{cfg.task} ({column}, {args.episodes} episodes, seed {args.seed})")
     robot = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[cfg.robot]
-    print(f"{column} pair, {args.deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")
+    source = f"shipped pair {args.pretrained}" if args.pretrained else f"{column} pair"
+    print(f"{source}, {args.deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")
     print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}, robot=robot))
     return result
 
@@ -189,6 +247,29 @@ def _plot(argv):
     return path
 
 
+def _publish(argv):
+    parser = argparse.ArgumentParser(prog="dscrl publish", description="Ship a finished two-stage run's unaligned "
+                                     "and aligned pairs inside the package (dscrl/data/pretrained/, quantised; "
+                                     "dscrl.pretrained), checked by evaluating both before and after quantisation.")
+    parser.add_argument("run", help="the finished run folder (checkpoint.pt, planner_phi.pt, its random-goal controller)")
+    parser.add_argument("--name", required=True, metavar="ROBOT/TASK", help="the shipped name, e.g. turtlebot3/loop")
+    parser.add_argument("--episodes", type=int, default=200, help="held-out episodes of the check (default: 200)")
+    parser.add_argument("--seed", type=int, default=10_000, help="held-out maps of the check (default: 10000)")
+    parser.add_argument("--deployment", choices=("run", "paper", "full"), default="paper",
+                        help="deployment of the check (default: paper, the plan as the planner gives it)")
+    parser.add_argument("--no-check", dest="check", action="store_false", help="skip the check evaluations")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit(f"dscrl publish: --episodes must be >= 1, got {args.episodes}")
+
+    from dscrl.pretrained import publish
+
+    entry = publish(args.run, args.name, episodes=args.episodes, seed=args.seed, deployment=args.deployment,
+                    check=args.check)
+    print(json.dumps({args.name: entry}, indent=1))
+    return entry
+
+
 def _export(argv):
     from dscrl.deploy.cli import export_main
 
@@ -206,6 +287,7 @@ COMMANDS = {
     "eval": (_eval, "evaluate a trained run on held-out maps (SR, TtR)"),
     "plot": (_plot, "plot training curves from runs' logs"),
     "reproduce": (_reproduce, "run every step of a published table from its configs (resumable) and write it"),
+    "publish": (_publish, "ship a finished run's pairs inside the package (quantised, checked)"),
     "export": (_export, "export a trained pair to ONNX (or torch.export) for a robot-side runtime"),
     "quickstart": (_quickstart, "small TurtleBot3 train + evaluate run (about 8 minutes on 2 quiet CPU cores)"),
 }

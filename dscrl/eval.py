@@ -285,12 +285,12 @@ def format_table(results: dict[str, dict[str, EvalResult]], robot: str = "Turtle
 
     every = [r for pair in results.values() for r in pair.values() if r is not None]
     execution = any(not math.isnan(r.execution_satisfaction) for r in every)
-    header = f"| {robot} | SR w.o. | SR w. | TtR w.o. (s) | TtR w. (s) | episodes |"
+    header = f"| {robot} | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | episodes |"
     if execution:  # phi of the plan beside phi of the executed trajectory, for the columns that have it
         columns = [c for c in ("unaligned", "aligned") if any(not math.isnan(getattr(p.get(c), "execution_satisfaction",
                                                                                       math.nan)) for p in results.values())]
         for column in columns:
-            suffix = "w.o." if column == "unaligned" else "w."
+            suffix = "without alignment" if column == "unaligned" else "with alignment"
             header += f" phi>0 plan / executed {suffix} | plan met, execution not {suffix} |"
     else:
         columns = []

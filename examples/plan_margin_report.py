@@ -21,7 +21,8 @@ from dscrl.checkpoint import load_checkpoint, load_file  # noqa: F401
 from dscrl.eval import run_episodes, success_flags, summarize
 from dscrl.planner import plan_score
 from dscrl.planner.policy import segment_points
-from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner, held_out_pair, load_planner
+from dscrl.recipes.build import held_out_pair, load_planner, run_weights
+from dscrl.recipes.colearn import config_from_checkpoint, deployed_planner
 
 # ----------------------------------------------------------------------------- config
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -40,7 +41,8 @@ args = parser.parse_args()
 run = Path(args.run)
 state = load_checkpoint(run / "checkpoint.pt")
 cfg = config_from_checkpoint(state)
-task, env, planner, actor = held_out_pair(run, cfg, state, args.episodes, args.seed, unaligned=not args.aligned)
+task, env, planner, actor = held_out_pair(cfg, *run_weights(run, cfg, state, unaligned=not args.aligned), args.episodes,
+                                          args.seed)
 robot = getattr(env, "base_env", env)  # behind the collision monitor when the run used it
 if args.planner_checkpoint:
     planner = load_planner(cfg, task, load_file(args.planner_checkpoint, "--planner-checkpoint"))

@@ -69,7 +69,7 @@ def test_table_has_the_paper_layout():
     result = EvalResult(1000, 0.981, 92.7, 0.05, 0.99, 0.99, 0.01)
     table = format_table({"sequence": {"unaligned": None, "aligned": result}, "loop": {}})
     lines = table.splitlines()
-    assert lines[0].startswith("| TurtleBot3 | SR w.o. | SR w. | TtR w.o. (s) | TtR w. (s)")
+    assert lines[0].startswith("| TurtleBot3 | SR without alignment | SR with alignment | TtR without (s) | TtR with (s)")
     assert lines[2] == "| sequence | - | 98.1% | - | 92.7 | 1000 |"
     assert lines[3] == "| loop | - | - | - | - | 0 |"
 

@@ -49,6 +49,46 @@ def load_planner(cfg: Config, task, state_dict: dict) -> PlanningPolicy:
     return planner
 
 
+def phi_trained_planner(cfg: Config) -> tuple[Config, dict | None, dict | None]:
+    """``(cfg, weights, architecture)`` of ``cfg.planner_checkpoint`` (a planner trained on phi
+    alone): its decoder's shape is written into the returned config, so the run records it. Without
+    a checkpoint, ``(cfg, None, None)``."""
+    import dataclasses
+
+    if not cfg.planner_checkpoint:
+        return cfg, None, None
+    weights = load_file(cfg.planner_checkpoint, "--planner-checkpoint")
+    decoder = PlanningPolicy.architecture(weights)
+    split = decoder["hypothesis_split"] if decoder["hypotheses"] > 1 else cfg.planner_hypothesis_split
+    cfg = dataclasses.replace(cfg, planner_layers=decoder["num_layers"], planner_hypotheses=decoder["hypotheses"],
+                              planner_d_model=decoder["d_model"], planner_dim_feedforward=decoder["dim_feedforward"],
+                              planner_hypothesis_split=split)
+    return cfg, weights, decoder
+
+
+def make_losses(cfg: Config, task, planner: PlanningPolicy, actor, critic) -> dict:
+    """The objectives and optimisers of a run: ``ppo`` (torchrl ``ClipPPOLoss``), ``gae``,
+    ``control_optim``, ``planner_loss`` (``cfg.loss``: eq. 4, eq. 5 or the reward machine, with its
+    PID Lagrangian) and ``planner_optim`` (the decoder's weights; the encoder is frozen)."""
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss
+
+    losses = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
+    ppo = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+                      normalize_advantage=True)
+    lagrangian = PIDLagrangian(kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, initial_value=cfg.lambda_init)
+    planner_loss = losses[cfg.loss](planner, task, lagrangian=lagrangian, semantics=cfg.semantics,
+                                    temperature=cfg.temperature,
+                                    baseline="group" if cfg.planner_group_size > 1 else "mean",
+                                    estimator=cfg.planner_estimator)
+    planner_loss.to(next(planner.parameters()).device)
+    return {"ppo": ppo, "gae": GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False),
+            "control_optim": torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control), "planner_loss": planner_loss,
+            "planner_optim": torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)}
+
+
 def make_controller(cfg: Config, env):
     """The goal-conditioned actor and critic (section 4-B) for ``env``, with the inputs ``cfg`` asks for;
     with ``cfg.doggo_gait`` the Doggo's gait-command actor and critic (:func:`~dscrl.planner.gait.make_gait_modules`)."""
@@ -104,30 +144,61 @@ def worker_env(cfg: Config, pool: MapPool, robots: int, seed: int, index: int):
     return make_env(cfg, pool, robots, seed=seed + 1000 * index)
 
 
-def held_out_pair(run_dir, cfg: Config, state: dict, episodes: int, seed: int, unaligned: bool = False):
-    """``(task, env, planner, actor)`` for evaluating a run: ``episodes`` robots, one per held-out
-    map of ``seed``, and the run's weights: its final checkpoint ``state``, or with ``unaligned``
-    the pair it started alignment from (``planner_phi.pt`` and its random-goal controller)."""
+def run_weights(run_dir, cfg: Config, state: dict, unaligned: bool = False) -> tuple[dict, dict]:
+    """``(planner, actor)`` state dicts of a run: its final checkpoint ``state``, or with
+    ``unaligned`` the pair it started alignment from (``planner_phi.pt`` and its random-goal
+    controller)."""
+    if not unaligned:
+        return state["planner"], state["actor"]
     run_dir = Path(run_dir)
+    control = run_dir / "control_random_goals.pt"
+    if not control.exists() and cfg.control_checkpoint:
+        control = Path(cfg.control_checkpoint)
+    for needed in (run_dir / "planner_phi.pt", control):
+        if not needed.exists():
+            raise FileNotFoundError(f"{needed} is missing (a run writes it before alignment)")
+    return (load_file(run_dir / "planner_phi.pt", "planner weights"),
+            state_dict_from(control, "actor", "controller weights"))
+
+
+def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
+    """``maps`` held-out maps of ``cfg.robot``'s layouts for ``task``, drawn with ``seed``."""
+    return MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
+                            num_maps=maps, resolution=cfg.resolution, seed=seed)
+
+
+def held_out_pair(cfg: Config, planner_weights: dict, actor_weights: dict, episodes: int, seed: int,
+                  pool: MapPool | None = None):
+    """``(task, env, planner, actor)`` for evaluating a pair: ``episodes`` robots on the held-out
+    maps of ``seed`` (one map each, or ``pool``'s), and the given weights (:func:`run_weights`, or
+    a shipped pair's)."""
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
-    pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
-                            num_maps=episodes, resolution=cfg.resolution, seed=seed)
+    pool = pool if pool is not None else held_out_pool(cfg, task, episodes, seed)
     env = make_env(cfg, pool, episodes, seed=seed)
     actor, _ = make_controller(cfg, env)
-    if unaligned:
-        control = run_dir / "control_random_goals.pt"
-        if not control.exists() and cfg.control_checkpoint:
-            control = Path(cfg.control_checkpoint)
-        for needed in (run_dir / "planner_phi.pt", control):
-            if not needed.exists():
-                raise FileNotFoundError(f"{needed} is missing (a run writes it before alignment)")
-        planner = load_planner(cfg, task, load_file(run_dir / "planner_phi.pt", "planner weights"))
-        actor.load_state_dict(state_dict_from(control, "actor", "controller weights"))
-    else:
-        planner = load_planner(cfg, task, state["planner"])
-        actor.load_state_dict(state["actor"])
+    planner = load_planner(cfg, task, planner_weights)
+    try:
+        actor.load_state_dict(actor_weights)
+    except RuntimeError as wrong:
+        raise CheckpointError(f"the controller weights do not fit this run's controller: "
+                              f"{str(wrong).splitlines()[0]}") from None
     device = resolve_device(cfg.device) if cfg.robot == "turtlebot3" else "cpu"  # where the env steps
     return task, env, planner.to(device), actor.to(device)
+
+
+def evaluate_held_out(cfg: Config, planner_weights: dict, actor_weights: dict, episodes: int, seed: int,
+                      trajectories: int = 0, progress: bool = True, pool: MapPool | None = None):
+    """SR, TtR and robustness (``dscrl.eval.summarize``) of a pair on ``episodes`` held-out maps of
+    ``seed`` (or ``pool``'s maps), deployed as ``cfg`` says. Returns ``(result, records, paths, task, env)``."""
+    from dscrl.eval import run_episodes, summarize
+    from dscrl.planner import plan_score
+    from dscrl.planner.deployment import deployed_planner
+
+    task, env, planner, actor = held_out_pair(cfg, planner_weights, actor_weights, episodes, seed, pool)
+    records, paths = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
+                                  plan_score(task), trajectories=trajectories, progress=progress,
+                                  sample_actions=cfg.control_actions == "sample", seed=seed)
+    return summarize(records, env.control_period), records, paths, task, env
 
 
 def reward_h_scale(cfg: Config, task) -> float:

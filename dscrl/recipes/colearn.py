@@ -20,53 +20,30 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import time
 
 import torch
-from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
 from dscrl.checkpoint import load_file, random_states, set_random_states
 from dscrl.collectors import PlanFollowCollector, RandomSubgoals, make_plan_follow_collector
 from dscrl.collectors.plan_follow import encode_pool_maps
-from dscrl.eval import EvalResult, format_table, run_episodes, samples_to_converge, success_flags, summarize
-from dscrl.losses import PIDLagrangian, RewardMachineLoss, RewardShapingLoss, STLConstrainedPGLoss, planner_step
+from dscrl.eval import run_episodes, success_flags, summarize
+from dscrl.losses import planner_step
+from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner import PlanningPolicy, plan_score
+from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
 from dscrl.planner.phi_training import phi_hinge_step
-from dscrl.plots import episode_panels, plot_training_curves, read_scalar, save_episodes
-from dscrl.recipes.build import (held_out_pair, load_planner, make_controller, make_env, make_planner,  # noqa: F401
-                                 reward_h_scale, set_threads, worker_env)
+from dscrl.plots import episode_panels, save_episodes
+from dscrl.recipes.build import (load_planner, make_controller, make_env, make_losses, make_planner,  # noqa: F401
+                                 phi_trained_planner, reward_h_scale, set_threads, worker_env)
 from dscrl.recipes.config import Config, config_from_checkpoint, parse_config, resolve_device, validate  # noqa: F401
 from dscrl.recipes.resume_state import collection_state, load_collection_state
 from dscrl.recipes.run_folder import RunFolder
 from dscrl.tasks import make_task
 
-PLANNER_LOSSES = {"stl": STLConstrainedPGLoss, "rs": RewardShapingLoss, "rm": RewardMachineLoss}
 PRETRAIN_SAVE_EVERY = 100  # planner pre-training steps between checkpoints
-
-
-def ppo_update(batch, ppo: ClipPPOLoss, gae: GAE, optimizer, cfg: Config) -> dict:
-    """One PPO phase on a control batch: GAE, then epochs of clipped-surrogate minibatch steps.
-    Returns the mean of every scalar ``ClipPPOLoss`` output (objective, critic, entropy, KL, clip
-    fraction, ...)."""
-    with torch.no_grad():
-        gae(batch)
-    flat = batch.reshape(-1)
-    stats = []
-    for _ in range(cfg.ppo_epochs):
-        for index in torch.randperm(flat.numel()).split(cfg.minibatch_size):
-            out = ppo(flat[index])
-            loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(ppo.parameters(), 1.0)
-            optimizer.step()
-            stats.append({k: float(v.detach().float().mean()) for k, v in out.items()})
-    return {key: sum(s[key] for s in stats) / len(stats) for key in stats[0]}
 
 
 def main(cfg: Config) -> dict:
@@ -77,15 +54,8 @@ def main(cfg: Config) -> dict:
     generator = torch.Generator().manual_seed(cfg.seed)
     start_time = time.time()
 
-    phi_trained = decoder = None
-    if cfg.planner_checkpoint:  # a phi-trained planner brings its own decoder; the config records it
-        phi_trained = load_file(cfg.planner_checkpoint, "--planner-checkpoint")
-        decoder = PlanningPolicy.architecture(phi_trained)
-        cfg = dataclasses.replace(cfg, planner_layers=decoder["num_layers"], planner_hypotheses=decoder["hypotheses"],
-                                  planner_d_model=decoder["d_model"], planner_dim_feedforward=decoder["dim_feedforward"],
-                                  planner_hypothesis_split=decoder["hypothesis_split"] if decoder["hypotheses"] > 1
-                                  else cfg.planner_hypothesis_split)
-        run.cfg = cfg
+    cfg, phi_trained, decoder = phi_trained_planner(cfg)  # a phi-trained planner brings its own decoder
+    run.cfg = cfg
     saved = run.load() if cfg.resume else None  # refuses a resume that does not fit; cuts the logs back
 
     # ---- the parts -------------------------------------------------------------------------
@@ -98,16 +68,13 @@ def main(cfg: Config) -> dict:
     device = torch.device(resolve_device(cfg.device))
     planner = make_planner(cfg, task, decoder).to(device)
     actor, critic = (module.to(device) for module in make_controller(cfg, env))
-    ppo = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
-                      normalize_advantage=True)
-    gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
-    control_optim = torch.optim.Adam(ppo.parameters(), lr=cfg.lr_control)
+    losses = make_losses(cfg, task, planner, actor, critic)  # PPO + GAE, the planner loss with its PID lambda
+    ppo, gae, control_optim = losses["ppo"], losses["gae"], losses["control_optim"]
+    planner_loss, planner_optim = losses["planner_loss"], losses["planner_optim"]
     grouped = cfg.planner_group_size > 1
-    planner_loss = PLANNER_LOSSES[cfg.loss](planner, task, lagrangian=PIDLagrangian(
-        kp=cfg.pid_kp, ki=cfg.pid_ki, kd=cfg.pid_kd, initial_value=cfg.lambda_init), semantics=cfg.semantics,
-        temperature=cfg.temperature, baseline="group" if grouped else "mean", estimator=cfg.planner_estimator)
-    planner_loss.to(device)
-    planner_optim = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr_planner)
+
+    def ppo_phase(batch) -> dict:
+        return ppo_update(batch, ppo, gae, control_optim, cfg.ppo_epochs, cfg.minibatch_size)
 
     counters = {"iteration": 0, "frames": 0, "stage": "pretrain_planner", "pretrain_step": 0, "pretrain_frames": 0}
     results: dict = {}
@@ -214,7 +181,7 @@ def main(cfg: Config) -> dict:
             for _ in tqdm(range(done, total), desc="control on random goals", initial=done, total=total):
                 tick = time.time()
                 batch, records = next(batches)
-                stats = ppo_update(batch, ppo, gae, control_optim, cfg)
+                stats = ppo_phase(batch)
                 counters["frames"] += batch.numel()
                 counters["pretrain_frames"] += batch.numel()
                 scalars = {f"pretrain/ppo_{k}": v for k, v in stats.items()}
@@ -261,7 +228,7 @@ def main(cfg: Config) -> dict:
             for _ in range(cfg.control_batches):
                 control, records = next(batches)
                 counters["frames"] += control.numel()
-                control_stats = ppo_update(control, ppo, gae, control_optim, cfg)
+                control_stats = ppo_phase(control)
                 if records is not None:
                     plan_stats.append(records.select("success", "robustness", "reward_h"))
             # planner phase: the controller is frozen, the planner loss on the plans it follows
@@ -313,22 +280,9 @@ def main(cfg: Config) -> dict:
         checkpoint()
 
     # ---- report -----------------------------------------------------------------------------
-    table = format_table({cfg.task: {k: EvalResult(**v) for k, v in results.items() if k in ("unaligned", "aligned")}})
-    report = {"config": dataclasses.asdict(cfg), "results": results, "frames": counters["frames"],
-              "iteration": counters["iteration"], "resumed": saved is not None, "threads": threads,
-              "wall_clock_s": time.time() - start_time}
-    curve = run.log_dir / "scalars" / "train" / "success_rate.csv"
-    if curve.exists():
-        samples, scores = read_scalar(run.log_dir, "train/success_rate")
-        report["samples_to_converge"] = samples_to_converge(samples, scores)
-        levels = {f"{k} pair, held-out SR": v["success_rate"] for k, v in results.items() if k in ("unaligned", "aligned")}
-        plot_training_curves({f"{cfg.task}, {cfg.loss} loss": run.log_dir}, "train/success_rate",
-                             run.path / "training_curve.png", levels=levels)
-    (run.path / "results.json").write_text(json.dumps(report, indent=2, default=float))
-    (run.path / "table.md").write_text(table + "\n")
-    print(table)
-    print(f"frames: {counters['frames']:,}  wall clock: {report['wall_clock_s']:.0f} s  outputs: {run.path}")
-    return report
+    return run.write_report(results, {"frames": counters["frames"], "iteration": counters["iteration"],
+                                      "resumed": saved is not None, "threads": threads,
+                                      "wall_clock_s": time.time() - start_time})
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
@@ -104,6 +105,30 @@ class RunFolder:
 
     def logger(self) -> RunLogger:
         return RunLogger(self.path, self.cfg.logger, dataclasses.asdict(self.cfg))
+
+    # ------------------------------------------------------------------ outputs
+    def write_report(self, results: dict, facts: dict) -> dict:
+        """The run's report: ``results.json`` (config, evaluation ``results``, ``facts`` such as frames
+        and wall clock, and the samples to converge of ``train/success_rate``, the paper's Table III
+        criterion), ``table.md`` (Table I's layout) and ``training_curve.png``. Returns the report."""
+        from dscrl.eval import EvalResult, format_table, samples_to_converge
+        from dscrl.plots import plot_training_curves, read_scalar
+
+        cfg = self.cfg
+        pairs = {k: EvalResult(**v) for k, v in results.items() if k in ("unaligned", "aligned")}
+        table = format_table({cfg.task: pairs})
+        report = {"config": dataclasses.asdict(cfg), "results": results, **facts}
+        if (self.log_dir / "scalars" / "train" / "success_rate.csv").exists():
+            samples, scores = read_scalar(self.log_dir, "train/success_rate")
+            report["samples_to_converge"] = samples_to_converge(samples, scores)
+            levels = {f"{k} pair, held-out SR": v.success_rate for k, v in pairs.items()}
+            plot_training_curves({f"{cfg.task}, {cfg.loss} loss": self.log_dir}, "train/success_rate",
+                                 self.path / "training_curve.png", levels=levels)
+        (self.path / "results.json").write_text(json.dumps(report, indent=2, default=float))
+        (self.path / "table.md").write_text(table + "\n")
+        print(table)
+        print(f"frames: {report.get('frames', 0):,}  wall clock: {report.get('wall_clock_s', 0):.0f} s  outputs: {self.path}")
+        return report
 
     # ------------------------------------------------------------------ logs
     def _csv_files(self):
