@@ -4,6 +4,8 @@
   executed trajectory (the paper's figure 3 style).
 * :func:`plot_training_curves`: a logged score against env samples, seeds as a mean and a band (figure 4)
   from torchrl ``CSVLogger`` folders.
+* :func:`plot_alignment_curves`: the paper's figure 4, SR in % against env samples while the
+  unaligned pair is aligned with each planner loss, with Table I's levels as dashed lines.
 """
 
 from __future__ import annotations
@@ -122,7 +124,8 @@ def normalised_score(values: np.ndarray, low: float, high: float) -> np.ndarray:
     return (values - low) / (high - low)
 
 
-SCALAR_NAMES = {"train/success_rate": "success rate during training", "train/reward_h": "r_h (steps to reach g_T, "
+SCALAR_NAMES = {"train/success_rate": "success rate during training", "eval/success_rate": "held-out success rate",
+                "train/reward_h": "r_h (steps to reach g_T, "
                 "negated)", "pretrain/control_follow_rate": "random-goal paths followed"}
 
 
@@ -159,3 +162,20 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_alignment_curves(runs: dict, path, levels: dict | None = None, title: str | None = None):
+    """Figure 4 (paper section 5-C): SR in % against env samples (transitions) while an unaligned
+    pair is aligned, one curve per planner loss, ``{label: [log_dir, ...]}`` (seeds: their mean and
+    a band from their minimum to their maximum), with ``levels`` (e.g. Table I's unaligned and
+    aligned SR) as labelled dashed lines. The SR is the held-out ``eval/success_rate`` where every
+    run logs it, else ``train/success_rate`` (the plans followed during alignment). Labels without
+    runs are left out."""
+    runs = {label: list(dirs) for label, dirs in runs.items() if dirs}
+    if not runs:
+        raise ValueError("plot_alignment_curves needs at least one run")
+    every = [Path(d) for dirs in runs.values() for d in dirs]
+    held_out = all((d / "scalars" / "eval" / "success_rate.csv").exists() for d in every)
+    scalar = "eval/success_rate" if held_out else "train/success_rate"
+    return plot_training_curves(runs, scalar, path, levels=levels,
+                                title=title or "aligning the unaligned pair: SR against env samples")

@@ -11,12 +11,34 @@ Table I (paper section 5-B): per task, the *unaligned* pair (the planner trained
 the controller trained on random goals) and the *aligned* pair (after alignment), each evaluated on
 1,000 held-out maps (seed 10000) under two deployments: ``paper`` (the plan as the planner gives
 it) and ``full`` (this project's additions, :data:`dscrl.planner.deployment.ADDITIONS`).
+
+Table III (paper section 5-C, "End-to-End Training"): per task and planner loss (``stl``: eq. 4,
+``rs``: eq. 5, ``rm``: the reward machine), ``--seeds`` runs from scratch (``--mode colearn``,
+``configs/table3/<robot>/<loss>_<task>.yaml``). Each run trains in chunks of the config's
+``iterations``; after every chunk the run's own evaluation gives the held-out SR (its config
+deploys the plan as the planner gives it), appended to ``heldout.csv`` in the run folder, and the
+run stops once that SR first comes within 5% (relative) of the task's Table I figure, or at
+``--max-samples`` env transitions. The samples counted are the paper's: every env transition the
+run collected (the recipe's ``frames`` counter, the x axis of its logs). A table cell is the mean
++- std over the converged seeds, a dash where none converged.
+
+Fig. 4 (paper section 5-C, "Two-Stage Training"): Table I's unaligned pairs of Cover and Loop
+aligned with each loss (``configs/fig4/<robot>/<loss>_<task>.yaml``), ``--seeds`` runs each, and
+their SR against env transitions drawn by :func:`dscrl.plots.plot_alignment_curves`.
+
+The Table I figure a target or a level comes from is the ``table1_<robot>.json`` of this project's
+run (``--table1-json``, default ``<--table1-dir>/table1_<robot>.json``), its ``aligned`` /
+``unaligned`` rows of the ``--target-deployment``; without that file, the paper's Table I
+(``configs/table3/<robot>/paper_table1.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import math
+import statistics
 import subprocess
 from pathlib import Path
 
@@ -26,6 +48,12 @@ from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEPLOYMENTS = ("paper", "full")
+LOSSES = ("stl", "rs", "rm")
+LOSS_NAMES = {"stl": "Ours (eq. 4)", "rs": "RS (eq. 5)", "rm": "RM"}
+PAPER_TASKS = ("cover", "loop")  # the tasks of the paper's Table III and Fig. 4
+TOLERANCE = 0.05  # "near Table I (+-5%)": relative to the Table I SR
+HELDOUT = "heldout.csv"  # a Table III run's held-out SR after every chunk: frames, success_rate, wall_clock_s
+LOGGED_HELDOUT = "eval/success_rate"  # held-out SR the recipe logs itself during training, where it does
 COLUMNS = {"unaligned": "SR without alignment", "aligned": "SR with alignment"}
 
 
@@ -121,13 +149,273 @@ def table1_markdown(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+# ---------------------------------------------------------------------- Table III and Fig. 4
+def table1_levels(robot: str, task: str, table1_json=None, deployment: str = "paper") -> dict:
+    """``{"unaligned": sr, "aligned": sr, "source": ...}`` of ``task``: from this project's Table I
+    JSON rows (``table1_json``, the ``deployment`` rows) when the file exists and holds the task,
+    else from the paper's Table I (``configs/table3/<robot>/paper_table1.json``)."""
+    if table1_json is not None and Path(table1_json).exists():
+        rows = [r for r in json.loads(Path(table1_json).read_text())
+                if r.get("task") == task and r.get("deployment") == deployment and r.get("robot") == robot]
+        levels = {r["column"]: float(r["sr"]) for r in rows if r.get("column") in COLUMNS}
+        if "aligned" in levels:
+            return {**levels, "source": f"{Path(table1_json).name} ({deployment} deployment)"}
+    paper = CONFIGS / "table3" / robot / "paper_table1.json"
+    if not paper.exists():
+        raise FileNotFoundError(f"no Table I figures for {robot}/{task}: neither {table1_json} nor {paper}")
+    figures = json.loads(paper.read_text())["sr"]
+    if task not in figures:
+        raise FileNotFoundError(f"{paper} has no Table I figure for {task}")
+    return {**figures[task], "source": "the paper's Table I"}
+
+
+def samples_to_target(samples, success_rate, target: float, tolerance: float = TOLERANCE,
+                      max_samples: float = math.inf) -> float:
+    """The first sample count at which held-out SR comes within ``tolerance`` (relative) of
+    ``target`` (SR >= (1 - tolerance) * target; above the target counts too), at or before
+    ``max_samples``; ``nan`` if it never does (the paper's dash, Table III)."""
+    if len(samples) != len(success_rate):
+        raise ValueError(f"samples and success_rate differ in length: {len(samples)} and {len(success_rate)}")
+    if not 0 < target <= 1:
+        raise ValueError(f"the target SR must be in (0, 1], got {target}")
+    for n, sr in sorted(zip(samples, success_rate)):
+        if n > max_samples:
+            break
+        if sr >= (1 - tolerance) * target:
+            return float(n)
+    return math.nan
+
+
+def _chunks(run: Path) -> list[dict]:
+    """The rows of a run's ``heldout.csv``: one per finished chunk (iteration, frames, success_rate,
+    wall_clock_s, the run's cumulative training time)."""
+    file = run / HELDOUT
+    if not file.exists():
+        return []
+    with open(file) as handle:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+
+def heldout_curve(run) -> tuple[list, list, list]:
+    """``(samples, success_rate, wall_clock_s)`` of a run's held-out SR along training: the recipe's
+    own logged ``eval/success_rate`` where it logs one (finer: every few iterations), else the
+    ``heldout.csv`` that :func:`train_until_converged` writes after every chunk. The wall clock is
+    the run's cumulative training time at each point, read from ``heldout.csv`` (at the first chunk
+    that ended at or after the point; nan where it has none)."""
+    run = Path(run)
+    chunks = _chunks(run)
+
+    def clock(samples: float) -> float:
+        return next((c["wall_clock_s"] for c in chunks if c["frames"] >= samples), math.nan)
+
+    logged = run / "logs" / "scalars" / f"{LOGGED_HELDOUT}.csv"
+    if logged.exists():
+        from dscrl.plots import read_scalar
+
+        samples, sr = read_scalar(run / "logs", LOGGED_HELDOUT)
+        return [float(s) for s in samples], [float(v) for v in sr], [clock(float(s)) for s in samples]
+    return [c["frames"] for c in chunks], [c["success_rate"] for c in chunks], [c["wall_clock_s"] for c in chunks]
+
+
+def _append_chunk(run: Path, report: dict, wall_clock_s: float) -> None:
+    file = run / HELDOUT
+    new = not file.exists()
+    with open(file, "a", newline="") as handle:
+        writer = csv.writer(handle)
+        if new:
+            writer.writerow(["iteration", "frames", "success_rate", "wall_clock_s"])
+        writer.writerow([report["iteration"], report["frames"], report["results"]["aligned"]["success_rate"],
+                         wall_clock_s])
+
+
+def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_samples: float,
+                          tolerance: float = TOLERANCE) -> dict:
+    """Trains the run of ``argv`` (``dscrl train`` options) in chunks of ``chunk`` alignment
+    iterations, each ending in the run's held-out evaluation (a row of ``heldout.csv``), until
+    held-out SR is within ``tolerance`` of ``target`` or ``max_samples`` transitions are spent.
+    Interrupted, it resumes from the run's checkpoint and its ``heldout.csv``; a chunk trained but
+    not yet recorded is recorded from its ``results.json``. Returns (and writes as ``table3.json``)
+    ``{"converged", "samples", "samples_run", "wall_clock_s", "target", ...}``."""
+    from dscrl.cli import _train
+
+    if chunk < 1:
+        raise ValueError(f"a chunk must hold at least one iteration, got {chunk}")
+    run = Path(run)
+    done = run / "table3.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    results = run / "results.json"
+    while True:
+        chunks = _chunks(run)
+        recorded = chunks[-1] if chunks else {"iteration": 0.0, "frames": 0.0, "wall_clock_s": 0.0}
+        report = json.loads(results.read_text()) if results.exists() else None
+        if report and report["iteration"] > recorded["iteration"]:  # trained, not yet recorded (a kill between)
+            _append_chunk(run, report, recorded["wall_clock_s"] + report["wall_clock_s"])
+            continue
+        samples, sr, wall = heldout_curve(run)
+        converged_at = samples_to_target(samples, sr, target, tolerance, max_samples)
+        if converged_at == converged_at or recorded["frames"] >= max_samples:
+            break
+        resume = ["--resume"] if (run / "checkpoint.pt").exists() else []
+        _train(argv + ["--iterations", str(int(recorded["iteration"]) + chunk)] + resume)
+    converged = converged_at == converged_at
+    outcome = {"converged": converged, "samples": converged_at if converged else None,
+               "samples_run": recorded["frames"],
+               "wall_clock_s": wall[samples.index(converged_at)] if converged else recorded["wall_clock_s"],
+               "target": target, "tolerance": tolerance, "max_samples": max_samples}
+    done.write_text(json.dumps(outcome, indent=1))
+    return outcome
+
+
+def table3_runs(robot: str, tasks, seeds: int, out: Path, overrides=()) -> list[dict]:
+    """Table III's runs: per task, loss and seed, a from-scratch run of
+    ``configs/table3/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``."""
+    runs = []
+    for task in tasks:
+        for loss in LOSSES:
+            config = CONFIGS / "table3" / robot / f"{loss}_{task}.yaml"
+            if not config.exists():
+                raise FileNotFoundError(f"no config for Table III {robot}/{task}/{loss}: {config}")
+            for seed in range(seeds):
+                run = out / task / loss / f"seed{seed}"
+                runs.append({"task": task, "loss": loss, "seed": seed, "run": run,
+                             "argv": ["--config", str(config), "--out-dir", str(run), "--seed", str(seed),
+                                      *overrides]})
+    return runs
+
+
+def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[dict]:
+    """One JSON row per (task, loss) from ``outcomes[(task, loss)]``, a list of per-seed
+    :func:`train_until_converged` results: samples mean +- std over the converged seeds (None where
+    none converged), the number converged, and the mean wall clock to convergence."""
+    rows = []
+    for (task, loss), seeds in outcomes.items():
+        hit = [s for s in seeds if s["converged"]]
+        samples = [float(s["samples"]) for s in hit]
+        clocks = [float(s["wall_clock_s"]) for s in hit if s["wall_clock_s"] is not None
+                  and s["wall_clock_s"] == s["wall_clock_s"]]
+        rows.append({"table": "table3", "robot": robot, "task": task, "loss": loss, "seeds": len(seeds),
+                     "converged": len(hit), "samples_mean": statistics.fmean(samples) if samples else None,
+                     "samples_std": statistics.pstdev(samples) if len(samples) > 1 else (0.0 if samples else None),
+                     "wall_clock_s_mean": statistics.fmean(clocks) if clocks else None,
+                     "samples_run_max": max(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
+                     "target_sr": targets[task]["aligned"], "target_source": targets[task]["source"],
+                     "tolerance": TOLERANCE, "commit": commit})
+    return rows
+
+
+def table3_markdown(rows: list[dict]) -> str:
+    """The markdown of Table III from its JSON rows: samples to converge (x 10^6) per task and loss."""
+    if not rows:
+        return ""
+    robot = rows[0]["robot"]
+    cells = {(r["task"], r["loss"]): r for r in rows}
+    losses = [loss for loss in LOSSES if any(r["loss"] == loss for r in rows)]
+    out = [f"**{robot}: env samples (x 10^6) until held-out SR is within {100 * TOLERANCE:.0f}% of Table I, "
+           "trained from scratch, mean +- std over the converged seeds**", "",
+           "| task | target SR | " + " | ".join(LOSS_NAMES[loss] for loss in losses) + " | "
+           + " | ".join(f"{LOSS_NAMES[loss]} wall clock (s)" for loss in losses) + " |",
+           "|---" * (2 + 2 * len(losses)) + "|"]
+    notes = set()
+    for task in dict.fromkeys(task for task, _ in cells):
+        first = next(cells[(task, loss)] for loss in losses if (task, loss) in cells)
+        samples, clocks = [], []
+        for loss in losses:
+            row = cells.get((task, loss))
+            if row is None or not row["converged"]:
+                samples.append("-")
+                clocks.append("-")
+                if row is not None:
+                    notes.add(row["samples_run_max"])
+                continue
+            part = "" if row["converged"] == row["seeds"] else f" ({row['converged']}/{row['seeds']} seeds)"
+            samples.append(f"{row['samples_mean'] / 1e6:.2f} +- {row['samples_std'] / 1e6:.2f}{part}")
+            clocks.append("-" if row["wall_clock_s_mean"] is None else f"{row['wall_clock_s_mean']:.0f}")
+        out.append(f"| {task} | {100 * first['target_sr']:.1f}% | " + " | ".join(samples) + " | "
+                   + " | ".join(clocks) + " |")
+    sources = sorted({r["target_source"] for r in rows})
+    out += ["", f"Targets: the aligned SR of {', '.join(sources)}. Seeds per cell: "
+            f"{max(r['seeds'] for r in rows)}."]
+    if notes:
+        out.append(f"A dash: no seed converged within the samples run (at most {max(notes) / 1e6:.2f} x 10^6 "
+                   "per seed).")
+    return "\n".join(out) + "\n"
+
+
+def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overrides=()) -> list[dict]:
+    """Fig. 4's runs: per task, loss and seed, Table I's unaligned pair of the task (its run's
+    ``planner_phi.pt``, the random-goal controller's ``control_random_goals.pt``) aligned by
+    ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``."""
+    control = table1_dir / "controller" / "control_random_goals.pt"
+    runs = []
+    for task in tasks:
+        planner = table1_dir / task / "planner_phi.pt"
+        for needed in (planner, control):
+            if not needed.exists():
+                raise FileNotFoundError(f"Fig. 4 aligns Table I's unaligned {task} pair: {needed} is missing (run "
+                                        f"dscrl reproduce table1 --robot {robot} first, or pass --table1-dir)")
+        for loss in LOSSES:
+            config = CONFIGS / "fig4" / robot / f"{loss}_{task}.yaml"
+            if not config.exists():
+                raise FileNotFoundError(f"no config for Fig. 4 {robot}/{task}/{loss}: {config}")
+            for seed in range(seeds):
+                run = out / task / loss / f"seed{seed}"
+                runs.append({"task": task, "loss": loss, "seed": seed, "run": run, "done": run / "results.json",
+                             "kind": "train", "name": f"align {task} with {loss}, seed {seed}",
+                             "argv": ["--config", str(config), "--out-dir", str(run), "--seed", str(seed),
+                                      "--planner-checkpoint", str(planner), "--control-checkpoint", str(control),
+                                      *overrides]})
+    return runs
+
+
+def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Path]:
+    """One PNG per task (``fig4_<robot>_<task>.png`` in ``out``) from the runs' logs."""
+    from dscrl.plots import plot_alignment_curves
+
+    paths = []
+    for task in dict.fromkeys(r["task"] for r in runs):
+        by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
+                   for loss in LOSSES}
+        paths.append(plot_alignment_curves(by_loss, out / f"fig4_{robot}_{task}.png", levels=levels[task],
+                                           title=f"{robot}, {task}: aligning the unaligned pair"))
+    return paths
+
+
+def _table3(args, out: Path, table1_json) -> list[dict]:
+    targets = {task: table1_levels(args.robot, task, table1_json, args.target_deployment) for task in args.tasks}
+    runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override)
+    outcomes: dict = {}
+    for spec in tqdm(runs, desc="table3", unit="run"):
+        print(f"run: {spec['task']} {spec['loss']} seed {spec['seed']} (target SR "
+              f"{100 * targets[spec['task']]['aligned']:.1f}%, {targets[spec['task']]['source']})")
+        from dscrl.recipes.config import config_from_file
+
+        chunk = args.chunk_iterations or config_from_file(spec["argv"][1]).iterations
+        outcome = train_until_converged(spec["run"], spec["argv"], targets[spec["task"]]["aligned"], chunk,
+                                        args.max_samples)
+        outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
+    return table3_rows(args.robot, outcomes, targets, _commit())
+
+
 def reproduce_main(argv=None):
     parser = argparse.ArgumentParser(prog="dscrl reproduce", description="Run every step of a published table "
                                      "from its configs (skipping finished steps, resuming interrupted ones) and "
                                      "write the table as JSON rows and markdown.")
-    parser.add_argument("table", choices=("table1",), help="the table to reproduce")
+    parser.add_argument("table", choices=("table1", "table3", "fig4"), help="the table or figure to reproduce")
     parser.add_argument("--robot", choices=("turtlebot3", "doggo"), default="turtlebot3", help="the robot")
-    parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=list(TASK_NAMES), help="tasks (rows)")
+    parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
+                        help="tasks (rows; default: all five for table1, cover and loop for table3 and fig4)")
+    parser.add_argument("--seeds", type=int, default=5, help="table3, fig4: seeds per task and loss (0..N-1)")
+    parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
+                        "before it counts as not converged (the paper's 100 x 10^6)")
+    parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
+                        "held-out evaluations (0: the config's iterations)")
+    parser.add_argument("--table1-dir", default=None, help="table3, fig4: the Table I run folder (default: "
+                        "runs/table1/<robot>); fig4 aligns its unaligned pairs")
+    parser.add_argument("--table1-json", default=None, help="table3, fig4: Table I's JSON rows the targets and "
+                        "levels come from (default: <table1-dir>/table1_<robot>.json; absent: the paper's Table I)")
+    parser.add_argument("--target-deployment", choices=DEPLOYMENTS, default="paper",
+                        help="table3, fig4: the Table I deployment whose SR is the target (default: paper)")
     parser.add_argument("--out-dir", default=None, help="where the runs go (default: runs/<table>/<robot>)")
     parser.add_argument("--episodes", type=int, default=1000, help="held-out episodes per cell")
     parser.add_argument("--seed", type=int, default=10_000, help="seed of the held-out maps")
@@ -137,12 +425,38 @@ def reproduce_main(argv=None):
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if not args.max_samples > 0:
+        parser.error(f"--max-samples must be > 0, got {args.max_samples}")
+    if args.chunk_iterations < 0:
+        parser.error(f"--chunk-iterations must be >= 0, got {args.chunk_iterations}")
+    args.tasks = args.tasks or list(TASK_NAMES if args.table == "table1" else PAPER_TASKS)
     out = Path(args.out_dir or f"runs/{args.table}/{args.robot}")
-    steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
-    run_steps(steps)
-    rows = table1_rows(steps, _commit())
+    table1_dir = Path(args.table1_dir or f"runs/table1/{args.robot}")
+    table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
+    if args.table == "table1":
+        steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
+        run_steps(steps)
+        rows = table1_rows(steps, _commit())
+        markdown = table1_markdown(rows)
+    elif args.table == "table3":
+        rows = _table3(args, out, table1_json)
+        markdown = table3_markdown(rows)
+    else:
+        runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override)
+        run_steps(runs)
+        levels = {}
+        for task in args.tasks:
+            found = table1_levels(args.robot, task, table1_json, args.target_deployment)
+            levels[task] = {f"{column} pair, Table I ({found['source']})": found[column]
+                            for column in ("unaligned", "aligned") if column in found}
+        paths = fig4_plots(args.robot, runs, out, levels)
+        rows = [{"table": "fig4", "robot": args.robot, "task": r["task"], "loss": r["loss"], "seed": r["seed"],
+                 "run": str(r["run"]), "commit": _commit()} for r in runs]
+        markdown = "\n".join(f"![Fig. 4, {p.stem}]({p.name})" for p in paths) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.table}_{args.robot}.json").write_text(json.dumps(rows, indent=1))
-    markdown = table1_markdown(rows)
     (out / f"{args.table}_{args.robot}.md").write_text(markdown)
     print(markdown)
     return rows

@@ -1,0 +1,33 @@
+# Fig. 4, TurtleBot3, cover, loss rm: reward machine over the task's region order (its progress reward in the policy gradient).
+# Aligns Table I's unaligned cover pair (dscrl reproduce fig4 passes its planner_phi.pt as
+# --planner-checkpoint and the random-goal controller as --control-checkpoint), seeds 0..4; the
+# figure plots the SR of the plans followed during alignment (train/success_rate) against env
+# transitions, with Table I's unaligned and aligned SR as dashed lines.
+# Same settings for the three losses (stl, rs, rm); only `loss` differs. Tuned per loss, with the
+# same grid for each: lr_planner in {1e-3, 3e-3} and pid_kp in {0.5, 1.0} (lambda's gain, which
+# scales how strongly phi or the shaped reward enters), by `--override --lr-planner X --pid-kp Y`
+# over 5 seeds. The values below are the recipe's defaults; no grid result has chosen them yet.
+run:
+  mode: two-stage
+  loss: rm
+  seed: 0
+task:
+  robot: turtlebot3
+  task: cover
+  num_maps: 1024
+  eval_maps: 200
+controller:
+  num_envs: 256
+  collision_penalty: 2.0
+  stuck_penalty: 2.0
+alignment:
+  iterations: 40
+  control_batches: 2
+  planner_updates: 2
+  planner_batch: 128
+  planner_estimator: score
+  lr_align: 0.0001
+  pid_kp: 1.0
+evaluation:
+  eval_episodes: 200
+  plot_episodes: 0

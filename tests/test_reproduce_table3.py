@@ -1,0 +1,197 @@
+"""dscrl reproduce table3 / fig4: samples to converge from held-out SR, chunked resumable runs, rows,
+markdown and the figure, on synthetic logs and a stand-in trainer (the recipe itself: test_reproduce.py)."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from dscrl import reproduce
+from dscrl.plots import plot_alignment_curves
+
+
+def test_samples_to_target_is_the_first_point_within_tolerance():
+    samples, sr = [1e5, 2e5, 3e5, 4e5], [0.2, 0.90, 0.93, 0.97]
+    # 5% below 0.97 is 0.9215: 0.90 is not within, 0.93 is
+    assert reproduce.samples_to_target(samples, sr, target=0.97) == 3e5
+    assert reproduce.samples_to_target(samples, sr, target=0.97, tolerance=0.08) == 2e5
+    assert reproduce.samples_to_target(list(reversed(samples)), list(reversed(sr)), 0.97) == 3e5  # order-free
+    assert math.isnan(reproduce.samples_to_target(samples, sr, target=0.97, max_samples=2.5e5))  # the dash
+    assert math.isnan(reproduce.samples_to_target([], [], target=0.9))
+    with pytest.raises(ValueError, match="differ in length"):
+        reproduce.samples_to_target([1, 2], [0.1], 0.9)
+    with pytest.raises(ValueError, match="target SR"):
+        reproduce.samples_to_target([1], [0.1], 96.1)  # a percentage, not a rate
+
+
+def test_table1_levels_from_this_projects_json_else_the_paper(tmp_path):
+    rows = [{"table": "table1", "robot": "turtlebot3", "task": "loop", "column": c, "deployment": d, "sr": sr}
+            for c, d, sr in (("aligned", "paper", 0.9), ("unaligned", "paper", 0.8), ("aligned", "full", 0.99))]
+    table1 = tmp_path / "table1_turtlebot3.json"
+    table1.write_text(json.dumps(rows))
+    levels = reproduce.table1_levels("turtlebot3", "loop", table1, "paper")
+    assert (levels["aligned"], levels["unaligned"]) == (0.9, 0.8) and "paper deployment" in levels["source"]
+    assert reproduce.table1_levels("turtlebot3", "loop", table1, "full")["aligned"] == 0.99
+    paper = reproduce.table1_levels("turtlebot3", "cover", table1)  # not in the JSON: the paper's figure
+    assert paper["aligned"] == 0.961 and paper["source"] == "the paper's Table I"
+    assert reproduce.table1_levels("turtlebot3", "loop", tmp_path / "absent.json")["aligned"] == 0.982
+
+
+def _write_scalar(log_dir: Path, name: str, points):
+    file = log_dir / "scalars" / f"{name}.csv"
+    file.parent.mkdir(parents=True, exist_ok=True)
+    file.write_text("".join(f"{s},{v}\n" for s, v in points))
+
+
+def _stand_in_trainer(calls, sr_at, frames_per_iteration=1000, fail_at=None):
+    """``dscrl train`` as the loop sees it: a checkpoint, and a results.json per finished chunk."""
+
+    def train(argv):
+        out = Path(argv[argv.index("--out-dir") + 1])
+        iterations = int(argv[argv.index("--iterations") + 1])
+        calls.append((iterations, "--resume" in argv))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoint.pt").write_text("")
+        if fail_at is not None and iterations == fail_at:
+            raise KeyboardInterrupt  # killed mid-chunk: no results.json for it
+        frames = iterations * frames_per_iteration
+        (out / "results.json").write_text(json.dumps({"iteration": iterations, "frames": frames, "wall_clock_s": 10.0,
+                                                      "results": {"aligned": {"success_rate": sr_at(frames)}}}))
+
+    return train
+
+
+def test_train_until_converged_stops_at_the_target_and_resumes_after_a_kill(tmp_path, monkeypatch):
+    calls = []
+    sr_at = lambda frames: min(1.0, frames / 10_000)  # noqa: E731  0.1 per 1,000 frames
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, sr_at, fail_at=6))
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.train_until_converged(run, ["--out-dir", str(run)], target=0.9, chunk=2, max_samples=1e6)
+    assert calls == [(2, False), (4, True), (6, True)]
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, sr_at))
+    outcome = reproduce.train_until_converged(run, ["--out-dir", str(run)], target=0.9, chunk=2, max_samples=1e6)
+    # 0.95 * 0.9 = 0.855: first reached at 10,000 frames (iteration 10); the killed chunk is trained again
+    assert calls[3:] == [(6, True), (8, True), (10, True)]
+    assert outcome["converged"] and outcome["samples"] == 10_000 and outcome["wall_clock_s"] == 50.0
+    samples, sr, wall = reproduce.heldout_curve(run)
+    assert samples == [2000, 4000, 6000, 8000, 10_000] and wall == [10, 20, 30, 40, 50]
+    # finished: its table3.json answers without training
+    monkeypatch.setattr("dscrl.cli._train", lambda argv: pytest.fail("a finished run trained again"))
+    assert reproduce.train_until_converged(run, [], target=0.9, chunk=2, max_samples=1e6) == outcome
+
+
+def test_train_until_converged_gives_up_at_max_samples(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: 0.5))
+    outcome = reproduce.train_until_converged(tmp_path / "r", ["--out-dir", str(tmp_path / "r")], target=0.9,
+                                              chunk=3, max_samples=7000)
+    assert not outcome["converged"] and outcome["samples"] is None and outcome["samples_run"] == 9000
+    assert [c[0] for c in calls] == [3, 6, 9]
+
+
+def test_the_recipes_logged_held_out_sr_is_preferred(tmp_path):
+    _write_scalar(tmp_path / "logs", "eval/success_rate", [(500, 0.3), (1500, 0.95)])
+    (tmp_path / "heldout.csv").write_text("iteration,frames,success_rate,wall_clock_s\n2,2000,0.96,12.5\n")
+    samples, sr, wall = reproduce.heldout_curve(tmp_path)
+    assert samples == [500, 1500] and sr == [0.3, 0.95] and wall == [12.5, 12.5]
+    assert reproduce.samples_to_target(samples, sr, 0.97) == 1500
+
+
+def test_table3_rows_and_markdown():
+    done = lambda n, clock: {"converged": True, "samples": n, "samples_run": n, "wall_clock_s": clock}  # noqa: E731
+    never = {"converged": False, "samples": None, "samples_run": 2e6, "wall_clock_s": 99.0}
+    outcomes = {("cover", "stl"): [done(3e6, 100.0), done(5e6, 300.0)], ("cover", "rs"): [never, never],
+                ("cover", "rm"): [done(9e6, 900.0), never]}
+    targets = {"cover": {"aligned": 0.961, "source": "the paper's Table I"}}
+    rows = reproduce.table3_rows("turtlebot3", outcomes, targets, "abc123")
+    stl, rs, rm = rows
+    assert (stl["samples_mean"], stl["samples_std"], stl["converged"], stl["seeds"]) == (4e6, 1e6, 2, 2)
+    assert stl["wall_clock_s_mean"] == 200.0 and stl["table"] == "table3" and stl["commit"] == "abc123"
+    assert rs["converged"] == 0 and rs["samples_mean"] is None and rs["samples_run_max"] == 2e6
+    assert rm["converged"] == 1 and rm["samples_mean"] == 9e6 and rm["samples_std"] == 0.0
+    markdown = reproduce.table3_markdown(json.loads(json.dumps(rows)))  # what the JSON file gives back
+    line = next(row for row in markdown.splitlines() if row.startswith("| cover"))
+    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - | 9.00 +- 0.00 (1/2 seeds) |")
+    assert "A dash: no seed converged within the samples run (at most 2.00 x 10^6" in markdown
+
+
+def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: min(1.0, frames / 4000)))
+    argv = ["table3", "--tasks", "loop", "--seeds", "2", "--out-dir", str(tmp_path), "--max-samples", "5000",
+            "--chunk-iterations", "2", "--table1-dir", str(tmp_path / "no_table1")]
+    rows = reproduce.reproduce_main(argv)
+    assert [(r["task"], r["loss"], r["seeds"], r["converged"]) for r in rows] == [("loop", loss, 2, 2)
+                                                                              for loss in ("stl", "rs", "rm")]
+    assert all(r["samples_mean"] == 4000 and r["target_sr"] == 0.982 for r in rows)  # 0.95 * 0.982 <= SR at 4,000
+    assert {c[0] for c in calls} == {2, 4} and len(calls) == 12
+    assert json.loads((tmp_path / "table3_turtlebot3.json").read_text()) == rows
+    assert (tmp_path / "table3_turtlebot3.md").read_text() == reproduce.table3_markdown(rows)
+    seeds = {json.loads((tmp_path / "loop" / "stl" / f"seed{k}" / "table3.json").read_text())["samples"]
+             for k in range(2)}
+    assert seeds == {4000}
+    argv_seed1 = [a for a in reproduce.table3_runs("turtlebot3", ["loop"], 2, tmp_path)[1]["argv"]]
+    assert argv_seed1[argv_seed1.index("--seed") + 1] == "1" and "colearn" in Path(argv_seed1[1]).read_text()
+
+
+def test_fig4_needs_table1s_unaligned_pairs(tmp_path):
+    with pytest.raises(FileNotFoundError, match="planner_phi.pt is missing"):
+        reproduce.fig4_runs("turtlebot3", ["cover"], 5, tmp_path / "out", tmp_path / "table1")
+
+
+def test_fig4_plot_from_synthetic_logs(tmp_path, monkeypatch):
+    table1 = tmp_path / "table1"
+    for needed in (table1 / "cover" / "planner_phi.pt", table1 / "controller" / "control_random_goals.pt"):
+        needed.parent.mkdir(parents=True, exist_ok=True)
+        needed.write_text("")
+
+    def train(argv):  # the alignment run's log of train/success_rate against env samples
+        out = Path(argv[argv.index("--out-dir") + 1])
+        seed = int(argv[argv.index("--seed") + 1])
+        assert argv[argv.index("--planner-checkpoint") + 1] == str(table1 / "cover" / "planner_phi.pt")
+        _write_scalar(out / "logs", "train/success_rate", [(k * 1000, 0.7 + 0.02 * k + 0.01 * seed) for k in range(10)])
+        (out / "results.json").write_text("{}")
+
+    monkeypatch.setattr("dscrl.cli._train", train)
+    out = tmp_path / "fig4"
+    rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "3", "--out-dir", str(out),
+                                     "--table1-dir", str(table1)])
+    assert len(rows) == 9 and {r["loss"] for r in rows} == {"stl", "rs", "rm"}
+    png = out / "fig4_turtlebot3_cover.png"
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert "fig4_turtlebot3_cover.png" in (out / "fig4_turtlebot3.md").read_text()
+
+
+def test_plot_alignment_curves_levels_and_legend(tmp_path):
+    import matplotlib.pyplot as plt
+
+    runs = {}
+    for label in ("Ours (eq. 4)", "RS (eq. 5)"):
+        runs[label] = []
+        for seed in range(2):
+            log = tmp_path / label[:2] / f"s{seed}"
+            _write_scalar(log, "train/success_rate", [(k * 100, 0.5 + 0.05 * k) for k in range(5)])
+            runs[label].append(log)
+    captured = {}
+    monkeypatch_save = plt.Figure.savefig
+
+    def keep(fig, *args, **kwargs):
+        captured["ax"] = fig.axes[0]
+        return monkeypatch_save(fig, *args, **kwargs)
+
+    plt.Figure.savefig = keep
+    try:
+        path = plot_alignment_curves({**runs, "RM": []}, tmp_path / "fig.png",
+                                     levels={"unaligned pair": 0.731, "aligned pair": 0.961}, title="cover")
+    finally:
+        plt.Figure.savefig = monkeypatch_save
+    ax = captured["ax"]
+    labels = [text.get_text() for text in ax.get_legend().get_texts()]
+    assert labels == ["Ours (eq. 4) (mean of 2 seeds)", "RS (eq. 5) (mean of 2 seeds)", "unaligned pair: 73.1%",
+                      "aligned pair: 96.1%"]
+    assert ax.get_title() == "cover" and "(%)" in ax.get_ylabel() and "env samples" in ax.get_xlabel()
+    assert path.exists() and max(ax.lines[0].get_ydata()) == pytest.approx(70.0)  # SR in %
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_alignment_curves({"RM": []}, tmp_path / "none.png")
