@@ -14,7 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from dscrl.deploy import DeployedMap, PolicyRuntime, scan_to_beams
 from dscrl.deploy.cli import export_main
-from dscrl.deploy.export import DeterministicPlanner, MeanActionController, load_pair, resolve_source
+from dscrl.deploy.export import DeterministicPlanner, load_pair, resolve_source
 
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")

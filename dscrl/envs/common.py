@@ -63,7 +63,7 @@ def as_input_tensor(value, name: str, shape: tuple[int, ...], dtype: torch.dtype
     if not isinstance(value, torch.Tensor):
         try:
             value = torch.as_tensor(value)
-        except (TypeError, ValueError, RuntimeError) as exc:
+        except (TypeError, ValueError, RuntimeError):
             raise TypeError(f"{name} must be numbers of shape {list(shape)}, got {value!r:.80}") from None
     if value.dtype != dtype:
         if value.dtype == torch.bool or value.is_complex() or not (value.is_floating_point() or value.dtype in _INTEGER_DTYPES):

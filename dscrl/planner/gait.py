@@ -46,7 +46,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded, Unbounded
+from torchrl.data import Bounded
 from torchrl.envs import Transform
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
