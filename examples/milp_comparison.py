@@ -66,18 +66,12 @@ BIG_M = 10.0  # metres: above any |a.y - b| in a 2.42 m arena (unit normals, off
 
 # ---------------------------------------------------------------------- the formula
 def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise convex hull of ``points [N, 2]`` (Andrew's monotone chain)."""
-    pts = sorted(map(tuple, np.asarray(points, dtype=np.float64)))
+    """Counter-clockwise convex hull of ``points [N, 2]`` (scipy's Qhull; 2-D vertices come in
+    counter-clockwise order)."""
+    from scipy.spatial import ConvexHull
 
-    def half(seq):
-        out = []
-        for p in seq:
-            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
-                out.pop()
-            out.append(p)
-        return out[:-1]
-
-    return np.array(half(pts) + half(reversed(pts)))
+    points = np.asarray(points, dtype=np.float64)
+    return points[ConvexHull(points).vertices]
 
 
 def obstacle_sides(obstacle, margin: float, octagon: int = 8) -> list[tuple[np.ndarray, float]]:
