@@ -102,6 +102,7 @@ def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
 
 
 def _eval_parser() -> argparse.ArgumentParser:
+    from dscrl.planner.deployment import ADDITIONS
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, flag
 
     parser = argparse.ArgumentParser(prog="dscrl eval", description="Evaluate a run's checkpoint: SR, TtR and "
@@ -137,6 +138,12 @@ def _eval_parser() -> argparse.ArgumentParser:
                         help="run: the run's own deployment options; paper: the plan as the planner gives it (no "
                         "clearance projection, candidates, refinement, replanning or collision monitor); full: all of "
                         "them (this project's Table I deployment). Single options given here apply on top")
+    parser.add_argument("--add", action="append", default=[], metavar="ADDITION",
+                        choices=tuple(ADDITIONS),
+                        help="switch on one of this project's deployment additions on top of --deployment (repeat "
+                        "for several): clearance (projection of subgoals away from obstacles), candidates (best of 8 "
+                        "plans), refine (200 steps on phi), replan (round tight passages), monitor (steering LiDAR "
+                        "collision monitor, TurtleBot3 only)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     parser.add_argument("--episodes-out", default=None, help="also write one CSV row per episode (success, "
                         "collision, robustness, steps, seconds), for comparing two evaluations episode by episode")
@@ -152,7 +159,7 @@ def _eval(argv):
 
     from dscrl.checkpoint import load_checkpoint, state_dict_from
     from dscrl.eval import EvalResult, episode_outcomes, format_table
-    from dscrl.planner.deployment import deployment_for
+    from dscrl.planner.deployment import ADDITIONS, WHEELED_ONLY, deployment_for
     from dscrl.recipes.build import evaluate_held_out, run_weights
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, ConfigError, check_option, config_from_checkpoint
 
@@ -189,6 +196,10 @@ def _eval(argv):
             raise SystemExit(f"dscrl eval --unaligned: {missing}") from None
     if args.deployment != "run":
         cfg = dataclasses.replace(cfg, **deployment_for(args.deployment, cfg.robot))
+    for addition in args.add:
+        if addition in WHEELED_ONLY and cfg.robot != "turtlebot3":
+            raise SystemExit(f"dscrl eval --add {addition}: the {cfg.robot} has no {addition} (a wheeled robot's)")
+        cfg = dataclasses.replace(cfg, **ADDITIONS[addition][0])
     for name in DEPLOYMENT_OPTIONS:
         value = getattr(args, name)
         if value is None:
@@ -222,7 +233,8 @@ def _eval(argv):
                       suptitle=f"{cfg.task} ({column}, {args.episodes} episodes, seed {args.seed})")
     robot = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[cfg.robot]
     source = f"shipped pair {args.pretrained}" if args.pretrained else f"{column} pair"
-    print(f"{source}, {args.deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")
+    deployment = " + ".join([args.deployment, *args.add])
+    print(f"{source}, {deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")
     print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}, robot=robot))
     return result
 

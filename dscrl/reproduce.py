@@ -94,6 +94,55 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
     return steps
 
 
+def ablation_steps(robot: str, tasks, table1_dir: Path, episodes: int = 1000, seed: int = 10_000) -> list[dict]:
+    """Table I's trained pairs (``table1_dir/<task>``) under the paper's deployment with each of this
+    project's additions switched on alone (``dscrl eval --deployment paper --add NAME``), beside
+    Table I's own paper and full evaluations (run first where missing)."""
+    from dscrl.planner.deployment import ADDITIONS, WHEELED_ONLY
+
+    additions = [a for a in ADDITIONS if robot == "turtlebot3" or a not in WHEELED_ONLY]
+    steps = []
+    for task in tasks:
+        run = table1_dir / task
+        if not (run / "results.json").exists():
+            raise FileNotFoundError(f"the ablation evaluates Table I's trained {task} pair: {run} has no finished run "
+                                    f"(dscrl reproduce table1 --robot {robot} first)")
+        for column in COLUMNS:
+            for deployment in ("paper", *(f"paper + {a}" for a in additions), "full"):
+                base, *added = deployment.split(" + ")
+                name = deployment.replace(" + ", "_")
+                result = run / f"eval_{column}_{name}.json"
+                argv = [str(run), "--episodes", str(episodes), "--seed", str(seed), "--deployment", base,
+                        "--json-out", str(result)] + [f"--add={a}" for a in added] + (
+                        ["--unaligned"] if column == "unaligned" else [])
+                steps.append({"name": f"eval {task} {column} {deployment}", "kind": "eval", "done": result,
+                              "argv": argv, "row": {"table": "ablation", "robot": robot, "deployment": deployment,
+                                                    "task": task, "column": column, "episodes": episodes,
+                                                    "seed": seed}})
+    return steps
+
+
+def ablation_markdown(rows: list[dict]) -> str:
+    """One table: per task, the paper's deployment, then each addition alone, then all of them."""
+    robot = rows[0]["robot"] if rows else "?"
+    out = [f"**{robot}: Table I's pairs under the paper's deployment, each addition alone, and all of them**", "",
+           "| task | deployment | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | episodes |",
+           "|---|---|---|---|---|---|---|"]
+    cells = {(r["task"], r["deployment"], r["column"]): r for r in rows}
+    for task, deployment in dict.fromkeys((r["task"], r["deployment"]) for r in rows):
+        u, a = cells.get((task, deployment, "unaligned")), cells.get((task, deployment, "aligned"))
+        label = "full (all additions)" if deployment == "full" else deployment
+        out.append(f"| {task} | {label} | {_cell(u, 'sr', True)} | {_cell(a, 'sr', True)} | {_cell(u, 'ttr_s', False)} | "
+                   f"{_cell(a, 'ttr_s', False)} | {(a or u)['episodes']} |")
+    return "\n".join(out) + "\n"
+
+
+def _cell(row, key, percent):
+    if row is None or row[key] != row[key]:
+        return "-"
+    return f"{100 * row[key]:.1f}%" if percent else f"{row[key]:.2f}"
+
+
 def run_steps(steps: list[dict]) -> None:
     """Runs the steps not yet done, in order; a train step with a checkpoint resumes."""
     from dscrl.cli import _eval, _train
@@ -137,14 +186,9 @@ def table1_markdown(rows: list[dict]) -> str:
         for task in dict.fromkeys(task for task, _ in cells):
             u, a = cells.get((task, "unaligned")), cells.get((task, "aligned"))
 
-            def fmt(row, key, percent):
-                if row is None or row[key] != row[key]:
-                    return "-"
-                return f"{100 * row[key]:.1f}%" if percent else f"{row[key]:.2f}"
-
             episodes = (a or u)["episodes"]
-            out.append(f"| {task} | {fmt(u, 'sr', True)} | {fmt(a, 'sr', True)} | {fmt(u, 'ttr_s', False)} | "
-                       f"{fmt(a, 'ttr_s', False)} | {episodes} |")
+            out.append(f"| {task} | {_cell(u, 'sr', True)} | {_cell(a, 'sr', True)} | {_cell(u, 'ttr_s', False)} | "
+                       f"{_cell(a, 'ttr_s', False)} | {episodes} |")
         out.append("")
     return "\n".join(out)
 
@@ -401,7 +445,9 @@ def reproduce_main(argv=None):
     parser = argparse.ArgumentParser(prog="dscrl reproduce", description="Run every step of a published table "
                                      "from its configs (skipping finished steps, resuming interrupted ones) and "
                                      "write the table as JSON rows and markdown.")
-    parser.add_argument("table", choices=("table1", "table3", "fig4"), help="the table or figure to reproduce")
+    parser.add_argument("table", choices=("table1", "ablation", "table3", "fig4"),
+                        help="the table or figure to reproduce (ablation: Table I's trained pairs under the paper's "
+                        "deployment with each addition alone)")
     parser.add_argument("--robot", choices=("turtlebot3", "doggo"), default="turtlebot3", help="the robot")
     parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
                         help="tasks (rows; default: all five for table1, cover and loop for table3 and fig4)")
@@ -410,7 +456,7 @@ def reproduce_main(argv=None):
                         "before it counts as not converged (the paper's 100 x 10^6)")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
                         "held-out evaluations (0: the config's iterations)")
-    parser.add_argument("--table1-dir", default=None, help="table3, fig4: the Table I run folder (default: "
+    parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "
                         "runs/table1/<robot>); fig4 aligns its unaligned pairs")
     parser.add_argument("--table1-json", default=None, help="table3, fig4: Table I's JSON rows the targets and "
                         "levels come from (default: <table1-dir>/table1_<robot>.json; absent: the paper's Table I)")
@@ -431,8 +477,8 @@ def reproduce_main(argv=None):
         parser.error(f"--max-samples must be > 0, got {args.max_samples}")
     if args.chunk_iterations < 0:
         parser.error(f"--chunk-iterations must be >= 0, got {args.chunk_iterations}")
-    args.tasks = args.tasks or list(TASK_NAMES if args.table == "table1" else PAPER_TASKS)
-    out = Path(args.out_dir or f"runs/{args.table}/{args.robot}")
+    args.tasks = args.tasks or list(TASK_NAMES if args.table in ("table1", "ablation") else PAPER_TASKS)
+    out = Path(args.out_dir or f"runs/{'table1' if args.table == 'ablation' else args.table}/{args.robot}")
     table1_dir = Path(args.table1_dir or f"runs/table1/{args.robot}")
     table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
     if args.table == "table1":
@@ -440,6 +486,11 @@ def reproduce_main(argv=None):
         run_steps(steps)
         rows = table1_rows(steps, _commit())
         markdown = table1_markdown(rows)
+    elif args.table == "ablation":
+        steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
+        run_steps(steps)
+        rows = table1_rows(steps, _commit())
+        markdown = ablation_markdown(rows)
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
         markdown = table3_markdown(rows)

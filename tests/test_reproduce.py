@@ -36,3 +36,41 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     monkeypatch.setattr("dscrl.cli._train", refuse)
     monkeypatch.setattr("dscrl.cli._eval", refuse)
     assert reproduce.reproduce_main(argv) == rows
+
+    # the ablation reuses the paper and full evaluations, and adds one per addition
+    monkeypatch.undo()
+    ablation = reproduce.reproduce_main(["ablation", "--tasks", "sequence", "--table1-dir", str(tmp_path),
+                                         "--out-dir", str(tmp_path / "ablation"), "--episodes", "4"])
+    deployments = ["paper", "paper + clearance", "paper + candidates", "paper + refine", "paper + replan",
+                   "paper + monitor", "full"]
+    assert [r["deployment"] for r in ablation if r["column"] == "aligned"] == deployments
+    same = {(r["column"], r["deployment"]): r["sr"] for r in rows}
+    assert all(r["sr"] == same[(r["column"], r["deployment"])] for r in ablation if r["deployment"] in same)
+    table = (tmp_path / "ablation" / "ablation_turtlebot3.md").read_text()
+    seen = []
+
+    def capture(cfg, *args, **kwargs):  # what --add hands the evaluation
+        seen.append(cfg)
+        raise SystemExit(0)
+
+    monkeypatch.setattr("dscrl.recipes.build.evaluate_held_out", capture)
+    with pytest.raises(SystemExit):
+        from dscrl.cli import _eval
+
+        _eval([str(tmp_path / "sequence"), "--deployment", "paper", "--add", "refine"])
+    assert seen[0].plan_refine_steps == 200 and seen[0].plan_candidates == 1 and not seen[0].collision_monitor
+    assert table.count("| sequence |") == len(deployments) and "full (all additions)" in table
+
+
+def test_the_ablation_needs_table1s_runs(tmp_path):
+    with pytest.raises(FileNotFoundError, match="reproduce table1"):
+        reproduce.reproduce_main(["ablation", "--tasks", "loop", "--table1-dir", str(tmp_path)])
+
+
+def test_eval_add_switches_on_one_addition(tmp_path):
+    from dscrl.cli import _eval_parser
+
+    args = _eval_parser().parse_args(["run", "--deployment", "paper", "--add", "refine", "--add", "monitor"])
+    assert args.add == ["refine", "monitor"]
+    with pytest.raises(SystemExit):
+        _eval_parser().parse_args(["run", "--add", "teleport"])
