@@ -32,6 +32,7 @@ import torch
 from dscrl.checkpoint import CheckpointError, load_checkpoint, load_file, save_atomic, state_dict_from
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "data" / "pretrained"
+MAX_UNPACKED_BYTES = 256 * 2**20  # a pair unpacks to a few MB; more is not a pair file
 INDEX_NAME = "index.json"
 FORMAT = "dscrl-pair-1"
 SIZE_LIMIT_BYTES = 5_000_000  # every shipped weight file together (the package stays small)
@@ -152,10 +153,13 @@ def pack_pair(config: dict, unaligned: dict, aligned: dict, info: dict | None = 
 
 def unpack_pair(data: bytes, name: str = "pair") -> PretrainedPair:
     """A :class:`PretrainedPair` from :func:`pack_pair`'s bytes, loaded with ``weights_only=True``."""
+    decompressor = lzma.LZMADecompressor()
     try:
-        raw = lzma.decompress(data)
+        raw = decompressor.decompress(data, max_length=MAX_UNPACKED_BYTES)
     except lzma.LZMAError as bad:
         raise CheckpointError(f"pretrained pair {name} is not an LZMA-compressed pair file ({bad})") from None
+    if not decompressor.eof:  # a crafted file that would unpack without bound
+        raise CheckpointError(f"pretrained pair {name} unpacks to more than {MAX_UNPACKED_BYTES:,} bytes or is cut short")
     payload = load_file(io.BytesIO(raw), f"pretrained pair {name}")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"pretrained pair {name} is not a {FORMAT} file")

@@ -32,7 +32,7 @@ def test_codes_round_trip_within_half_a_step_per_row_and_tuned_weights_share_the
     assert small > 0.9
 
 
-def test_a_pair_file_that_is_not_one_is_named():
+def test_a_pair_file_that_is_not_one_is_named(monkeypatch):
     with pytest.raises(CheckpointError, match="not an LZMA"):
         unpack_pair(b"not a pair", "x/y")
 
@@ -44,6 +44,9 @@ def test_a_pair_file_that_is_not_one_is_named():
         unpack_pair(lzma.compress(pickle.dumps(Payload())), "x/y")
     with pytest.raises(CheckpointError, match="no pretrained pair 'nope/loop'"):
         load_pair("nope/loop")
+    monkeypatch.setattr("dscrl.pretrained.MAX_UNPACKED_BYTES", 1000)
+    with pytest.raises(CheckpointError, match="unpacks to more than"):  # a decompression bomb stops at the cap
+        unpack_pair(lzma.compress(bytes(1001)), "x/y")
 
 
 def test_publish_a_tiny_run_and_evaluate_it_shipped(tmp_path, capsys):

@@ -102,6 +102,17 @@ def phi_hinge_step(planner, optimizer, task, pool, embedding: torch.Tensor, map_
     return loss.detach(), rho.detach()
 
 
+def draw_random_starts(pool, batch: int, starts_per_map: int, clearance: float,
+                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(map_index [M], x0 [M * starts_per_map, 2])`` for :func:`phi_hinge_step`: ``M = max(1,
+    batch // starts_per_map)`` maps of ``pool`` drawn uniformly and ``starts_per_map`` free starts
+    on each with ``clearance`` metres to the nearest obstacle (map-major). Several starts share a
+    map so that its encoding is reused across them."""
+    maps = torch.randint(len(pool), (max(1, batch // starts_per_map),), generator=generator)
+    x0 = pool.sample_free_points(maps.repeat_interleave(starts_per_map), clearance, generator)
+    return maps, torch.as_tensor(x0, dtype=torch.float32)
+
+
 def draw_hard_starts(last_rho: torch.Tensor, margin: float, maps: int, starts_per_map: int,
                      generator: torch.Generator | None = None):
     """Hard examples to replay: ``maps`` maps drawn in proportion to their number of hard starts

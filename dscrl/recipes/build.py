@@ -144,6 +144,28 @@ def worker_env(cfg: Config, pool: MapPool, robots: int, seed: int, index: int):
     return make_env(cfg, pool, robots, seed=seed + 1000 * index)
 
 
+def make_follow_collector(cfg: Config, env, pool: MapPool, plans, actor, **options):
+    """The plan-then-follow collector of ``cfg.collector`` over the training robots: ``plans`` (a
+    planner, or :class:`~dscrl.collectors.RandomSubgoals`) gives the subgoals, ``actor`` follows
+    them; the rewards and budgets are ``cfg``'s. ``single`` collects in this process on ``env``;
+    the others start ``cfg.num_workers`` workers, each with its share of the robots on ``pool``."""
+    import functools
+
+    from dscrl.collectors import PlanFollowCollector, make_plan_follow_collector
+
+    options.update(frames_per_batch=cfg.frames_per_batch, subgoal_budget=cfg.subgoal_budget,
+                   collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
+                   proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range,
+                   step_penalty=cfg.step_penalty)
+    if cfg.collector == "single":
+        return PlanFollowCollector(env, plans, actor, **options)
+    env_fn = functools.partial(worker_env, cfg, pool, cfg.num_envs // cfg.num_workers, cfg.seed)
+    if cfg.collector == "ray" and cfg.ray_address:
+        options["ray_init_config"] = {"address": cfg.ray_address}
+    return make_plan_follow_collector(cfg.collector, env_fn, plans, actor, num_workers=cfg.num_workers,
+                                      map_pool=pool, **options)
+
+
 def run_weights(run_dir, cfg: Config, state: dict, unaligned: bool = False) -> tuple[dict, dict]:
     """``(planner, actor)`` state dicts of a run: its final checkpoint ``state``, or with
     ``unaligned`` the pair it started alignment from (``planner_phi.pt`` and its random-goal

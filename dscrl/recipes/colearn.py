@@ -19,27 +19,27 @@ Every pre-training step block, PPO batch and alignment iteration ends with an at
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import torch
 from tqdm.auto import tqdm
 
-from dscrl.checkpoint import load_file, random_states, set_random_states
-from dscrl.collectors import PlanFollowCollector, RandomSubgoals, make_plan_follow_collector
+from dscrl.checkpoint import load_file, set_random_states
+from dscrl.collectors import RandomSubgoals
 from dscrl.collectors.plan_follow import encode_pool_maps
-from dscrl.eval import run_episodes, success_flags, summarize
+from dscrl.eval import run_episodes, success_flags
 from dscrl.losses import planner_step
 from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
-from dscrl.planner.phi_training import phi_hinge_step
+from dscrl.planner.phi_training import draw_random_starts, phi_hinge_step
 from dscrl.plots import episode_panels, save_episodes
-from dscrl.recipes.build import (load_planner, make_controller, make_env, make_losses, make_planner,  # noqa: F401
-                                 phi_trained_planner, reward_h_scale, set_threads, worker_env)
+from dscrl.recipes.build import (evaluate_held_out, load_planner, make_controller, make_env,  # noqa: F401
+                                 make_follow_collector, make_losses, make_planner, phi_trained_planner,
+                                 reward_h_scale, set_threads)
 from dscrl.recipes.config import Config, config_from_checkpoint, parse_config, resolve_device, validate  # noqa: F401
-from dscrl.recipes.resume_state import collection_state, load_collection_state
+from dscrl.recipes.resume_state import load_collection_state
 from dscrl.recipes.run_folder import RunFolder
 from dscrl.tasks import make_task
 
@@ -78,13 +78,10 @@ def main(cfg: Config) -> dict:
 
     counters = {"iteration": 0, "frames": 0, "stage": "pretrain_planner", "pretrain_step": 0, "pretrain_frames": 0}
     results: dict = {}
+    modules = {"planner": planner, "actor": actor, "critic": critic, "planner_loss": planner_loss,
+               "planner_optim": planner_optim, "control_optim": control_optim}
     if saved is not None:
-        for module, key in ((planner, "planner"), (actor, "actor"), (critic, "critic"), (planner_loss, "planner_loss"),
-                            (planner_optim, "planner_optim"), (control_optim, "control_optim")):
-            module.load_state_dict(saved[key])
-        generator.set_state(saved["generator"])
-        set_random_states(saved["random_states"])
-        load_collection_state(saved["env"], env)  # the training robots' generators and state
+        run.restore_training(saved, modules, generator, env)
         counters.update(saved["counters"])
         results.update(saved["results"])
         if counters["stage"] == "done" and counters["iteration"] < cfg.iterations and cfg.mode != "unaligned":
@@ -94,12 +91,7 @@ def main(cfg: Config) -> dict:
     logger = run.logger()
 
     def checkpoint(collection=()):
-        run.save({"counters": counters, "results": results, "planner": planner.state_dict(),
-                  "actor": actor.state_dict(), "critic": critic.state_dict(),
-                  "planner_loss": planner_loss.state_dict(), "planner_optim": planner_optim.state_dict(),
-                  "control_optim": control_optim.state_dict(), "generator": generator.get_state(),
-                  "random_states": random_states(), "env": collection_state(env),
-                  "collection": collection_state(*collection) if collection else {}})
+        run.save_training(modules, counters, results, generator, env, collection)
 
     def resume_collection(*collection):  # the robots' in-flight state and the random states at the save
         if collection and saved is not None and saved.get("collection") and saved["counters"]["stage"] == counters["stage"]:
@@ -108,28 +100,17 @@ def main(cfg: Config) -> dict:
             generator.set_state(saved["generator"])
 
     def follow(plans, **options):  # the plan-then-follow collector of cfg.collector over the training robots
-        options.update(frames_per_batch=cfg.frames_per_batch, subgoal_budget=cfg.subgoal_budget,
-                       collision_penalty=cfg.collision_penalty, stuck_penalty=cfg.stuck_penalty,
-                       proximity_penalty=cfg.proximity_penalty, proximity_range=cfg.proximity_range,
-                       step_penalty=cfg.step_penalty)
-        if cfg.collector == "single":
-            return PlanFollowCollector(env, plans, actor, **options)
-        env_fn = functools.partial(worker_env, cfg, train_pool, cfg.num_envs // cfg.num_workers, cfg.seed)
-        if cfg.collector == "ray" and cfg.ray_address:
-            options["ray_init_config"] = {"address": cfg.ray_address}
-        return make_plan_follow_collector(cfg.collector, env_fn, plans, actor, num_workers=cfg.num_workers,
-                                          map_pool=train_pool, **options)
+        return make_follow_collector(cfg, env, train_pool, plans, actor, **options)
 
     exact = cfg.collector == "single"  # the robots' in-flight state is saved where it lives in this process
 
-    def evaluate_pair(label: str) -> dict:
-        eval_env = make_env(cfg, eval_pool, cfg.eval_episodes, seed=10_000 + cfg.seed)
-        records, paths = run_episodes(eval_env, deployed_planner(cfg, planner, task, cfg.seed), actor,
-                                      cfg.subgoal_budget, robustness_fn, trajectories=cfg.plot_episodes, progress=True,
-                                      sample_actions=cfg.control_actions == "sample", seed=10_000 + cfg.seed)
+    def evaluate_pair(label: str) -> dict:  # on the held-out maps, deployed as cfg says, with episode plots
+        result, records, paths, _, _ = evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(),
+                                                         cfg.eval_episodes, 10_000 + cfg.seed,
+                                                         trajectories=cfg.plot_episodes, pool=eval_pool)
         save_episodes(run.path / f"episodes_{label}.png", episode_panels(records, paths, task.regions,
                       cfg.plot_episodes), suptitle=f"{cfg.task}: {label} pair, first {cfg.plot_episodes} held-out maps")
-        return summarize(records, eval_env.control_period).as_dict()
+        return result.as_dict()
 
     # ---- stage 1: pre-training (the unaligned pair) --------------------------------------------
     pretrain = cfg.mode in ("two-stage", "unaligned")
@@ -141,13 +122,9 @@ def main(cfg: Config) -> dict:
         if phi_trained is not None:
             planner.load_state_dict(phi_trained)
         steps = 0 if phi_trained is not None else cfg.planner_pretrain_steps
-        starts_per_map = 8
         for step in tqdm(range(counters["pretrain_step"], steps), desc="planner on phi", initial=counters["pretrain_step"],
                          total=steps):
-            maps = torch.randint(len(train_pool), (max(1, cfg.planner_pretrain_batch // starts_per_map),),
-                                 generator=generator)
-            x0 = torch.as_tensor(train_pool.sample_free_points(maps.repeat_interleave(starts_per_map),
-                                                                task.robot_radius + 0.02, generator), dtype=torch.float32)
+            maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
             _, rho = phi_hinge_step(planner, planner_optim, task, train_pool, embeddings, maps, x0,
                                     cfg.temperature, cfg.phi_margin)
             if step % 50 == 0:

@@ -17,10 +17,12 @@ import json
 import shutil
 from pathlib import Path
 
+import torch
 from torchrl.record.loggers import get_logger
 
-from dscrl.checkpoint import CheckpointError, load_checkpoint, previous_path, save_atomic
+from dscrl.checkpoint import CheckpointError, load_checkpoint, previous_path, random_states, save_atomic, set_random_states
 from dscrl.recipes.config import Config, ConfigError, config_yaml, resume_differences
+from dscrl.recipes.resume_state import collection_state, load_collection_state
 
 # What a run writes: a folder holding any of these holds a run.
 RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "planner_phi.pt", "control_random_goals.pt", "results.json",
@@ -94,6 +96,25 @@ class RunFolder:
         """Write ``state`` as the run's checkpoint, atomically, with the rows each log holds now."""
         save_atomic({**state, "config": dataclasses.asdict(self.cfg), "log_rows": self._log_rows()},
                     self.checkpoint_path)
+
+    def save_training(self, modules: dict, counters: dict, results: dict, generator: torch.Generator, env,
+                      collection=()) -> None:
+        """Checkpoint a training run: every module's and optimiser's state dict (``modules``, by
+        name), the counters and results so far, the run's generator and every global random state,
+        the training robots' state (``env``) and the in-flight state of the ``collection`` objects
+        (collectors, envs) that live in this process (:mod:`dscrl.recipes.resume_state`)."""
+        self.save({"counters": counters, "results": results, **{k: m.state_dict() for k, m in modules.items()},
+                   "generator": generator.get_state(), "random_states": random_states(),
+                   "env": collection_state(env), "collection": collection_state(*collection) if collection else {}})
+
+    @staticmethod
+    def restore_training(saved: dict, modules: dict, generator: torch.Generator, env) -> None:
+        """The inverse of :meth:`save_training` for the modules, random states and training robots."""
+        for key, module in modules.items():
+            module.load_state_dict(saved[key])
+        generator.set_state(saved["generator"])
+        set_random_states(saved["random_states"])
+        load_collection_state(saved["env"], env)
 
     def save_weights(self, obj, name: str) -> Path:
         save_atomic(obj, self.path / name)
