@@ -67,14 +67,18 @@ def dscrl_steps(paths, names=("exact", "sound", "logsumexp", "agm", "dgmsr", "cu
     return steps
 
 
-def interleaved_rates(steps, rounds, batch):
+def interleaved_rates(steps, rounds, batch, settle=0.0):
     """Trajectories per second of each step: the best of ``rounds`` rounds, each round calling
     every step once in turn (after one warm-up call each), so that a slow or fast phase of a
-    shared machine hits all of them alike. Returns label -> (rate, output of the last call)."""
+    shared machine hits all of them alike. Each timed call starts ``settle`` seconds after the
+    previous one ends: the work a call leaves running in the background (JAX frees its buffers on
+    its own threads for about 0.2 s after a stljax step) then does not land in the next one's
+    time. Returns label -> (rate, output of the last call)."""
     outputs = {label: step() for label, step in steps.items()}
     best = {label: math.inf for label in steps}
     for _ in range(rounds):
         for label, step in steps.items():
+            time.sleep(settle)
             start = time.perf_counter()
             outputs[label] = step()
             best[label] = min(best[label], time.perf_counter() - start)
@@ -220,6 +224,8 @@ def main():
     parser.add_argument("--batch", type=int, default=1024, help="paths per batch (up to 65,536 on a GPU)")
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=8, help="interleaved timing rounds")
+    parser.add_argument("--settle", type=float, default=0.5,
+                        help="seconds of pause before each timed call (see interleaved_rates)")
     parser.add_argument("--rtamt-paths", type=int, default=64, help="paths rtamt evaluates (it is slow)")
     parser.add_argument("--threads", type=int, default=None, help="torch (and XLA) threads; default torch's")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (peers run on the CPU only)")
@@ -248,8 +254,9 @@ def main():
                 missing.append(label)
             else:
                 steps.update(peer)
-    print(f"timing: best of {args.repeats} interleaved rounds (every implementation once per round)")
-    rates = interleaved_rates(steps, args.repeats, args.batch)
+    print(f"timing: best of {args.repeats} interleaved rounds (every implementation once per round, "
+          f"each call {args.settle} s after the previous one)")
+    rates = interleaved_rates(steps, args.repeats, args.batch, args.settle)
     ours = {label.split(" ", 1)[1]: value for label, value in rates.items() if label.startswith("dscrl ")}
     for label, (rate, _) in rates.items():
         print(f"{label:<20} {rate:12.0f} trajectories/s")

@@ -94,3 +94,22 @@ def test_values_do_not_depend_on_whether_a_gradient_is_asked_for():
         plain = phi.trace(path, predicates=PREDICATES)
     assert torch.equal(phi.trace(path.clone().requires_grad_(True), predicates=PREDICATES).detach(), plain)
     assert torch.equal(phi.trace(path.float(), predicates=PREDICATES), phi.trace(path.float().contiguous(), predicates=PREDICATES))
+
+
+def test_windows_over_a_circle_select_on_its_key_with_the_same_bits():
+    # Exact windows over a circle take their max / min over the squared distance
+    # (Predicate.monotone_key) and map only the outputs; the numbers must be those of windows
+    # over the values, with held states (ties) and infinite states too.
+    g = torch.Generator().manual_seed(3)
+    path = torch.rand(6, 40, 2, generator=g) * 2 - 1
+    path[:, 10:20] = path[:, 10:11]
+    path[0, 5, 0] = float("inf")
+    circle = PREDICATES["A"]
+    key, value_of = circle.monotone_key(path)
+    assert torch.equal(value_of(key), circle(path))
+    phi = (Eventually("A", 0, 7) & Always(Not(Atom("A")), 2, 30)) | Eventually("A") | Always(Not(Atom("A")), 0, 3)
+    for need in (0, 39):
+        fast = phi.trace(path, predicates=PREDICATES) if need else phi.robustness(path, predicates=PREDICATES)
+        slow = autograd_reference(phi, path, need)
+        assert torch.equal(fast, slow if need else slow[:, 0])
+    assert circle.monotone_key(path.clone().requires_grad_(True)) is None  # autograd: no key

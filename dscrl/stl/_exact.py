@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 
 from dscrl.stl._until import until_sources, window_sources
 
@@ -55,7 +56,7 @@ def _first(match: torch.Tensor, dim: int) -> torch.Tensor:
     return match.max(dim).indices
 
 
-def exact_selection(node, predicate_trace, path, need, evaluate, semantics, predicates=None):
+def exact_selection(node, predicate_trace, path, need, evaluate, semantics, predicates=None, predicate_key=None):
     """Exact robustness trace ``[B, need + 1]`` of the NNF ``node``, differentiable in ``path``.
 
     ``evaluate`` is :func:`dscrl.stl.formula._evaluate` (passed in to avoid an import cycle).
@@ -63,25 +64,41 @@ def exact_selection(node, predicate_trace, path, need, evaluate, semantics, pred
     ``t`` of row ``b`` reads only ``path[b, t]``: ``Predicate.pointwise``), predicates are evaluated
     without autograd, and after the selection only the deciding samples are evaluated again with
     autograd, on a path of one state per output (row ``b`` kept, so per-row maps still apply): the
-    backward pass then touches ``B (need + 1)`` states instead of every predicate at every step.
+    backward pass then touches ``B (need + 1)`` states instead of every predicate at every step;
+    and ``predicate_key`` (name -> :meth:`~dscrl.stl.predicates.Predicate.monotone_key` or
+    ``None``), if given, lets windows over a predicate select on its cheaper key.
     """
     batch, steps = path.shape[0], path.shape[1]
     horizon = steps - 1
-    names: list[str] = []
-    traces: list[torch.Tensor] = []
+    names: list[str] = []  # every predicate evaluated, in order of first use (by trace or by key)
+    traces: dict[str, torch.Tensor] = {}
+    keys: dict[str, tuple | None] = {}
     grad_mode = torch.is_grad_enabled()
     pointwise = predicates is not None and all(
         getattr(predicates[name], "pointwise", False) for name in _names(node))
 
     def leaf_trace(name):
-        if name not in names:
-            with torch.set_grad_enabled(grad_mode and not pointwise):  # predicates keep their graph
-                traces.append(predicate_trace(name))
-            names.append(name)
-        return traces[names.index(name)].detach()
+        if name not in traces:
+            keyed = keys.get(name)
+            if keyed is not None:  # already keyed: its values from the key, bit for bit
+                traces[name] = keyed[1](keyed[0])
+            else:
+                with torch.set_grad_enabled(grad_mode and not pointwise):  # predicates keep their graph
+                    traces[name] = predicate_trace(name)
+            if name not in names:
+                names.append(name)
+        return traces[name].detach()
+
+    def leaf_key(name):  # only without autograd (pointwise predicates), see _pointwise_selection
+        if name not in keys:
+            keys[name] = None if name in traces else predicate_key(name)
+            if name not in names:
+                names.append(name)
+        return keys[name]
 
     if pointwise:
-        return _pointwise_selection(node, leaf_trace, names, predicates, path, need, evaluate, semantics)
+        return _pointwise_selection(node, leaf_trace, leaf_key if predicate_key else None, names, predicates,
+                                    path, need, evaluate, semantics)
 
     if need > 0 and batch * (need + 1) * _widest_window(node, horizon) > _MAX_BACKTRACK:
         # A full trace of a formula with long windows: backtracking every step would gather
@@ -90,15 +107,10 @@ def exact_selection(node, predicate_trace, path, need, evaluate, semantics, pred
     record: dict[int, torch.Tensor] = {}
     with torch.no_grad():
         root = evaluate(node, semantics, leaf_trace, need, horizon, record)
-        if not grad_mode or not any(t.requires_grad for t in traces):
+        if not grad_mode or not any(t.requires_grad for t in traces.values()):
             return root
-        device = path.device
-        sources = torch.empty(batch * (need + 1), dtype=torch.long, device=device)
-        b = torch.arange(batch, device=device).repeat_interleave(need + 1)
-        t = torch.arange(need + 1, device=device).repeat(batch)
-        _backtrack(node, record, b, t, torch.arange(batch * (need + 1), device=device), sources,
-                   names, batch, steps)
-    stacked = torch.stack([v for trace in traces for v in (trace, -trace)])
+        sources = _sources(node, record, names, batch, steps, need, path.device)
+    stacked = torch.stack([v for name in names for v in (traces[name], -traces[name])])
     return stacked.flatten()[sources].view(batch, need + 1)
 
 
@@ -115,39 +127,114 @@ def _names(node) -> set[str]:
     return _names(node[4]) | _names(node[5])
 
 
-def _pointwise_selection(node, leaf_trace, names, predicates, path, need, evaluate, semantics):
+def _pointwise_selection(node, leaf_trace, leaf_key, names, predicates, path, need, evaluate, semantics):
     batch, steps = path.shape[0], path.shape[1]
     horizon = steps - 1
-    record: dict[int, torch.Tensor] = {}
+    record: dict = {}
     with torch.no_grad():
-        root = evaluate(node, semantics, leaf_trace, need, horizon, record)
+        root = evaluate(node, semantics, leaf_trace, need, horizon, record, leaf_key)
     if not torch.is_grad_enabled():
         return root
     probe = path[:, :1]
     if not path.requires_grad and not any(predicates[n](probe).requires_grad for n in names):
         return root  # nothing to differentiate (e.g. a detached path with fixed predicates)
-    device = path.device
     with torch.no_grad():
-        sources = torch.empty(batch * (need + 1), dtype=torch.long, device=device)
-        b = torch.arange(batch, device=device).repeat_interleave(need + 1)
-        t = torch.arange(need + 1, device=device).repeat(batch)
-        _backtrack(node, record, b, t, torch.arange(batch * (need + 1), device=device), sources,
-                   names, batch, steps)
-        which, rest = sources // (batch * steps), sources % (batch * steps)
-        step = rest % steps  # the row of every output is its own: rest // steps == b
-        negated = (which % 2).bool()
+        sources = _sources(node, record, names, batch, steps, need, path.device)
+        which, rest = sources // (batch * steps), sources % (batch * steps)  # rest = b (T+1) + step
+        sign = 1.0 - 2.0 * (which % 2).to(path.dtype)  # -1 for a negated predicate
         which = which // 2
-    states = path[b, step].view(batch, need + 1, path.shape[-1])  # one state per output, rows kept
-    values = None
-    for j, name in enumerate(names):
-        chosen = which == j
-        if not bool(chosen.any()):
-            continue
-        value = predicates[name](states).reshape(-1)
-        values = value if values is None else torch.where(chosen, value, values)
-    values = torch.where(negated, -values, values).view(batch, need + 1)
+        used = torch.bincount(which, minlength=len(names)).tolist()
+    # One state per output, rows kept (the row of every output is its own: rest // steps == b).
+    states = path.reshape(batch * steps, path.shape[-1]).index_select(0, rest).view(batch, need + 1, -1)
+    evaluated = [j for j in range(len(names)) if used[j]]
+    if len(evaluated) == 1:
+        values = predicates[names[evaluated[0]]](states).reshape(-1)
+    else:  # every output picks its own predicate's value: one gather across the stacked values
+        column = torch.tensor([evaluated.index(j) if used[j] else 0 for j in range(len(names))],
+                              device=which.device)  # predicate -> its row of stacked
+        stacked = torch.stack([predicates[names[j]](states).reshape(-1) for j in evaluated])
+        values = stacked.gather(0, column[which][None]).squeeze(0)
+    values = (values * sign).view(batch, need + 1)  # x * -1 is -x exactly
     # Same numbers as the no-grad evaluation, bit for bit; the gradient of the deciding samples.
     return root + (values - values.detach())
+
+
+def _sources(node, record, names, batch, steps, need, device):
+    """Code of the predicate sample every output ``(b, t)``, ``t <= need``, was copied from:
+    ``((2 j + negated) B + b) (T + 1) + step`` for predicate ``names[j]`` (row-major over ``b, t``)."""
+    sources = torch.empty(batch * (need + 1), dtype=torch.long, device=device)
+    if need == 0:  # robustness: every query is at step 0, which the root steps can keep as one int
+        _backtrack_at(node, record, None, 0, None, sources, names, batch, steps)
+        return sources
+    b = torch.arange(batch, device=device).repeat_interleave(need + 1)
+    t = torch.arange(need + 1, device=device).repeat(batch)
+    _backtrack(node, record, b, t, torch.arange(batch * (need + 1), device=device), sources,
+               names, batch, steps)
+    return sources
+
+
+def _backtrack_at(node, record, rows, t, pos, sources, names, batch, steps):
+    """:func:`_backtrack` for queries that all ask the same step ``t`` (a Python int) of rows
+    ``rows`` (``None``: every row, in order) at output positions ``pos`` (``None``: = rows).
+    The nodes above the first window are asked at one step: their look-ups are column slices,
+    and a window's deciding step is a first match along a row slice, without index tensors."""
+    kind = node[0]
+    if kind == "pred":
+        j = names.index(node[1])
+        base = (2 * j + int(node[2])) * batch * steps + t
+        if rows is None:
+            torch.arange(base, base + batch * steps, steps, device=sources.device, out=sources)
+        else:
+            sources[pos] = base + rows * steps
+        return
+    if kind == "next":
+        child = node[1]
+        _backtrack_at(child, record, rows, min(t + 1, record[id(child)].shape[-1] - 1), pos, sources,
+                      names, batch, steps)
+        return
+    if kind not in ("comb", "win"):  # until: the general look-ups
+        all_rows = torch.arange(batch, device=sources.device) if rows is None else rows
+        _backtrack(node, record, all_rows, torch.full_like(all_rows, t), all_rows if pos is None else pos,
+                   sources, names, batch, steps)
+        return
+    value = _node_trace(node, record)[0][:, t]
+    if rows is not None:
+        value = value[rows]
+    if kind == "comb":
+        children = node[2]
+        candidates = torch.stack([record[id(c)][:, t] for c in children])
+        if rows is not None:
+            candidates = candidates[:, rows]
+        choice = _first(candidates == value, 0)
+        for i, child in enumerate(children):
+            chosen = (choice == i).nonzero(as_tuple=True)[0]
+            if chosen.numel() == 0:
+                continue
+            child_rows = chosen if rows is None else rows[chosen]
+            _backtrack_at(child, record, child_rows, t, child_rows if pos is None else pos[chosen], sources,
+                          names, batch, steps)
+        return
+    _, _, a, upper, child = node
+    trace = record[id(child)]
+    last = trace.shape[-1] - 1
+    start = min(t + a, last)
+    end = last if upper is None else max(min(t + upper, last), start)
+    window = trace[:, start:end + 1]
+    if rows is not None:
+        window = window[rows]
+    step = _first(window == value[:, None], 1) + start
+    all_rows = torch.arange(batch, device=sources.device) if rows is None else rows
+    _backtrack(child, record, all_rows, step, all_rows if pos is None else pos, sources, names, batch, steps)
+
+
+def _node_trace(node, record):
+    """The trace a parent's look-ups of ``node`` are matched against, and the op of a window:
+    for a window taken over a predicate's key (formula._keyed_window), the window of keys and
+    its op over keys (the predicate node's record is then the key trace)."""
+    keyed = record.get(("key", id(node)))
+    if keyed is not None:
+        return keyed
+    return record[id(node)], node[1] if node[0] == "win" else None
 
 
 def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
@@ -159,7 +246,8 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
         j = names.index(node[1])
         sources[pos] = ((2 * j + int(node[2])) * batch + b) * steps + t
         return
-    value = record[id(node)][b, t]
+    node_trace, window_op = _node_trace(node, record)
+    value = node_trace[b, t]
     if kind == "comb":
         children = node[2]
         candidates = torch.stack([record[id(c)][b, t] for c in children])
@@ -176,7 +264,8 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
     if kind == "win" and (node[3] is None or node[3] >= record[id(node[4])].shape[-1] - 1):
         # Every window [t + a, end] reaches the end of the child's trace: the deciding step of
         # each is a suffix arg-max (arg-min), one reversed cumulative scan for all queries.
-        _, op, a, _, child = node
+        _, _, a, _, child = node
+        op = window_op
         trace = record[id(child)]
         last = trace.shape[-1] - 1
         scan = torch.cummax if op == "max" else torch.cummin
@@ -185,7 +274,8 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
         _backtrack(child, record, b, suffix[b, last - start], pos, sources, names, batch, steps)
         return
     if kind == "win":
-        _, op, a, upper, child = node
+        _, _, a, upper, child = node
+        op = window_op
         trace = record[id(child)]
         last = trace.shape[-1] - 1
         if _by_scan(t.numel(), min(upper - a + 1, last + 1), trace):
@@ -193,13 +283,15 @@ def _backtrack(node, record, b, t, pos, sources, names, batch, steps):
             step = window_sources(trace, a, upper, op)[b, t]
             _backtrack(child, record, b, step, pos, sources, names, batch, steps)
             return
-        start = (t + a).clamp(max=last)
-        end = torch.full_like(t, last) if upper is None else (t + upper).clamp(max=last)
         width = (last + 1) if upper is None else min(upper - a + 1, last + 1)
-        index = torch.minimum(start[:, None] + torch.arange(width, device=t.device), end[:, None])
-        hit = _first(trace[b[:, None], index] == value[:, None], 1)
-        step = index.gather(1, hit[:, None]).squeeze(1)
-        _backtrack(child, record, b, step, pos, sources, names, batch, steps)
+        # Every window as a row of one strided view, past the end padded with the value the op
+        # ignores: the first match is a real sample (the window's op is attained at one).
+        cut = max(0, min(node_trace.shape[-1] - 1 + a, last) + width - 1 - last)
+        if cut:
+            trace = F.pad(trace, (0, cut), value=-math.inf if op == "max" else math.inf)
+        start = (t + a).clamp(max=last)
+        hit = _first(trace.unfold(-1, width, 1)[b, start] == value[:, None], 1)
+        _backtrack(child, record, b, start + hit, pos, sources, names, batch, steps)
         return
     if kind == "until":
         _, release, a, upper, left, right = node

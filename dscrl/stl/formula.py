@@ -113,7 +113,7 @@ def _as_formula(value) -> Formula:
 class Formula:
     """Base of the STL formula tree. Immutable; equality and hash are structural."""
 
-    __slots__ = ("_hash", "_nnf_cache", "_depth")
+    __slots__ = ("_hash", "_nnf_cache", "_depth", "_names_cache")
     children: tuple = ()
 
     @property
@@ -310,6 +310,10 @@ class Formula:
                 traces[name] = table[name](_states(path, layout) if columnwise else path)
             return traces[name]
 
+        def predicate_key(name):  # Predicate.monotone_key on the same layout, or None
+            key = getattr(table[name], "monotone_key", None)
+            return None if key is None else key(_states(path, layout) if columnwise else path)
+
         node = self._nnf()
         horizon = path.shape[1] - 1
         if node[0] == "const":
@@ -319,15 +323,25 @@ class Formula:
         if chosen.exact:
             from dscrl.stl._exact import exact_selection
 
-            return exact_selection(node, predicate_trace, path, need, _evaluate, chosen, table)
+            return exact_selection(node, predicate_trace, path, need, _evaluate, chosen, table, predicate_key)
         return chosen.readout(_evaluate(node, chosen, predicate_trace, need, horizon))
 
+    def _bound_and_atoms(self):
+        # Both are fixed by the (immutable) tree: walked once, not on every evaluation.
+        try:
+            return self._names_cache
+        except AttributeError:
+            names = (self.bound_predicates(), frozenset(self.atoms()))
+            object.__setattr__(self, "_names_cache", names)
+            return names
+
     def _predicate_table(self, predicates):
-        table = dict(self.bound_predicates())
+        bound, atoms = self._bound_and_atoms()
+        table = dict(bound)
         if predicates is not None:
             _check_predicates(predicates)
             table.update(predicates)
-        missing = sorted(self.atoms() - set(table))
+        missing = sorted(atoms - set(table))
         if missing:
             known = sorted(table)
             raise UnboundPredicateError(
@@ -722,22 +736,59 @@ def _to_nnf(node: Formula, negated: bool):
 
 
 def _evaluate(node, sem: Semantics, predicate_trace, need: int, horizon: int,
-              record: dict | None = None) -> torch.Tensor:
+              record: dict | None = None, keys=None) -> torch.Tensor:
     """Trace of an NNF node on steps ``0..need`` (``[B, need + 1]``).
 
     Only the steps a parent reads are computed: ``robustness`` asks the root for step 0 alone,
     a window ``[a, b]`` asks its child for ``need + b`` steps. A child trace cut short this way
     is never read past its end (every window it serves ends before it), so the end-of-path
     rules apply only to traces that reach the real final step ``horizon``. ``record``, if given,
-    receives every node's trace by ``id(node)`` (exact backtracking reads them).
+    receives every node's trace by ``id(node)`` (exact backtracking reads them). ``keys``
+    (exact semantics only), if given, maps a predicate name to its
+    :meth:`~dscrl.stl.predicates.Predicate.monotone_key` or ``None``: a window over a keyed
+    predicate is then taken over the key (see :func:`_keyed_window`).
     """
-    out = _evaluate_node(node, sem, predicate_trace, need, horizon, record)
+    out = _evaluate_node(node, sem, predicate_trace, need, horizon, record, keys)
     if record is not None:
         record[id(node)] = out
     return out
 
 
-def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
+_OTHER_OP = {"max": "min", "min": "max"}
+
+
+def _window_of(sem, child, op, a, b, need):
+    """``op`` over the window ``[t+a, t+b]`` of ``child`` for ``t = 0..need``."""
+    if need == 0:  # one window: a plain reduction (the final step alone if it starts past T)
+        if a >= child.shape[-1]:
+            last = child[..., -1:]
+            return sem.temporal_reduce(last, op).unsqueeze(-1) if sem.mean_based else last
+        return sem.temporal_reduce(child[..., a:None if b is None else b + 1], op).unsqueeze(-1)
+    return sem.window(child, a, b, op, out_len=need + 1)
+
+
+def _keyed_window(node, sem, keyed, need, child_need, record):
+    """An exact window over a predicate whose value is ``value_of(key)``, non-increasing in the
+    key: ``max_t value_of(k_t) = value_of(min_t k_t)`` (and min alike), the same number bit for
+    bit since ``value_of`` is monotone in floating point too. The window is then taken over
+    the cheaper key, and ``value_of`` applied to its ``need + 1`` outputs only (a circle's square
+    root on a few steps instead of every step). A negated predicate ``-value_of(k)`` flips the
+    op back. ``record`` gets the key trace for the predicate node and ``(key window, op over
+    keys)`` under ``("key", id(node))`` (exact backtracking matches keys)."""
+    _, op, a, b, child_node = node
+    key, value_of = keyed
+    if key.shape[-1] > child_need + 1:
+        key = key[..., :child_need + 1]
+    key_op = op if child_node[2] else _OTHER_OP[op]
+    out_key = _window_of(sem, key, key_op, a, b, need)
+    if record is not None:
+        record[id(child_node)] = key
+        record[("key", id(node))] = (out_key, key_op)
+    value = value_of(out_key)
+    return -value if child_node[2] else value
+
+
+def _evaluate_node(node, sem, predicate_trace, need, horizon, record, keys=None):
     kind = node[0]
     if kind == "pred":
         trace = predicate_trace(node[1])
@@ -746,9 +797,10 @@ def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
         trace = -trace if node[2] else trace
         return sem.leaf(trace) if sem.mean_based else trace
     if kind == "comb":
-        return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon, record) for c in node[2]], node[1])
+        return sem.combine([_evaluate(c, sem, predicate_trace, need, horizon, record, keys) for c in node[2]],
+                           node[1])
     if kind == "next":
-        child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon, record)
+        child = _evaluate(node[1], sem, predicate_trace, min(need + 1, horizon), horizon, record, keys)
         if sem.mean_based:
             from dscrl.stl._means import shift
 
@@ -757,17 +809,16 @@ def _evaluate_node(node, sem, predicate_trace, need, horizon, record):
     if kind == "win":
         _, op, a, b, child_node = node
         child_need = horizon if b is None else min(need + b, horizon)
-        child = _evaluate(child_node, sem, predicate_trace, child_need, horizon, record)
-        if need == 0:  # one window: a plain reduction (the final step alone if it starts past T)
-            if a >= child.shape[-1]:
-                last = child[..., -1:]
-                return sem.temporal_reduce(last, op).unsqueeze(-1) if sem.mean_based else last
-            return sem.temporal_reduce(child[..., a:None if b is None else b + 1], op).unsqueeze(-1)
-        return sem.window(child, a, b, op, out_len=need + 1)
+        if keys is not None and child_node[0] == "pred":
+            keyed = keys(child_node[1])
+            if keyed is not None:
+                return _keyed_window(node, sem, keyed, need, child_need, record)
+        child = _evaluate(child_node, sem, predicate_trace, child_need, horizon, record, keys)
+        return _window_of(sem, child, op, a, b, need)
     if kind == "until":
         _, release, a, b, left, right = node
         child_need = horizon if b is None else min(need + b, horizon)
-        return sem.until(_evaluate(left, sem, predicate_trace, child_need, horizon, record),
-                         _evaluate(right, sem, predicate_trace, child_need, horizon, record),
+        return sem.until(_evaluate(left, sem, predicate_trace, child_need, horizon, record, keys),
+                         _evaluate(right, sem, predicate_trace, child_need, horizon, record, keys),
                          a, b, release=release, out_len=need + 1)
     raise AssertionError(f"constant {node!r} below the root")  # folded away by _to_nnf

@@ -69,15 +69,26 @@ class _PlanarDistance(torch.autograd.Function):
         distance = torch.sqrt(dx * dx + dy * dy)
         ctx.save_for_backward(dx, dy, distance)
         ctx.shape, ctx.dims = path.shape, (i, j)
+        ctx.columnwise = path.movedim(-1, 0).is_contiguous()  # the layout of formula._states
         return distance
 
     @staticmethod
     def backward(ctx, grad):
         dx, dy, distance = ctx.saved_tensors
         scale = torch.nan_to_num(grad / distance, nan=0.0, posinf=0.0, neginf=0.0)
-        out = grad.new_zeros(ctx.shape)
-        out[..., ctx.dims[0]] = scale * dx
-        out[..., ctx.dims[1]] = scale * dy
+        i, j = ctx.dims
+        # Laid out like the path: with the per-dimension layout of dscrl.stl.formula._states each
+        # column is then written contiguously, in place, and the sum of several predicates'
+        # gradients adds tensors of one layout.
+        shape = ctx.shape
+        if ctx.columnwise:
+            out = grad.new_empty((shape[-1], *shape[:-1])).movedim(0, -1)
+        else:
+            out = grad.new_empty(shape)
+        if shape[-1] != 2:
+            out.zero_()
+        torch.mul(scale, dx, out=out[..., i])
+        torch.mul(scale, dy, out=out[..., j])
         return out, None, None, None, None
 
 
@@ -111,7 +122,7 @@ class Predicate:
     def evaluate(self, path: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def __call__(self, path: torch.Tensor) -> torch.Tensor:
+    def _check_path(self, path: torch.Tensor) -> None:
         if not isinstance(path, torch.Tensor) or path.dim() != 3:
             shape = tuple(path.shape) if isinstance(path, torch.Tensor) else type(path).__name__
             raise ValueError(f"{self!r}: path must be a tensor [B, T+1, d], got {shape}")
@@ -120,6 +131,17 @@ class Predicate:
             raise ValueError(
                 f"{self!r} reads state dims {self.dims} but the path has only d={path.shape[-1]}"
             )
+
+    def monotone_key(self, path: torch.Tensor):
+        """``None``, or ``(key, value_of)``: a trace ``key [B, T+1]`` and an elementwise map with
+        ``value_of(key)`` equal to ``self(path)`` bit for bit and non-increasing in the key (in
+        floating point). Exact robustness then takes a window's max / min over the key (the min
+        / max of keys) and maps only the window's outputs, which is cheaper when ``value_of``
+        is the costly part (a circle's square root). Asked for without autograd only."""
+        return None
+
+    def __call__(self, path: torch.Tensor) -> torch.Tensor:
+        self._check_path(path)
         out = self.evaluate(path)
         if out.shape != path.shape[:2]:
             raise ValueError(
@@ -190,6 +212,17 @@ class CirclePredicate(Predicate):
     @property
     def columnwise(self):
         return len(self.dims) == 2
+
+    def monotone_key(self, path):
+        """The squared distance to the centre, and ``radius - sqrt(key)``."""
+        if len(self.dims) != 2 or (path.requires_grad and torch.is_grad_enabled()):
+            return None
+        self._check_path(path)
+        cx, cy = self.center.tolist()
+        dx, dy = path[..., self.dims[0]] - cx, path[..., self.dims[1]] - cy
+        radius = self.radius
+        # The operations of evaluate's no-autograd branch, split at the square root.
+        return dx.mul_(dx).add_(dy.mul_(dy)), lambda key: key.sqrt().neg_().add_(radius)
 
     def evaluate(self, path):
         if len(self.dims) == 2:

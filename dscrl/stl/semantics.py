@@ -237,20 +237,27 @@ class Semantics:
             pad = -math.inf if op == "max" else math.inf
             pick = torch.maximum if op == "max" else torch.minimum
             if width <= _DOUBLING_WIDTH:
-                padded = F.pad(x, (0, max(0, out_len + width - 1 - length)), value=pad)
-                return _doubling(padded, width, out_len, pick)
+                return _doubling(_pad_end(x, out_len + width - 1 - length, pad), width, out_len, pick)
             blocks, padded_length = _blocks(length, width)
             scan = torch.cummax if op == "max" else torch.cummin
             padded = F.pad(x, (0, padded_length - length), value=pad).unflatten(-1, (blocks, width))
             prefix = scan(padded, -1).values.flatten(-2)
             suffix = scan(padded.flip(-1), -1).values.flip(-1).flatten(-2)
             return pick(suffix[..., :out_len], prefix[..., width - 1:width - 1 + out_len])
-        if _has_infinity(x):
+        extremes = None
+        if self.name == "sound" and op == "max" and x.shape[-1]:
+            # The rows' extremes serve the infinity check, the shift and the spread test at once.
+            with torch.no_grad():
+                extremes = x.detach().amin(-1, keepdim=True), x.detach().amax(-1, keepdim=True)
+            infinite = _extremes_infinite(*extremes, x)
+        else:
+            infinite = _has_infinity(x)
+        if infinite:
             return _infinities_exactly(x, op, self.temperature,
                                        lambda v: _EXACT.sliding(v, width, op, out_len),
                                        lambda v: self.sliding(v, width, op, out_len))
         if self.name == "sound" and op == "max":
-            return _slide_weighted_mean(x, self.temperature, width, out_len)
+            return _slide_weighted_mean(x, self.temperature, width, out_len, extremes)
         sign = 1.0 if op == "max" else -1.0
         return _slide_logsumexp(x * (sign * self.temperature), width, out_len) * (sign / self.temperature)
 
@@ -340,7 +347,28 @@ def _until_by_gather(length, a, b, out_len) -> bool:
 
 
 def _has_infinity(x: torch.Tensor) -> bool:
+    # The largest magnitude is finite for most traces, and a float reduction is several times
+    # cheaper than isinf + any over a bool tensor; a NaN hides it, then the elementwise check.
+    if x.numel() == 0:
+        return False
+    top = x.detach().abs().amax().item()
+    if not math.isnan(top):
+        return top == math.inf
     return bool(torch.isinf(x.detach()).any())
+
+
+def _extremes_infinite(low: torch.Tensor, high: torch.Tensor, x: torch.Tensor) -> bool:
+    """:func:`_has_infinity` of ``x`` from its rows' minima ``low`` and maxima ``high``."""
+    top = torch.maximum(high.amax(), -low.amin()).item()
+    if not math.isnan(top):
+        return top == math.inf
+    return bool(torch.isinf(x.detach()).any())
+
+
+def _pad_end(x: torch.Tensor, count: int, value: float) -> torch.Tensor:
+    """``x`` with ``count`` entries of ``value`` appended along the last dim (``x`` itself, not
+    a copy, when ``count <= 0``)."""
+    return F.pad(x, (0, count), value=value) if count > 0 else x
 
 
 def _infinities_exactly(x, op, temperature, exact, smooth):
@@ -488,8 +516,7 @@ def _window_sums(weights: torch.Tensor, width: int, out_len: int) -> torch.Tenso
     """``sum(weights[s .. s + width - 1])`` for ``s < out_len``, windows cut at the end (no autograd)."""
     length = weights.shape[-1]
     if width <= _DOUBLING_WIDTH:
-        padded = F.pad(weights, (0, max(0, out_len + width - 1 - length)))
-        return _doubling(padded, width, out_len, torch.add)
+        return _doubling(_pad_end(weights, out_len + width - 1 - length, 0.0), width, out_len, torch.add)
     # van Herk / Gil-Werman with sums: the suffix of one block plus the prefix of the next.
     length = max(length, out_len)
     blocks, padded_length = _blocks(length, width)
@@ -530,14 +557,16 @@ class _SlidingWeightedMean(torch.autograd.Function):
     mirrored window sums (of ``g / S`` and ``g m / S``)."""
 
     @staticmethod
-    def forward(ctx, x, temperature, width, out_len):
-        shift = x.amin(-1, keepdim=True) - 1.0  # y = x - shift >= 1: sums of positive terms
-        y = x - shift
-        z = y * temperature
-        weights = torch.exp(z - z.amax(-1, keepdim=True))
-        sums = _window_sums(torch.stack([weights * y, weights]), width, out_len)
-        mean = sums[0] / sums[1]
-        ctx.save_for_backward(weights, y, sums[1], mean)
+    def forward(ctx, x, temperature, width, out_len, parts=None):
+        # parts = _weighted_mean_parts(x) if the caller has them: y = x - shift >= 1, so that
+        # the sums below are of positive terms.
+        shift, y, z, *top = _weighted_mean_parts(x, temperature) if parts is None else parts
+        weights = torch.sub(z, top[0] if top else z.amax(-1, keepdim=True)).exp_()
+        # The two window sums one after the other, not stacked: each working set then stays
+        # in a core's cache for a batch of about a thousand paths.
+        total = _window_sums(weights, width, out_len)
+        mean = _window_sums(weights * y, width, out_len).div_(total)
+        ctx.save_for_backward(weights, y, total, mean)
         ctx.width, ctx.temperature = width, temperature
         return shift + mean
 
@@ -545,9 +574,13 @@ class _SlidingWeightedMean(torch.autograd.Function):
     def backward(ctx, grad):
         weights, y, total, mean = ctx.saved_tensors
         scaled = grad / total
-        mirrored = _mirrored_sums(torch.stack([scaled, scaled * mean]), ctx.width, y.shape[-1])
+        length = y.shape[-1]
+        first = _mirrored_sums(scaled, ctx.width, length)
+        second = _mirrored_sums(scaled * mean, ctx.width, length)
         t = ctx.temperature
-        return weights * (mirrored[0] * (1.0 + t * y) - t * mirrored[1]), None, None, None
+        # weights * (first * (1 + t y) - t second), in place on one temporary
+        out = torch.mul(y, t).add_(1.0).mul_(first).sub_(second.mul_(t))
+        return out.mul_(weights), None, None, None, None
 
 
 def _mirrored_sums(grad, width, length):
@@ -565,13 +598,28 @@ def _slide_logsumexp(z: torch.Tensor, width: int, out_len: int | None = None) ->
 
 
 def _slide_weighted_mean(x: torch.Tensor, temperature: float, width: int,
-                         out_len: int | None = None) -> torch.Tensor:
-    """Softmax-weighted mean over every window of ``width`` along the last dim."""
+                         out_len: int | None = None, extremes=None) -> torch.Tensor:
+    """Softmax-weighted mean over every window of ``width`` along the last dim. ``extremes``:
+    the rows' ``(amin, amax)`` of ``x`` (keepdim) if the caller has them."""
     length = x.shape[-1]
     out_len = length if out_len is None else out_len
+    if extremes is not None and x.dtype in _SPREAD and length:
+        low, high = extremes
+        with torch.no_grad():
+            shift = low - 1.0  # as _weighted_mean_parts
+            y = x.detach() - shift
+            z = y * temperature
+            # z is a monotone map of x, so its row extremes are the map of x's, bit for bit.
+            top = (high - shift) * temperature
+            fast = bool(((top - (low - shift) * temperature).max() <= _SPREAD[x.dtype]))
+        if fast:
+            return _SlidingWeightedMean.apply(x, temperature, width, out_len, (shift, y, z, top))
+        return _slide_weighted_mean(x, temperature, width, out_len)
+    with torch.no_grad():
+        parts = _weighted_mean_parts(x, temperature)
+    if _fast(parts[2]):
+        return _SlidingWeightedMean.apply(x, temperature, width, out_len, parts)
     shift, y, z = _weighted_mean_parts(x, temperature)
-    if _fast(z):
-        return _SlidingWeightedMean.apply(x, temperature, width, out_len)
     windowed = _slide_logcumsumexp(torch.stack([z + torch.log(y), z]), width, length)[..., :out_len]
     return shift + torch.exp(windowed[0] - windowed[1])
 
