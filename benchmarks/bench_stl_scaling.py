@@ -2,12 +2,14 @@
 
 Three sweeps, forward + backward, float32, exact semantics (``--semantics`` for another):
 
-* operators with fixed windows, the full trace (every step 0..T) of ``F[0,10] A``, ``G[0,10] A``,
-  ``A U[0,10] B``, ``A & B | C`` and the unbounded ``F A``, for T = 25 .. 1000;
+* every operator, the full trace (every step 0..T) of ``F[0,10] A``, ``G[0,10] A``,
+  ``A U[0,10] B``, ``A & B | C``, ``X ~A`` and the unbounded ``F A`` and ``A U B`` (whose window
+  grows with T: ``O(T log T)``), for T = 25 .. 1000;
 * the five task templates of dscrl.tasks (windows grow with T), robustness at step 0;
 * nested random formulas of depth 1 .. 8 (windows [a, a + 10], Until included) at T = 100.
 
-Prints a table, the exponent k of time ~ T^k fitted over the T sweep (1 = linear), writes the
+Prints a table, the exponent k of time ~ T^k fitted over the whole T sweep and over T >= 200
+(1 = linear; at small T the per-call overhead, the same at every T, pulls k below 1), writes the
 rows to ``--csv`` and a plot to ``--plot``.
 
 Run:  python benchmarks/bench_stl_scaling.py --threads 1 --plot docs/stl_scaling.png
@@ -34,10 +36,11 @@ from dscrl.stl import (
 )
 from dscrl.tasks import TASK_NAMES, make_task
 
-HORIZONS = (25, 50, 100, 200, 400, 1000)
+HORIZONS = (25, 50, 100, 200, 400, 1000, 2000)
+LARGE_T = 200  # from here on per-element work, not per-call overhead, sets the time
 PREDICATES = {"A": CirclePredicate((-0.3, 0.2), 0.3), "B": CirclePredicate((0.3, 0.2), 0.3),
               "C": CirclePredicate((0.0, -0.3), 0.3), "D": CirclePredicate((0.4, -0.4), 0.2)}
-OPERATORS = ("F[0,10] A", "G[0,10] A", "A U[0,10] B", "A & B | C", "F A")
+OPERATORS = ("F[0,10] A", "G[0,10] A", "A U[0,10] B", "A & B | C", "X ~A", "F A", "A U B")
 
 
 def make_paths(batch, horizon, device, seed=0):
@@ -86,7 +89,7 @@ def exponent(horizons, times):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--semantics", default="exact")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--device", default="cpu")
@@ -117,12 +120,14 @@ def main():
             times.append(seconds_per_path(task.formula, make_paths(args.batch, T, device), args.semantics, False,
                                           args.repeats, {"avoid": avoid}))
         series[f"task {name} (robustness)"] = times
-    print(f"\n| formula | {' | '.join(f'T={T}' for T in HORIZONS)} | k (time ~ T^k) |")
-    print("|---|" + "---|" * len(HORIZONS) + "---|")
+    large = [i for i, T in enumerate(HORIZONS) if T >= LARGE_T]
+    print(f"\n| formula | {' | '.join(f'T={T}' for T in HORIZONS)} | k, all T | k, T >= {LARGE_T} |")
+    print("|---|" + "---|" * len(HORIZONS) + "---|---|")
     for label, times in series.items():
         k = exponent(HORIZONS, times)
+        k_large = exponent([HORIZONS[i] for i in large], [times[i] for i in large])
         cell = label.replace("|", "\\|")  # a markdown table cell
-        print(f"| {cell} | {' | '.join(f'{1e6 * t:.2f}' for t in times)} | {k:.2f} |")
+        print(f"| {cell} | {' | '.join(f'{1e6 * t:.2f}' for t in times)} | {k:.2f} | {k_large:.2f} |")
         rows += [{"sweep": "horizon", "formula": label, "T": T, "depth": "", "us_per_path": 1e6 * t}
                  for T, t in zip(HORIZONS, times)]
     print("(microseconds per path)")
@@ -151,10 +156,12 @@ def main():
         import matplotlib.pyplot as plt
 
         fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [2, 1]})
-        for label, times in series.items():
-            left.loglog(HORIZONS, [1e6 * t for t in times], marker="o", label=label)
+        colours = plt.get_cmap("tab20")
+        for i, (label, times) in enumerate(series.items()):  # operators solid, tasks dashed
+            left.loglog(HORIZONS, [1e6 * t for t in times], marker="o", color=colours(i % 20),
+                        linestyle="--" if label.startswith("task") else "-", label=label)
         ref = series["trace of F[0,10] A"]
-        left.loglog(HORIZONS, [1e6 * ref[0] * T / HORIZONS[0] for T in HORIZONS], "k--", lw=1, label="linear in T")
+        left.loglog(HORIZONS, [1e6 * ref[0] * T / HORIZONS[0] for T in HORIZONS], "k:", lw=1.5, label="linear in T")
         left.set_xlabel("horizon T (path steps)")
         left.set_ylabel("time per path, forward + backward (µs)")
         left.set_title("dscrl.stl: time per path against the horizon")
