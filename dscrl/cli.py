@@ -83,13 +83,19 @@ def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
         return {}
     print(f"dscrl quickstart, part 2 of 2: the trained pairs shipped with dscrl ({', '.join(names)}), each without "
           f"and with alignment, on {episodes} held-out maps per task, the plan as the planner gives it")
+    from tqdm.auto import tqdm
+
     tables: dict = {}
+    progress = tqdm(total=2 * len(names), desc="shipped pairs", unit="pair")
     for name in names:
         pair = load_pair(name)
         robot = pair.config["robot"]
-        tables.setdefault(robot, {})[pair.config["task"]] = {
-            column: evaluate(pair.config, *pair.state_dicts(column), episodes, seed, "paper", progress=False)
-            for column in ("unaligned", "aligned")}
+        for column in ("unaligned", "aligned"):
+            progress.set_postfix_str(f"{name} {column}")
+            result = evaluate(pair.config, *pair.state_dicts(column), episodes, seed, "paper", progress=False)
+            tables.setdefault(robot, {}).setdefault(pair.config["task"], {})[column] = result
+            progress.update()
+    progress.close()
     text = []
     for robot, results in tables.items():
         title = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[robot]

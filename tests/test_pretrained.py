@@ -88,6 +88,11 @@ def test_publish_a_tiny_run_and_evaluate_it_shipped(tmp_path, capsys):
         assert result.success_rate == pytest.approx(entry["check"]["aligned"]["sr_shipped"])
         with pytest.raises(SystemExit, match="one of them"):
             _eval([str(run), "--pretrained", "turtlebot3/sequence"])
+        from dscrl.cli import _evaluate_shipped  # the quick start's part 2, on the same maps
+
+        shipped_table = _evaluate_shipped(6, tmp_path, seed=123)
+        assert shipped_table["turtlebot3"]["sequence"]["aligned"]["success_rate"] == result.success_rate
+        assert "SR without alignment" in (tmp_path / "shipped_pairs.md").read_text()
     finally:
         pretrained.PRETRAINED_DIR = original
 
