@@ -73,16 +73,20 @@ def interleaved_rates(steps, rounds, batch, settle=0.0):
     shared machine hits all of them alike. Each timed call starts ``settle`` seconds after the
     previous one ends: the work a call leaves running in the background (JAX frees its buffers on
     its own threads for about 0.2 s after a stljax step) then does not land in the next one's
-    time. Returns label -> (rate, output of the last call)."""
+    time. Returns label -> (rate, output of the last call, rate by CPU time): the CPU time is
+    the process's (every thread's) during the call, which leaves out the time the scheduler gave
+    to other processes on a shared machine."""
     outputs = {label: step() for label, step in steps.items()}
     best = {label: math.inf for label in steps}
+    best_cpu = {label: math.inf for label in steps}
     for _ in range(rounds):
         for label, step in steps.items():
             time.sleep(settle)
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             outputs[label] = step()
             best[label] = min(best[label], time.perf_counter() - start)
-    return {label: (batch / best[label], outputs[label]) for label in steps}
+            best_cpu[label] = min(best_cpu[label], time.process_time() - start_cpu)
+    return {label: (batch / best[label], outputs[label], batch / max(best_cpu[label], 1e-9)) for label in steps}
 
 
 def stlcgpp_steps(paths):
@@ -258,8 +262,8 @@ def main():
           f"each call {args.settle} s after the previous one)")
     rates = interleaved_rates(steps, args.repeats, args.batch, args.settle)
     ours = {label.split(" ", 1)[1]: value for label, value in rates.items() if label.startswith("dscrl ")}
-    for label, (rate, _) in rates.items():
-        print(f"{label:<20} {rate:12.0f} trajectories/s")
+    for label, (rate, _, cpu_rate) in rates.items():
+        print(f"{label:<20} {rate:12.0f} trajectories/s   ({cpu_rate:10.0f} by CPU time)")
     for label in missing:
         print(f"{label} not installed: no ratio")
     exact = ours["exact"][1].cpu()
@@ -274,11 +278,15 @@ def main():
         print(f"exact values: max |dscrl - stlcg++| = {agree:.2e}")
         print(f"RATIO dscrl exact / stlcg++ true    = {ours['exact'][0] / rates['stlcg++ true'][0]:.1f}x (target >= 300x)")
         print(f"RATIO dscrl sound / stlcg++ softmax = {ours['sound'][0] / rates['stlcg++ softmax'][0]:.1f}x (target >= 300x)")
+        print(f"  by CPU time: exact / true {ours['exact'][2] / rates['stlcg++ true'][2]:.1f}x, "
+              f"sound / softmax {ours['sound'][2] / rates['stlcg++ softmax'][2]:.1f}x")
     if "stljax true" in rates:
         agree = (rates["stljax true"][1].to(exact.dtype) - exact).abs().max().item()
         print(f"exact values: max |dscrl - stljax| = {agree:.2e}")
         print(f"RATIO dscrl exact / stljax true          = {ours['exact'][0] / rates['stljax true'][0]:.1f}x (target >= 40x)")
         print(f"RATIO dscrl logsumexp / stljax logsumexp = {ours['logsumexp'][0] / rates['stljax logsumexp'][0]:.1f}x (target >= 40x)")
+        print(f"  by CPU time: exact / true {ours['exact'][2] / rates['stljax true'][2]:.1f}x, "
+              f"logsumexp / logsumexp {ours['logsumexp'][2] / rates['stljax logsumexp'][2]:.1f}x")
     if not args.no_peers and device.type == "cpu":
         rt = bench_rtamt(paths, min(args.rtamt_paths, args.batch))
         if rt is None:
