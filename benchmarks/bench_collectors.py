@@ -112,20 +112,13 @@ def learner_rate(batch, actor, critic, epochs: int = 4, minibatch: int = 4096) -
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
+    from dscrl.losses.ppo import ppo_update
+
     ppo = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=1e-3, normalize_advantage=True)
     gae = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)
     optimizer = torch.optim.Adam(ppo.parameters(), lr=3e-4)
     start = time.perf_counter()
-    with torch.no_grad():
-        gae(batch)
-    flat = batch.reshape(-1)
-    for _ in range(epochs):
-        for index in torch.randperm(flat.numel()).split(minibatch):
-            out = ppo(flat[index])
-            loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
+    ppo_update(batch, ppo, gae, optimizer, epochs, minibatch)
     return batch.numel() / (time.perf_counter() - start)
 
 

@@ -23,12 +23,12 @@ import datetime
 import io
 import json
 import lzma
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from dscrl.provenance import git_commit
 from dscrl.checkpoint import CheckpointError, load_checkpoint, load_file, save_atomic, state_dict_from
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "data" / "pretrained"
@@ -214,12 +214,6 @@ def run_pairs(run_dir) -> tuple[dict, dict, dict]:
     return state["config"], unaligned, aligned
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def shipped_bytes(directory: Path | None = None) -> int:
@@ -235,7 +229,7 @@ def publish(run_dir, name: str, directory: Path | None = None, episodes: int = 2
     config, unaligned, aligned = run_pairs(run_dir)
     if (robot, task) != (config["robot"], config["task"]):
         raise CheckpointError(f"--name {name} does not match the run's robot/task {config['robot']}/{config['task']}")
-    data = pack_pair(config, unaligned, aligned, {"source_run": str(run_dir), "commit": _commit(),
+    data = pack_pair(config, unaligned, aligned, {"source_run": str(run_dir), "commit": git_commit(),
                                                   "date": datetime.date.today().isoformat()})
     directory = Path(directory or PRETRAINED_DIR)
     directory.mkdir(parents=True, exist_ok=True)
@@ -244,7 +238,7 @@ def publish(run_dir, name: str, directory: Path | None = None, episodes: int = 2
     if others + len(data) > SIZE_LIMIT_BYTES:
         raise CheckpointError(f"publishing {name} ({len(data):,} bytes) would take the shipped weights to "
                               f"{others + len(data):,} bytes, over the {SIZE_LIMIT_BYTES:,} limit")
-    entry = {"file": file, "bytes": len(data), "source_run": str(run_dir), "commit": _commit(),
+    entry = {"file": file, "bytes": len(data), "source_run": str(run_dir), "commit": git_commit(),
              "date": datetime.date.today().isoformat()}
     if check:
         shipped = unpack_pair(data, name)

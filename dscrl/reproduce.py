@@ -39,11 +39,11 @@ import csv
 import json
 import math
 import statistics
-import subprocess
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from dscrl.provenance import git_commit
 from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -57,12 +57,6 @@ LOGGED_HELDOUT = "eval/success_rate"  # held-out SR the recipe logs itself durin
 COLUMNS = {"unaligned": "SR without alignment", "aligned": "SR with alignment"}
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 1000, seed: int = 10_000) -> list[dict]:
@@ -438,7 +432,7 @@ def _table3(args, out: Path, table1_json) -> list[dict]:
         outcome = train_until_converged(spec["run"], spec["argv"], targets[spec["task"]]["aligned"], chunk,
                                         args.max_samples)
         outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
-    return table3_rows(args.robot, outcomes, targets, _commit())
+    return table3_rows(args.robot, outcomes, targets, git_commit())
 
 
 def reproduce_main(argv=None):
@@ -484,12 +478,12 @@ def reproduce_main(argv=None):
     if args.table == "table1":
         steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
         run_steps(steps)
-        rows = table1_rows(steps, _commit())
+        rows = table1_rows(steps, git_commit())
         markdown = table1_markdown(rows)
     elif args.table == "ablation":
         steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
         run_steps(steps)
-        rows = table1_rows(steps, _commit())
+        rows = table1_rows(steps, git_commit())
         markdown = ablation_markdown(rows)
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
@@ -504,7 +498,7 @@ def reproduce_main(argv=None):
                             for column in ("unaligned", "aligned") if column in found}
         paths = fig4_plots(args.robot, runs, out, levels)
         rows = [{"table": "fig4", "robot": args.robot, "task": r["task"], "loss": r["loss"], "seed": r["seed"],
-                 "run": str(r["run"]), "commit": _commit()} for r in runs]
+                 "run": str(r["run"]), "commit": git_commit()} for r in runs]
         markdown = "\n".join(f"![Fig. 4, {p.stem}]({p.name})" for p in paths) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.table}_{args.robot}.json").write_text(json.dumps(rows, indent=1))

@@ -1,0 +1,18 @@
+"""Where a published figure or file came from: the commit of the code that produced it."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+__all__ = ["git_commit"]
+
+
+def git_commit() -> str:
+    """The short hash of the checkout dscrl runs from, or ``"unknown"`` outside a git checkout
+    (an installed wheel) or without git."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
