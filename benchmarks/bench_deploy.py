@@ -4,15 +4,23 @@ Times, for the same inputs:
 
 * the controller's mean action (one control step): ``controller.onnx`` through onnxruntime, and
   the torchrl actor in torch (``ExplorationType.DETERMINISTIC``), the peer;
-* a replan (one deterministic plan with the clearance projection, encoder included, SDF given):
-  ``planner.onnx`` through onnxruntime, and the ``PlanningPolicy`` in torch, the peer;
+* a replan on the map of the previous replan (the robot's usual case): ``planner.onnx`` on the
+  ``planner_map`` outputs ``ExportedPair`` kept, through onnxruntime; the peer is the
+  ``PlanningPolicy`` in torch with the map's embedding given (``("map", "embedding")``, its own
+  per-map cache) and the SDF;
+* a replan on a new map: ``planner_map.onnx`` then ``planner.onnx``; the peer is the
+  ``PlanningPolicy`` with the SDF only (the encoder runs);
+* ``PolicyRuntime.replan`` on the same map (what a robot's replan call costs), and with phi of the
+  plan read after it (``plan_robustness``, computed when read, in torch);
 
-best of ``--repeats`` calls each (median too), with the goals (controller < 1 ms, replan < 10 ms)
-and the 100 ms period of a 10 Hz loop. Without ``--run`` it builds a run folder of the recipe's
-default sizes (224 x 224 maps, T = 60, the default deployment projection) with fresh weights: the
-cost does not depend on the weights' values, but a projection that converges sooner is cheaper.
+best of ``--repeats`` calls each (median too), with the goals (controller < 1 ms, replan < 10 ms,
+which is the same-map replan) and the 100 ms period of a 10 Hz loop, and the largest difference
+between the onnxruntime and torch plans. Without ``--run`` it builds a run folder of the recipe's
+sizes (``--resolution``, ``--horizon``; the default projection) with fresh weights: the cost does
+not depend on the weights' values, but a projection that converges sooner is cheaper.
 
-    python benchmarks/bench_deploy.py [--run RUN_OR_CHECKPOINT] [--export-dir DIR] [--repeats 50]
+    python benchmarks/bench_deploy.py [--run RUN_OR_CHECKPOINT | --resolution 64 --horizon 8]
+                                      [--export-dir DIR] [--repeats 50]
 """
 
 from __future__ import annotations
@@ -40,13 +48,13 @@ def _times(fn, repeats: int) -> tuple[float, float]:
     return min(samples) * 1e3, statistics.median(samples) * 1e3
 
 
-def default_run(folder: Path) -> Path:
+def default_run(folder: Path, resolution: int, horizon: int) -> Path:
     from dscrl.maps import LayoutGenerator, MapPool
     from dscrl.recipes.colearn import Config, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
-    cfg = Config()
-    task = make_task(cfg.task, preset=cfg.robot)
+    cfg = Config(resolution=resolution, horizon=horizon)
+    task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), num_maps=1,
                             resolution=cfg.resolution, seed=0, progress=False)
     torch.manual_seed(0)
@@ -63,7 +71,9 @@ def default_run(folder: Path) -> Path:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", default=None, help="run folder or checkpoint (default: fresh weights, default sizes)")
+    parser.add_argument("--run", default=None, help="run folder or checkpoint (default: fresh weights of the sizes below)")
+    parser.add_argument("--resolution", type=int, default=224, help="map side of the fresh run (default: the recipe's)")
+    parser.add_argument("--horizon", type=int, default=0, help="plan steps T of the fresh run (0: the task's)")
     parser.add_argument("--export-dir", default=None, help="reuse this `dscrl export` folder of --run")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--starts", type=int, default=5, help="replans timed from this many starts")
@@ -77,7 +87,7 @@ def main(argv=None):
     from dscrl.deploy.export import example_inputs, export_pair, load_pair
 
     scratch = Path(tempfile.mkdtemp(prefix="bench_deploy_"))
-    run = Path(args.run) if args.run else default_run(scratch / "run")
+    run = Path(args.run) if args.run else default_run(scratch / "run", args.resolution, args.horizon)
     export_dir = Path(args.export_dir) if args.export_dir else scratch / "exported"
     if not (export_dir / "deploy.json").exists():
         start = time.perf_counter()
@@ -103,35 +113,60 @@ def main(argv=None):
 
     rows = [("controller step", _times(lambda: pair.act(inputs), args.repeats), _times(torch_action, args.repeats), 1.0)]
 
-    # ---- replan
+    # ---- replans
+    from dscrl.deploy import PolicyRuntime
+
     pool = env.base_env.map_pool if hasattr(env, "base_env") else env.map_pool
+    mask, sdf, extent = pool.mask[:1], pool.sdf[:1], pool.extent[:1].float()
+    with torch.no_grad():
+        embedding = planner.encode_maps(mask, extent)
+    runtime = PolicyRuntime(pair, (mask[0].numpy(), extent[0].tolist()))
     generator = torch.Generator().manual_seed(0)
-    onnx_best, onnx_median, torch_best, torch_median = [], [], [], []
+    times = {name: [] for name in ("same onnx", "same torch", "new onnx", "new torch", "runtime", "runtime phi")}
+    difference = 0.0
+    repeats = max(5, args.repeats // 5)
     for _ in range(args.starts):
         x0 = torch.as_tensor(pool.sample_free_points(torch.zeros(1, dtype=torch.int64), task.robot_radius + 0.02,
                                                      generator), dtype=torch.float32)
-        mask, sdf, extent = pool.mask[:1], pool.sdf[:1], pool.extent[:1].float()
         plan_td = TensorDict({("map", "mask"): mask, ("map", "sdf"): sdf, ("map", "extent"): extent, "x0": x0}, [1])
+        kept_td = plan_td.clone().set(("map", "embedding"), embedding)
 
-        def torch_plan():
+        def torch_plan(td):
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                planner(plan_td.clone())
+                return planner(td.clone())["plan"]
+
+        def new_map_plan():
+            pair.forget_map()
+            return pair.plan(*arrays)
 
         arrays = (mask[0].float().numpy(), sdf[0].numpy(), extent[0].numpy(), x0[0].numpy())
-        best, median = _times(lambda: pair.plan(*arrays), max(5, args.repeats // 5))
-        onnx_best.append(best), onnx_median.append(median)
-        best, median = _times(torch_plan, max(5, args.repeats // 5))
-        torch_best.append(best), torch_median.append(median)
-    rows.append(("replan", (statistics.median(onnx_best), statistics.median(onnx_median)),
-                 (statistics.median(torch_best), statistics.median(torch_median)), 10.0))
+        difference = max(difference, float(abs(pair.plan(*arrays) - torch_plan(plan_td)[0].numpy()).max()))
+        pose = (*x0[0].tolist(), 0.0)
+        for name, fn in (("same onnx", lambda: pair.plan(*arrays)), ("same torch", lambda: torch_plan(kept_td)),
+                         ("new onnx", new_map_plan), ("new torch", lambda: torch_plan(plan_td)),
+                         ("runtime", lambda: runtime.replan(pose)),
+                         ("runtime phi", lambda: (runtime.replan(pose), runtime.plan_robustness))):
+            times[name].append(_times(fn, repeats))
 
+    def over_starts(name):  # each start's best and median, the median over the starts
+        return tuple(statistics.median(sample[k] for sample in times[name]) for k in (0, 1))
+
+    rows += [("replan, same map", over_starts("same onnx"), over_starts("same torch"), 10.0),
+             ("replan, new map", over_starts("new onnx"), over_starts("new torch"), None)]
     print("| step | onnxruntime best / median (ms) | torch best / median (ms) | torch / onnxruntime | goal | "
           "share of a 10 Hz period (onnxruntime) |")
     print("|---|---|---|---|---|---|")
     for name, (ob, om), (tb, tm), goal in rows:
-        met = "met" if ob < goal else "not met"
-        print(f"| {name} | {ob:.3f} / {om:.3f} | {tb:.3f} / {tm:.3f} | x{tb / ob:.2f} | < {goal:g} ms ({met}) | "
-              f"{om / 100:.1%} |")
+        target = "-" if goal is None else f"< {goal:g} ms ({'met' if ob < goal else 'not met'})"
+        print(f"| {name} | {ob:.3f} / {om:.3f} | {tb:.3f} / {tm:.3f} | x{tb / ob:.2f} | {target} | {om / 100:.1%} |")
+    print()
+    for name in ("same onnx", "new onnx"):
+        print(f"onnxruntime replan, {name.split()[0]} map, best of each start (ms): "
+              + ", ".join(f"{best:.2f}" for best, _ in times[name]))
+    for name, label in (("runtime", "PolicyRuntime.replan"), ("runtime phi", "PolicyRuntime.replan + plan_robustness")):
+        best, median = over_starts(name)
+        print(f"{label} on the same map: best {best:.3f} ms, median {median:.3f} ms")
+    print(f"largest |onnxruntime plan - torch plan| over the {args.starts} starts: {difference:.2e} m")
 
 
 if __name__ == "__main__":

@@ -12,9 +12,10 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from dscrl.deploy import DeployedMap, PolicyRuntime, scan_to_beams
+from dscrl.deploy import DeployedMap, ExportedPair, PolicyRuntime, scan_to_beams
 from dscrl.deploy.cli import export_main
 from dscrl.deploy.export import DeterministicPlanner, load_pair, resolve_source
+from dscrl.planner.policy import _field_and_slope, _sample_at
 
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
@@ -59,17 +60,22 @@ def _pool(task, resolution, maps=4, seed=5):
                             resolution=resolution, seed=seed, progress=False)
 
 
-def test_export_writes_both_graphs_and_names_every_input_with_shape_dtype_and_unit(exported):
+def test_export_writes_the_graphs_and_names_every_input_with_shape_dtype_and_unit(exported):
     _, out, meta = exported
     written = json.loads((out / "deploy.json").read_text())
     assert written["controller"]["inputs"] == meta["controller"]["inputs"]
     names = [spec["name"] for spec in written["controller"]["inputs"]]
     assert names == ["observation", "goal_obs", "next_goal_obs", "subgoal_time"]  # the run's extra inputs
-    assert [spec["name"] for spec in written["planner"]["inputs"]] == ["mask", "sdf", "extent", "x0"]
-    for part in ("planner", "controller"):
+    assert [spec["name"] for spec in written["planner_map"]["inputs"]] == ["mask", "sdf", "extent"]
+    map_outputs = ["memory_kv", "probe_features", "probe_clearance", "field"]
+    assert [spec["name"] for spec in written["planner_map"]["outputs"]] == map_outputs
+    assert [spec["name"] for spec in written["planner"]["inputs"]] == [*map_outputs, "extent", "x0"]
+    for part in ("planner_map", "planner", "controller"):
         session = ort.InferenceSession(str(out / written[part]["file"]))
-        for spec, node in zip(written[part]["inputs"], session.get_inputs()):
-            assert node.name == spec["name"] and list(node.shape) == spec["shape"] and spec["units"]
+        for key, nodes in (("inputs", session.get_inputs()), ("outputs", session.get_outputs())):
+            assert len(nodes) == len(written[part][key])
+            for spec, node in zip(written[part][key], nodes):
+                assert node.name == spec["name"] and list(node.shape) == spec["shape"] and spec["units"]
     assert written["planner"]["outputs"][0]["shape"] == [1, 9, 2]
     assert written["robot"]["max_linear_velocity"] == pytest.approx(0.22)
 
@@ -90,16 +96,53 @@ def test_onnx_graphs_match_the_torch_modules_on_random_inputs(exported):
             expected = actor(td)["action"].numpy()
         got = controller.run(None, {key: value.numpy() for key, value in inputs.items()})[0]
         np.testing.assert_allclose(got, expected, atol=1e-5)
-    plans = ort.InferenceSession(str(out / "planner.onnx"), options)
+    pair = ExportedPair(out)
     pool = _pool(task, cfg.resolution)
     for m in range(len(pool)):
         x0 = torch.as_tensor(pool.sample_free_points(torch.tensor([m]), 0.13, generator), dtype=torch.float32)
         with torch.no_grad():
             expected = planner.plan(pool.mask[m:m + 1], pool.extent[m:m + 1], x0).numpy()
-        got = plans.run(None, {"mask": pool.mask[m:m + 1].float().numpy(), "sdf": pool.sdf[m:m + 1].numpy(),
-                               "extent": pool.extent[m:m + 1].float().numpy(), "x0": x0.numpy()})[0]
-        np.testing.assert_allclose(got, expected, atol=1e-5)
-        assert np.abs(np.diff(got[0], axis=0)).max() > 1e-3  # a plan that goes somewhere
+        world = (pool.mask[m].float().numpy(), pool.sdf[m].numpy(), pool.extent[m].float().numpy())
+        got = pair.plan(*world, x0[0].numpy())
+        np.testing.assert_allclose(got, expected[0], atol=1e-5)
+        assert np.abs(np.diff(got, axis=0)).max() > 1e-3  # a plan that goes somewhere
+
+
+def test_the_kept_map_tensors_give_the_uncached_plans_and_a_changed_map_is_read_again(exported):
+    run, out, _ = exported
+    cfg, task, _, _, _ = load_pair(run)
+    pool = _pool(task, cfg.resolution, maps=2, seed=11)
+    maps = [(pool.mask[m].float().numpy(), pool.sdf[m].numpy(), pool.extent[m].float().numpy()) for m in range(2)]
+    starts = [np.array(point, dtype=np.float32) for point in ((0.3, -0.2), (-0.5, 0.4), (0.1, 0.6))]
+    kept, fresh = ExportedPair(out), ExportedPair(out)
+
+    def uncached(world, x0):
+        fresh.forget_map()
+        return fresh.plan(*world, x0)
+
+    tensors = kept.map_tensors(*maps[0])
+    assert kept.map_tensors(*(a.copy() for a in maps[0])) is tensors  # equal arrays: the kept tensors
+    for world in (maps[0], maps[1], maps[0]):  # a map, another map, the first map again
+        for x0 in starts:
+            np.testing.assert_array_equal(kept.plan(*world, x0), uncached(world, x0))
+    assert not np.array_equal(kept.plan(*maps[0], starts[0]), kept.plan(*maps[1], starts[0]))
+    # a map changed in place is a new map, for the pair and for a runtime planning on it
+    mask, sdf, extent = (a.copy() for a in maps[0])
+    before = kept.plan(mask, sdf, extent, starts[1])
+    changed = kept.map_tensors(mask, sdf, extent)
+    mask[:], sdf[:], extent[:] = maps[1]
+    assert kept.map_tensors(mask, sdf, extent) is not changed
+    after = kept.plan(mask, sdf, extent, starts[1])
+    np.testing.assert_array_equal(after, uncached(maps[1], starts[1]))
+    assert not np.array_equal(before, after)
+    runtime = PolicyRuntime(out, (pool.mask[0].numpy(), pool.extent[0].tolist()))
+    first = runtime.replan((*starts[2], 0.0))
+    runtime.set_map((pool.mask[1].numpy(), pool.extent[1].tolist()))
+    world = runtime.world
+    arrays = (world.mask.astype(np.float32), world.sdf, np.float32(world.extent))
+    np.testing.assert_array_equal(runtime.replan((*starts[2], 0.0)), uncached(arrays, starts[2]))
+    runtime.world = DeployedMap.from_occupancy(pool.mask[0].numpy(), pool.extent[0].tolist(), cfg.resolution)
+    np.testing.assert_array_equal(runtime.replan((*starts[2], 0.0)), first)
 
 
 def test_a_simulated_episode_replayed_through_the_runtime_gets_the_same_commands(exported):
@@ -158,14 +201,30 @@ def test_the_torch_export_format_runs_the_same_plans_and_actions(exported, tmp_p
     np.testing.assert_allclose(a.command((0.3, -0.2, 0.5), scan), b.command((0.3, -0.2, 0.5), scan), atol=1e-5)
 
 
+def _projected_run(path):
+    return _run_folder(path, plan_clearance=0.015, plan_segments=3, plan_preferred_clearance=0.1)
+
+
+def _first_clear_level(planner, x0, loc, field, lo, hi):
+    """The index of the clearance level the planner's projection keeps (len(levels): the fallback)."""
+    for index, level in enumerate(planner.clearance_levels):
+        candidate = planner.project_clear(x0, loc, field, lo, hi, level, planner.clearance_iterations)
+        points = planner._clearance_points(planner.plan_from_pretanh(x0, candidate))
+        if bool(_sample_at(field, points, lo, hi)[..., 0].amin() >= planner.min_clearance):
+            return index
+    return len(planner.clearance_levels)
+
+
 def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
-    """The clearance projection (levels, segment points, early exits) as the exported module runs it."""
-    run = _run_folder(tmp_path / "run", plan_clearance=0.015, plan_segments=3, plan_preferred_clearance=0.1)
+    """The clearance projection (the widest level, then the narrower ones and the fallback as one
+    batch; segment points, early exits) as the exported modules run it: the planner's plans, bit
+    for bit, whichever level decides."""
+    run = _projected_run(tmp_path / "run")
     cfg, task, _, planner, _ = load_pair(run)
     module = DeterministicPlanner(planner)
     pool = _pool(task, cfg.resolution, maps=6, seed=3)
     generator = torch.Generator().manual_seed(0)
-    projected = 0
+    projected, decided_by = 0, set()
     for m in range(len(pool)):
         for _ in range(4):
             x0 = torch.as_tensor(pool.sample_free_points(torch.tensor([m]), 0.0, generator), dtype=torch.float32)
@@ -177,9 +236,50 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
                 loc, _ = planner.distribution_params(pool.mask[m:m + 1], args[2], x0, sdf=args[1])
                 unprojected = planner.plan_from_pretanh(x0, loc)
                 got = module(*args)
+                lo, hi = args[2][:, :2], args[2][:, 2:]
+                decided_by.add(_first_clear_level(planner, x0, loc, _field_and_slope(args[1], 1, lo, hi), lo, hi))
             assert torch.equal(got, expected)
             projected += int((expected - unprojected).abs().max() > 1e-6)
     assert projected >= 6  # the projection moved plans, so the comparison covers it
+    # the widest level, a narrower one and the fallback each decided some plan
+    assert 0 in decided_by and len(decided_by - {0, len(planner.clearance_levels)}) >= 1
+    assert len(planner.clearance_levels) in decided_by
+
+
+@pytest.mark.slow
+def test_projected_planner_through_onnxruntime_gives_the_planners_plans(tmp_path):
+    """The ONNX loops of the projection (about a minute to export) against the eager planner. Float
+    differences of ~1e-7 between onnxruntime and torch can flip one of the projection's discrete
+    choices (the shortest point of a segment, a 1% improvement), so a few plans differ by more
+    than the rest; every plan stays within a fraction of a map cell and as clear as the planner's."""
+    run = _projected_run(tmp_path / "run")
+    meta = export_main([str(run), "--format", "onnx", "--out", str(tmp_path / "exported")])
+    assert meta["planner"]["clear_segments"] == 3
+    cfg, task, _, planner, _ = load_pair(run)
+    pair = ExportedPair(tmp_path / "exported")
+    pool = _pool(task, cfg.resolution, maps=3, seed=3)
+    generator = torch.Generator().manual_seed(0)
+    differences = []
+    for m in range(len(pool)):
+        mask, sdf, extent = pool.mask[m].float().numpy(), pool.sdf[m].numpy(), pool.extent[m].float().numpy()
+        for _ in range(4):
+            x0 = torch.as_tensor(pool.sample_free_points(torch.tensor([m]), 0.0, generator), dtype=torch.float32)
+            td = TensorDict({("map", "mask"): pool.mask[m:m + 1], ("map", "sdf"): pool.sdf[m:m + 1],
+                             ("map", "extent"): pool.extent[m:m + 1].float(), "x0": x0}, [1])
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                expected = planner(td)["plan"][0]
+            got = pair.plan(mask, sdf, extent, x0[0].numpy())
+            differences.append(float(np.abs(got - expected.numpy()).max()))
+            lo, hi = pool.extent[m:m + 1, :2].float(), pool.extent[m:m + 1, 2:].float()
+            field = _field_and_slope(pool.sdf[m:m + 1], 1, lo, hi)
+
+            def clearance(plan):
+                points = planner._clearance_points(torch.as_tensor(plan)[None])
+                return float(_sample_at(field, points, lo, hi)[..., 0].min())
+
+            assert clearance(got) >= min(clearance(expected), planner.min_clearance) - 1e-3
+    cell = float(pool.extent[0, 2] - pool.extent[0, 0]) / cfg.resolution
+    assert np.median(differences) < 1e-5 and max(differences) < 0.1 * cell
 
 
 def test_export_refuses_what_it_cannot_export_with_one_clear_error(tmp_path):

@@ -13,14 +13,15 @@ def export_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dscrl export",
         description="Export a trained planning + control pair for a robot: planner (obstacle mask, its SDF, "
-        "extent, start -> the deterministic plan) and controller (observation, subgoal and the run's extra "
-        "inputs -> the mean action), with deploy.json naming every input and output with its shape, dtype "
-        "and unit. dscrl.deploy.PolicyRuntime runs the folder on a robot.")
+        "extent -> the map's tensors, once per map; those and the start -> the deterministic plan) and "
+        "controller (observation, subgoal and the run's extra inputs -> the mean action), with deploy.json "
+        "naming every input and output with its shape, dtype and unit. dscrl.deploy.PolicyRuntime runs the "
+        "folder on a robot.")
     parser.add_argument("source", help=f"a run folder of `dscrl train` (its checkpoint.pt), a checkpoint file, or "
                         f"the name of shipped weights ({names})")
     parser.add_argument("--format", choices=FORMATS, default="onnx",
-                        help="onnx: planner.onnx and controller.onnx (needs onnx and onnxscript: pip install "
-                        "'dscrl[deploy]'); torch: planner.pt2 and controller.pt2 of torch.export (default: onnx)")
+                        help="onnx: planner_map.onnx, planner.onnx and controller.onnx (needs onnx and onnxscript: "
+                        "pip install 'dscrl[deploy]'); torch: the same as .pt2 files of torch.export (default: onnx)")
     parser.add_argument("--out", default="exported", help="output folder (default: exported)")
     parser.add_argument("--verbose", action="store_true", help="show the exporter's progress and warnings")
     return parser

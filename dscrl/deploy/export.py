@@ -7,8 +7,10 @@ What is exported is what the paper deploys on the TurtleBot3 (section 5-C, Table
   :class:`~dscrl.planner.PlanningPolicy` gives it under ``ExplorationType.DETERMINISTIC``: the frozen
   encoder, the decoder with its refinement pass, ``u = loc``, and the clearance projection of the
   deployed plan (:meth:`~dscrl.planner.PlanningPolicy.project_clear` at every clearance level, with
-  the same early exits, written as ``torch.cond`` so the exported graph skips the passes the
-  eager planner skips). The SDF is an input because a distance transform is not an ONNX operator;
+  the same early exits, as ``torch.while_loop`` so the exported graph stops where the eager planner
+  does). It is two graphs: ``planner_map`` (:class:`PlannerMap`: what a plan reads of its map, once
+  per map) and ``planner`` (:class:`PlannerFromMap`: those tensors and the start -> the plan, per
+  replan). The SDF is an input because a distance transform is not an ONNX operator;
   :mod:`dscrl.deploy.runtime` computes it with :class:`dscrl.maps.SignedDistanceField`.
 * **the controller** (section 4-B): observation, current subgoal in the robot frame, and the extra
   inputs the run's controller was trained with (the next subgoal, the share of the subgoal's step
@@ -35,8 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["PRETRAINED", "resolve_source", "load_pair", "DeterministicPlanner", "MeanActionController",
-           "export_pair", "DEPLOY_JSON"]
+__all__ = ["PRETRAINED", "resolve_source", "load_pair", "PlannerMap", "PlannerFromMap", "DeterministicPlanner",
+           "MeanActionController", "export_pair", "DEPLOY_JSON"]
 
 DEPLOY_JSON = "deploy.json"
 FORMATS = ("onnx", "torch")
@@ -103,53 +105,188 @@ def _while(keep_going, body, state: tuple) -> tuple:
     return state
 
 
-class DeterministicPlanner(nn.Module):
-    """A :class:`~dscrl.planner.PlanningPolicy`'s deterministic plan on tensors only (one map):
-    ``(mask [B, H, W], sdf [B, H, W], extent [B, 4], x0 [B, 2]) -> plan [B, T+1, 2]`` (eq. 6), with
-    the deployed plan's clearance projection. The projection's passes run while the planner's own
-    would (a plan leaves once it is clear, or once its shortfall stalled for ``patience`` passes),
-    and a clearance level a plan already holds is skipped: the same plans as the planner, as one
-    exportable graph whose loops stop where the planner's do."""
+def _decoder_layer(layer, x: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+    """:class:`dscrl.planner.policy._DecoderLayer`'s forward with the map's cross-attention keys and
+    values ``kv = layer.kv_cross(memory)`` ``[M, N, 2 d]`` given: the same operations in the same
+    order, so the same values (tested with ``torch.equal``)."""
+    b, t, d = x.shape
+    q, k, v = layer.qkv_self(layer.norm_self(x)).chunk(3, dim=-1)
+    a = F.scaled_dot_product_attention(layer._heads(q), layer._heads(k), layer._heads(v))
+    x = x + layer.out_self(a.transpose(1, 2).reshape(b, t, d))
+    m = kv.shape[0]
+    k, v = kv.chunk(2, dim=-1)
+    q = layer.q_cross(layer.norm_cross(x)).reshape(m, (b // m) * t, d)
+    a = F.scaled_dot_product_attention(layer._heads(q), layer._heads(k), layer._heads(v))
+    x = x + layer.out_cross(a.transpose(1, 2).reshape(b, t, d))
+    return x + layer.ff(layer.norm_ff(x))
 
-    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
+
+def _check_one_hypothesis(planner) -> None:
+    if planner.hypotheses != 1:
+        raise ValueError(f"the planner proposes hypotheses={planner.hypotheses} plans per start and keeps one by "
+                         "exact phi; exporting that choice is not supported yet (export a planner with one "
+                         "hypothesis)")
+
+
+class PlannerMap(nn.Module):
+    """What a :class:`~dscrl.planner.PlanningPolicy`'s plans read of their map, computed once per map:
+    ``(mask [1, S, S], sdf [1, S, S], extent [1, 4])`` -> the map's tensors named in
+    :attr:`output_names`:
+
+    * ``memory_kv`` ``[2 L, 1, N, 2 d]``: each decoder layer's (then each refinement layer's)
+      cross-attention keys and values of the frozen encoder's tokens (figure 2; the encoder, the
+      token projection and ``kv_cross`` depend on the map only);
+    * ``probe_features`` ``[1, P, g, g]`` and ``probe_clearance`` ``[1, 3, S, S]``: the images the
+      refinement probe reads (``PlanningPolicy._probe``; with ``refine`` only);
+    * ``field`` ``[1, 3, S, S]``: the SDF (eq. 7, metres) and its x- and y-slopes, which the
+      clearance projection reads.
+
+    A robot's map seldom changes between replans, so the runtime keeps these and runs only
+    :class:`PlannerFromMap` per replan."""
+
+    def __init__(self, planner):
         super().__init__()
-        if planner.hypotheses != 1:
-            raise ValueError(f"the planner proposes hypotheses={planner.hypotheses} plans per start and keeps one by "
-                             "exact phi; exporting that choice is not supported yet (export a planner with one "
-                             "hypothesis)")
+        _check_one_hypothesis(planner)
         self.planner = planner
-        self.patience, self.tracking_passes = int(patience), int(tracking_passes)
+        self.output_names = ["memory_kv", *(["probe_features", "probe_clearance"] if planner.refine else []), "field"]
 
-    def forward(self, mask: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+    def _encode(self, mask: torch.Tensor) -> torch.Tensor:
+        """The frozen encoder's embedding of ``mask``. A mask smaller than the encoder's resolution
+        is first resampled here by the encoder's own rule (``F.interpolate(mode="area")``, each
+        output cell the mean of the one or two input cells it overlaps along each axis), as two
+        mean-of-two gathers: torch.onnx writes the area mode as a ``GatherND`` over every output
+        cell, which costs onnxruntime several milliseconds at 64 -> 224. On a 0/1 mask every sum
+        and halving is exact, so the embedding is the encoder's own (tested with ``torch.equal``)."""
+        encoder = self.planner.encoder
+        side, resolution = mask.shape[-1], encoder.resolution
+        if mask.shape[-2] != side or side >= resolution:
+            return encoder(mask)
+        cells = torch.arange(resolution)
+        first = cells * side // resolution                       # adaptive pooling's window [first, last]
+        last = ((cells + 1) * side + resolution - 1) // resolution - 1
+        x = mask.to(torch.float32)
+        x = (x.index_select(-2, first) + x.index_select(-2, last)) * 0.5
+        x = (x.index_select(-1, first) + x.index_select(-1, last)) * 0.5
+        return encoder(x)
+
+    def forward(self, mask: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor) -> tuple[torch.Tensor, ...]:
         from dscrl.planner.policy import _field_and_slope
 
         planner = self.planner
+        lo, hi = extent[:, :2], extent[:, 2:]
+        embedding = self._encode(mask)
+        memory = planner.token_proj(embedding) + planner.token_pos
+        layers = [*planner.layers, *(planner.refine_layers if planner.refine else [])]
+        memory_kv = torch.stack([layer.kv_cross(memory) for layer in layers])
+        field = _field_and_slope(sdf, mask.shape[0], lo, hi)
+        if not planner.refine:
+            return memory_kv, field
+        m, _, c = embedding.shape
+        g = planner.encoder.token_grid
+        features = planner.probe_proj(embedding.transpose(1, 2).reshape(m, c, g, g))
+        clearance = torch.cat([(field[:, :1] / 0.2).clamp(-2.0, 2.0), field[:, 1:]], dim=1)
+        return memory_kv, features, clearance, field
+
+
+class PlannerFromMap(nn.Module):
+    """The deterministic plan from a start on a map :class:`PlannerMap` read (eq. 6):
+    ``(*map tensors, extent [1, 4], x0 [1, 2]) -> plan [1, T+1, 2]``: the decoder with its
+    refinement pass, ``u = loc``, and the deployed plan's clearance projection
+    (:meth:`~dscrl.planner.PlanningPolicy.project_clear` at every clearance level, then the
+    subgoals-only fallback), with the planner's early exits.
+
+    The widest level runs first, alone (a trained planner's plan is mostly clear after it). Where
+    it is not, the narrower levels and the fallback run as one batch, a row each, in one loop:
+    each row moves as the planner's own projection at that level moves it (the rows do not
+    interact), a finished row stops moving, and the loop stops once the plan is decided (the first
+    level, widest first, that ends clear has ended and every wider one has ended not clear, or no
+    level held and the fallback has ended), so those cost the passes of the slowest deciding row
+    instead of the sum over the levels."""
+
+    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
+        super().__init__()
+        _check_one_hypothesis(planner)
+        self.planner = planner
+        self.patience, self.tracking_passes = int(patience), int(tracking_passes)
+        levels = planner.clearance_levels if planner.min_clearance is not None else []
+        self.register_buffer("levels", torch.tensor(levels, dtype=torch.float32), persistent=False)
+
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        planner = self.planner
+        if planner.refine:
+            memory_kv, features, clearance, field, extent, x0 = tensors
+        else:
+            (memory_kv, field, extent, x0), features, clearance = tensors, None, None
         # copies, not views of one tensor: a loop body's inputs may not alias each other
         lo, hi = extent[:, :2].clone(), extent[:, 2:].clone()
-        embedding = planner.encoder(mask)
-        field = _field_and_slope(sdf, x0.shape[0], lo, hi)
-        out = planner._decode(embedding, field, x0, lo, hi)          # [B, T, 1, 4]
+        out = self._decode(memory_kv, features, clearance, x0, lo, hi)          # [B, T, 1, 4]
         loc = out[:, :, 0, :2].contiguous()
         if planner.min_clearance is not None:
             loc = self._project(x0, loc, field, lo, hi)
         return planner.plan_from_pretanh(x0, loc)
 
+    def _decode(self, memory_kv, features, clearance, x0, lo, hi):
+        """``PlanningPolicy._decode`` (one hypothesis) on the map's keys, values and probe images."""
+        from dscrl.planner.policy import _sample_at
+
+        planner = self.planner
+        x0_normalised = 2.0 * (x0 - lo) / (hi - lo) - 1.0
+        x = planner.step_queries + planner.start_embed(planner.fourier(x0_normalised)).unsqueeze(1)
+        for i, layer in enumerate(planner.layers):
+            x = _decoder_layer(layer, x, memory_kv[i])
+        b, steps = x.shape[0], planner.num_queries * planner.steps_per_query
+        out = planner.head(planner.norm_out(x)).view(b, steps, -1, 4)[:, : planner.horizon]
+        if planner.refine:
+            first_plan = planner.plan_from_pretanh(x0, out[:, :, 0, :2].contiguous())
+            points = first_plan[:, 1:]
+            probe = torch.cat([_sample_at(image, points, lo, hi) for image in (features, clearance)], dim=-1)
+            probe = F.pad(probe, (0, 0, 0, steps - planner.horizon)).reshape(b, planner.num_queries, -1)
+            x = x + planner.probe_embed(probe)
+            for i, layer in enumerate(planner.refine_layers):
+                x = _decoder_layer(layer, x, memory_kv[len(planner.layers) + i])
+            out = out + planner.refine_head(planner.refine_norm(x)).view(b, steps, -1, 4)[:, : planner.horizon]
+        return out
+
     # PlanningPolicy._project and project_clear, with masks where those set finished rows aside
     def _project(self, x0, loc, field, lo, hi):
         planner = self.planner
-        levels = planner.clearance_levels
-        done = torch.zeros(x0.shape[0], dtype=torch.bool, device=x0.device)
-        if len(levels) == 1 and not planner.clear_segments:
-            return self._project_clear(x0, loc, field, lo, hi, levels[0], planner.clear_segments, done)
-        out = loc
-        for level in levels:  # widest first; a plan keeps the first level after which it holds min_clearance
-            candidate = self._project_clear(x0, loc, field, lo, hi, level, planner.clear_segments, done)
-            points = planner._clearance_points(planner.plan_from_pretanh(x0, candidate))
-            clear = self._read(field, points, lo, hi)[..., 0].amin(dim=1) >= planner.min_clearance
-            out = torch.where((clear & ~done).view(-1, 1, 1), candidate, out)
-            done = done | clear
-        fallback = self._project_clear(x0, loc, field, lo, hi, planner.min_clearance, 0, done)
-        return torch.where(done.view(-1, 1, 1), out, fallback)
+        b = x0.shape[0]
+        done = torch.zeros(b, dtype=torch.bool, device=x0.device)
+        if len(planner.clearance_levels) == 1 and not planner.clear_segments:
+            return self._project_clear(x0, loc, field, lo, hi, planner.clearance_levels[0], 0, done)
+        # the widest level alone first: a trained planner's plans are mostly clear after it, and one
+        # row per pass costs less than a batch of them once the plan is long (T = 60: a third)
+        widest = self._project_clear(x0, loc, field, lo, hi, planner.clearance_levels[0], planner.clear_segments, done)
+        done = self._holds(widest, x0, field, lo, hi)
+        out = torch.where(done.view(-1, 1, 1), widest, loc)
+        levels = self.levels.shape[0] - 1
+        if levels == 0:
+            fallback = self._project_clear(x0, loc, field, lo, hi, planner.min_clearance, 0, done)
+            return torch.where(done.view(-1, 1, 1), out, fallback)
+        groups = levels + 1  # the narrower levels, widest first, then the fallback (subgoals only, to min_clearance)
+
+        def per_group(t):  # rows group-major: row k B + b is start b in group k
+            return t.repeat(groups, *([1] * (t.dim() - 1)))
+
+        clearance = torch.cat([self.levels[1:], self.levels.new_full((1,), planner.min_clearance)])
+        clearance = clearance.repeat_interleave(b).view(-1, 1, 1)
+        fallback = torch.arange(groups * b, device=x0.device) >= levels * b
+        group_field = field if field.shape[0] == 1 else per_group(field)
+        group_lo, group_hi = per_group(lo), per_group(hi)
+        candidates = self._project_clear(per_group(x0), per_group(loc), group_field, group_lo, group_hi, clearance,
+                                         planner.clear_segments, per_group(done), levels=levels, fallback=fallback)
+        clear = self._holds(candidates, per_group(x0), group_field, group_lo, group_hi).view(groups, b)
+        candidates = candidates.view(groups, b, *loc.shape[1:])
+        for level in range(levels):  # widest first; a plan keeps the first level after which it holds min_clearance
+            out = torch.where((clear[level] & ~done).view(-1, 1, 1), candidates[level], out)
+            done = done | clear[level]
+        return torch.where(done.view(-1, 1, 1), out, candidates[levels])
+
+    def _holds(self, loc, x0, field, lo, hi):
+        """Whether each plan keeps ``min_clearance`` at its subgoals and segment points ``[B]``."""
+        planner = self.planner
+        points = planner._clearance_points(planner.plan_from_pretanh(x0, loc))
+        return self._read(field, points, lo, hi)[..., 0].amin(dim=1) >= planner.min_clearance
 
     @staticmethod
     def _read(field, points, lo, hi):
@@ -157,26 +294,50 @@ class DeterministicPlanner(nn.Module):
 
         return _sample_at(field, points, lo, hi)
 
-    def _project_clear(self, x0, loc, field, lo, hi, clearance: float, segments: int, done):
-        """:meth:`PlanningPolicy.project_clear` of the plans not ``done`` (those keep ``loc``)."""
+    def _project_clear(self, x0, loc, field, lo, hi, clearance, segments: int, done, levels: int | None = None,
+                       fallback: torch.Tensor | None = None):
+        """:meth:`PlanningPolicy.project_clear` of the plans not ``done`` (those keep ``loc``) to
+        ``clearance`` (a number, or one per row ``[R, 1, 1]``). With ``levels``, the rows are
+        groups of the same starts: ``levels`` clearance levels widest first, then the rows
+        ``fallback`` marks, which keep their subgoals clear and not the segment points (the
+        segment points' shortfall is zero there: the subgoals-only projection's moves, and its
+        total, summed over the subgoals alone); the loop stops once every start's plan is decided
+        (:class:`PlannerFromMap`)."""
         planner = self.planner
         limit = planner.delta_g * (1.0 - 1e-3)
         start, t = x0.unsqueeze(1).clone(), loc.shape[1]
         iterations = planner.clearance_iterations
+        min_clearance = planner.min_clearance
+        if fallback is not None:  # 1 at the points a row keeps clear, 0 at a fallback row's segment points
+            kept = torch.cat([torch.ones_like(fallback, dtype=loc.dtype).view(-1, 1).expand(-1, t),
+                              (~fallback).to(loc.dtype).view(-1, 1).expand(-1, t * segments)], dim=1).unsqueeze(-1)
 
-        def keep_going(i, loc, best, stalls, done):
-            return (i < iterations) & ~done.all()
+        def keep_going(i, loc, best, stalls, done, clear):
+            if levels is None:
+                return (i < iterations) & ~done.all()
+            ended = done.view(levels + 1, -1)
+            open_ = (~ended[:levels]).to(torch.int32)
+            open_before = torch.cumsum(open_, dim=0) - open_        # levels wider than this one still moving
+            decided = (clear.view(levels + 1, -1)[:levels] & ended[:levels] & (open_before == 0)).any(dim=0)
+            decided = decided | ((open_.sum(dim=0) == 0) & ended[levels])  # no level held: the fallback's plan
+            return (i < iterations) & ~decided.all()
 
-        def step(i, loc, best, stalls, done):
+        def step(i, loc, best, stalls, done, clear):
             full = planner.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
             read = self._read(field, planner._clearance_points(full, segments), lo, hi)
             shortfall = torch.relu(clearance - read[..., :1])
-            total = shortfall.flatten(1).sum(dim=1)
+            if fallback is None:
+                total = shortfall.flatten(1).sum(dim=1)
+            else:
+                shortfall = shortfall * kept
+                total = torch.where(fallback, shortfall[:, :t].flatten(1).sum(dim=1), shortfall.flatten(1).sum(dim=1))
             improved = total < 0.99 * best  # best starts at inf: the first pass sets it, as the planner's does
             best = torch.where(improved, total, best)
             stalls = torch.where(improved, torch.zeros_like(stalls), stalls + 1)
             active = (total > 0) & (stalls < self.patience) & ~done
+            # a row that ends here keeps this pass's plan: whether it is clear decides the level
+            clear = read[..., 0].amin(dim=1) >= min_clearance
             push = shortfall * F.normalize(read[..., 1:], dim=-1, eps=1e-6)
             target = plan + push[:, :t]
             if segments:  # a segment's shortest inside point moves both its ends
@@ -198,11 +359,28 @@ class DeterministicPlanner(nn.Module):
                 previous = torch.cat([start, start + tracked[:, :-1].cumsum(dim=1)], dim=1)
             deviation = torch.where(exceeds, tracked, deviation)
             moved = torch.atanh(deviation / planner.delta_g)
-            return i + 1, torch.where(active.view(-1, 1, 1), moved, loc), best, stalls, ~active
+            return i + 1, torch.where(active.view(-1, 1, 1), moved, loc), best, stalls, ~active, clear
 
         best = torch.full((x0.shape[0],), math.inf, dtype=loc.dtype, device=loc.device)
-        state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone())
+        state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone(),
+                 torch.zeros_like(done))
         return _while(keep_going, step, state)[1]
+
+
+class DeterministicPlanner(nn.Module):
+    """A :class:`~dscrl.planner.PlanningPolicy`'s deterministic plan on tensors only (one map):
+    ``(mask [B, H, W], sdf [B, H, W], extent [B, 4], x0 [B, 2]) -> plan [B, T+1, 2]`` (eq. 6), with
+    the deployed plan's clearance projection: :class:`PlannerMap` then :class:`PlannerFromMap`,
+    the two graphs ``dscrl export`` writes. The same plans as the planner (tested with
+    ``torch.equal``), as graphs whose loops stop where the planner's do."""
+
+    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
+        super().__init__()
+        self.map = PlannerMap(planner)
+        self.from_map = PlannerFromMap(planner, patience, tracking_passes)
+
+    def forward(self, mask: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        return self.from_map(*self.map(mask, sdf, extent), extent, x0)
 
 
 # ----------------------------------------------------------------------------- the controller
@@ -256,6 +434,18 @@ def describe(cfg, task, env, planner, controller: MeanActionController, source: 
     observation_dim = env.observation_spec["observation"].shape[-1]
     shapes = {"observation": [1, observation_dim], "goal_obs": [1, 2], "next_goal_obs": [1, 2], "subgoal_time": [1, 1]}
     low, high = (controller.centre - controller.half_width).tolist(), (controller.centre + controller.half_width).tolist()
+    layers = len(planner.layers) * (2 if planner.refine else 1)
+    grid, d_model = planner.encoder.token_grid, planner.token_proj.out_features
+    map_outputs = [_tensor("memory_kv", [layers, 1, grid * grid, 2 * d_model],
+                           "each decoder layer's, then each refinement layer's, cross-attention keys and values of "
+                           "the map tokens (no unit)")]
+    if planner.refine:
+        map_outputs += [_tensor("probe_features", [1, planner.probe_proj.out_channels, grid, grid],
+                                "the refinement probe's learned map features (no unit)"),
+                        _tensor("probe_clearance", [1, 3, side, side], "sdf / 0.2 m clamped to +-2, then the sdf's "
+                                "x- and y-slopes (metres per metre)")]
+    map_outputs.append(_tensor("field", [1, 3, side, side], "the sdf (metres), then its x- and y-slopes (metres per "
+                               "metre); rows as the mask's"))
     goal_radius = cfg.goal_radius if cfg.goal_radius > 0 else float(getattr(base, "goal_radius", 0.1))
     robot = {"preset": cfg.robot, "radius": task.robot_radius, "control_period": float(base.control_period),
              "goal_radius": goal_radius, "subgoal_budget": int(cfg.subgoal_budget)}
@@ -270,15 +460,21 @@ def describe(cfg, task, env, planner, controller: MeanActionController, source: 
         "task": {"name": cfg.task, "horizon": horizon, "formula": str(task.formula),
                  "regions": [{"name": r.name, "center": list(r.center), "radius": r.radius} for r in task.regions]},
         "robot": robot,
-        "planner": {
-            "file": "planner" + suffix,
+        "planner_map": {
+            "file": "planner_map" + suffix,
             "inputs": [
                 _tensor("mask", [1, side, side], "1 = obstacle (occupied or unknown), 0 = free; row 0 at ymax"),
                 _tensor("sdf", [1, side, side], "metres to the nearest obstacle at each cell centre (negative inside; "
                         "dscrl.maps.SignedDistanceField(mask, extent).field)"),
                 _tensor("extent", [1, 4], "metres: xmin, ymin, xmax, ymax of the map (square cells)"),
-                _tensor("x0", [1, 2], "metres, map frame: the start g_0"),
             ],
+            "outputs": map_outputs,
+        },
+        "planner": {
+            "file": "planner" + suffix,
+            "inputs": [*(_tensor(spec["name"], spec["shape"], f"planner_map's {spec['name']}") for spec in map_outputs),
+                       _tensor("extent", [1, 4], "metres: xmin, ymin, xmax, ymax of the map (square cells)"),
+                       _tensor("x0", [1, 2], "metres, map frame: the start g_0")],
             "outputs": [_tensor("plan", [1, horizon + 1, 2], "metres, map frame: subgoals g_0..g_T (g_0 = x0)")],
             "delta_g": planner.delta_g,
             "min_clearance": planner.min_clearance,
@@ -299,8 +495,9 @@ def describe(cfg, task, env, planner, controller: MeanActionController, source: 
 
 # ----------------------------------------------------------------------------- export
 def example_inputs(cfg, task, env, planner, controller: MeanActionController, seed: int = 0):
-    """One planner input (a map of the run's preset, its SDF, extent and a free start) and one
-    controller input, as ``(planner_args, controller_args)`` tuples of tensors."""
+    """One planner input (a map of the run's preset, its SDF, extent and a free start:
+    :class:`DeterministicPlanner`'s arguments) and one controller input, as
+    ``(planner_args, controller_args)`` tuples of tensors."""
     base = env.base_env if hasattr(env, "base_env") else env
     pool = base.map_pool
     generator = torch.Generator().manual_seed(seed)
@@ -314,19 +511,25 @@ def example_inputs(cfg, task, env, planner, controller: MeanActionController, se
 
 
 def export_pair(source: str | Path, out_dir: str | Path, fmt: str = "onnx", verbose: bool = False) -> dict:
-    """Write ``planner.onnx``, ``controller.onnx`` (``fmt="torch"``: ``.pt2`` files of
-    ``torch.export``) and ``deploy.json`` for ``source`` into ``out_dir``; returns the JSON dict."""
+    """Write ``planner_map.onnx``, ``planner.onnx``, ``controller.onnx`` (``fmt="torch"``: ``.pt2``
+    files of ``torch.export``) and ``deploy.json`` for ``source`` into ``out_dir``; returns the JSON
+    dict. The ONNX graphs go through onnxscript's optimiser (constant folding, fusions: a loop body
+    keeps about a third of its nodes, and a replan costs less per pass)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     path = resolve_source(source)
     cfg, task, env, planner, actor = load_pair(path)
     planner_module, controller = DeterministicPlanner(planner).eval(), MeanActionController(actor).eval()
     meta = describe(cfg, task, env, planner, controller, path, fmt)
-    planner_args, controller_args = example_inputs(cfg, task, env, planner, controller)
+    (mask, sdf, extent, x0), controller_args = example_inputs(cfg, task, env, planner, controller)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
-        for module, args, part in ((planner_module, planner_args, "planner"), (controller, controller_args, "controller")):
+        map_args = (mask, sdf, extent)
+        from_map_args = (*planner_module.map(*map_args), extent, x0)
+        for module, args, part in ((planner_module.map, map_args, "planner_map"),
+                                   (planner_module.from_map, from_map_args, "planner"),
+                                   (controller, controller_args, "controller")):
             names = [spec["name"] for spec in meta[part]["inputs"]]
             target = out_dir / meta[part]["file"]
             if fmt == "onnx":
@@ -353,5 +556,5 @@ def _export_onnx(module, args, target: Path, input_names, output_names, verbose:
             warnings.simplefilter("ignore")
         program = torch.onnx.export(module, args, dynamo=True, input_names=list(input_names),
                                     output_names=list(output_names), opset_version=OPSET, external_data=False,
-                                    verbose=verbose, optimize=False)  # the graph optimiser takes minutes on the loops
+                                    verbose=verbose, optimize=True)
     program.save(str(target))

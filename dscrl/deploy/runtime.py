@@ -1,12 +1,14 @@
 """The robot-side runtime of an exported pair: map, pose and LiDAR scan in, velocity command out.
 
 :class:`PolicyRuntime` runs the pair ``dscrl export`` wrote (``deploy.json`` beside
-``planner.onnx``/``controller.onnx``, or the ``.pt2`` files of ``--format torch``) the way the
-simulator's plan-following loop runs it (paper section 4-C; :class:`dscrl.collectors.PlanFollowTransform`):
+``planner_map.onnx``, ``planner.onnx`` and ``controller.onnx``, or the ``.pt2`` files of ``--format
+torch``) the way the simulator's plan-following loop runs it (paper section 4-C;
+:class:`dscrl.collectors.PlanFollowTransform`):
 
 1. a map (a ROS ``map_server`` YAML + image, or an occupancy array with its extent) becomes the
    planner's square obstacle mask and its signed distance field (eq. 7);
-2. :meth:`PolicyRuntime.replan` plans ``tau = (g_0..g_T)`` from the robot's position (eq. 6);
+2. :meth:`PolicyRuntime.replan` plans ``tau = (g_0..g_T)`` from the robot's position (eq. 6); what
+   the plan reads of the map is computed once per map (:class:`ExportedPair`);
 3. every control period :meth:`PolicyRuntime.command` takes the pose and the scan, advances to the
    next subgoal when the current one is within the goal radius, and returns the controller's mean
    action as ``(linear m/s, angular rad/s)``; once ``g_T`` is reached, or a subgoal's step budget
@@ -34,10 +36,18 @@ __all__ = ["ExportedPair", "DeployedMap", "PolicyRuntime", "scan_to_beams"]
 class ExportedPair:
     """The planner and controller of an export folder, run by onnxruntime (``.onnx``) or torch (``.pt2``).
 
+    The planner is two graphs: ``planner_map`` (what a plan reads of its map: the encoder's
+    cross-attention keys and values, the probe's images, the SDF's field) and ``planner`` (those,
+    the extent and the start -> the plan). :meth:`plan` keeps the last map's ``planner_map``
+    outputs and runs only ``planner`` while the map's arrays stay equal (compared by value, so a
+    map changed in place is a new map), which is what a robot replanning on its map does.
+
     Args:
-        folder: what ``dscrl export`` wrote (``deploy.json`` and the two model files).
+        folder: what ``dscrl export`` wrote (``deploy.json`` and the model files).
         threads: intra-op threads of the backend (1: what a robot's control loop gets).
     """
+
+    PARTS = ("planner_map", "planner", "controller")
 
     def __init__(self, folder: str | Path, threads: int = 1):
         folder = Path(folder)
@@ -45,10 +55,14 @@ class ExportedPair:
         if not meta_path.exists():
             raise FileNotFoundError(f"{folder} holds no deploy.json: pass a folder written by `dscrl export`")
         self.meta = json.loads(meta_path.read_text())
+        if "planner_map" not in self.meta:
+            raise ValueError(f"{meta_path} names no planner_map graph: it was written by an older `dscrl export`; "
+                             "export the run again")
         self.format = self.meta["format"]
-        self.planner_inputs = [spec["name"] for spec in self.meta["planner"]["inputs"]]
-        self.controller_inputs = [spec["name"] for spec in self.meta["controller"]["inputs"]]
-        files = [folder / self.meta[part]["file"] for part in ("planner", "controller")]
+        self.inputs = {part: [spec["name"] for spec in self.meta[part]["inputs"]] for part in self.PARTS}
+        self.map_outputs = [spec["name"] for spec in self.meta["planner_map"]["outputs"]]
+        self.controller_inputs = self.inputs["controller"]
+        files = [folder / self.meta[part]["file"] for part in self.PARTS]
         for path in files:
             if not path.exists():
                 raise FileNotFoundError(f"{path} is missing: deploy.json names it")
@@ -59,38 +73,56 @@ class ExportedPair:
                 raise ImportError("running ONNX files needs onnxruntime: pip install 'dscrl[deploy]'") from None
             options = ort.SessionOptions()
             options.intra_op_num_threads = options.inter_op_num_threads = int(threads)
-            self._planner, self._controller = (ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"])
-                                               for p in files)
+            sessions = [ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"]) for p in files]
         elif self.format == "torch":
             import torch
 
             torch.set_num_threads(int(threads))
-            self._planner, self._controller = (torch.export.load(str(p)).module() for p in files)
+            sessions = [torch.export.load(str(p)).module() for p in files]
         else:
             raise ValueError(f"deploy.json's format is {self.format!r}; expected 'onnx' or 'torch'")
+        self._sessions = dict(zip(self.PARTS, sessions))
+        self._map_key, self._map_tensors = None, None
 
-    def _run(self, session, names, arrays) -> np.ndarray:
+    def _run(self, part: str, arrays) -> list[np.ndarray]:
+        names = self.inputs[part]
         arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in arrays]
+        session = self._sessions[part]
         if self.format == "onnx":
-            return session.run(None, dict(zip(names, arrays)))[0]
+            return session.run(None, dict(zip(names, arrays)))
         import torch
 
         with torch.no_grad():
-            return session(*(torch.from_numpy(a) for a in arrays)).numpy()
+            out = session(*(torch.from_numpy(a) for a in arrays))
+        return [t.numpy() for t in (out if isinstance(out, (tuple, list)) else (out,))]
+
+    def map_tensors(self, mask: np.ndarray, sdf: np.ndarray, extent) -> dict[str, np.ndarray]:
+        """The ``planner_map`` outputs of one map ``mask``/``sdf`` ``[S, S]`` over ``extent``
+        (``{name: array}``, batch 1): those of the last map when its arrays are equal to these."""
+        arrays = [np.asarray(a, dtype=np.float32)[None] for a in (mask, sdf, extent)]
+        key = self._map_key
+        if key is None or not all(np.array_equal(a, b) for a, b in zip(arrays, key)):
+            tensors = dict(zip(self.map_outputs, self._run("planner_map", arrays)))
+            # copies: an array the caller changes in place must not change the key with it
+            self._map_key, self._map_tensors = [a.copy() for a in arrays], tensors
+        return self._map_tensors
+
+    def forget_map(self) -> None:
+        """Drop the kept ``planner_map`` outputs: the next :meth:`plan` reads its map afresh."""
+        self._map_key, self._map_tensors = None, None
 
     def plan(self, mask: np.ndarray, sdf: np.ndarray, extent, x0) -> np.ndarray:
         """The deterministic plan ``[T+1, 2]`` (metres) on one map ``mask``/``sdf`` ``[S, S]`` from ``x0``."""
-        return self._run(self._planner, self.planner_inputs,
-                         (np.asarray(mask)[None], np.asarray(sdf)[None], np.asarray(extent)[None],
-                          np.asarray(x0)[None]))[0]
+        feeds = {**self.map_tensors(mask, sdf, extent), "extent": np.asarray(extent)[None], "x0": np.asarray(x0)[None]}
+        return self._run("planner", [feeds[name] for name in self.inputs["planner"]])[0][0]
 
     def act(self, inputs: dict) -> np.ndarray:
         """The mean action ``[2]`` (fractions of the top speeds) for the controller's named inputs."""
         missing = set(self.controller_inputs) - set(inputs)
         if missing:
             raise ValueError(f"the controller needs the inputs {sorted(missing)} too (it takes {self.controller_inputs})")
-        return self._run(self._controller, self.controller_inputs,
-                         [np.asarray(inputs[name]).reshape(1, -1) for name in self.controller_inputs])[0]
+        arrays = [np.asarray(inputs[name]).reshape(1, -1) for name in self.controller_inputs]
+        return self._run("controller", arrays)[0][0]
 
 
 # ----------------------------------------------------------------------------- the map
@@ -184,15 +216,18 @@ class _Spec:
 
     def __init__(self, formula, robot_radius: float, horizon: int):
         self.formula, self.robot_radius, self.horizon = formula, float(robot_radius), int(horizon)
+        self._world, self._avoid = None, None
 
     def robustness(self, path: np.ndarray, world: DeployedMap) -> float:
         import torch
 
         from dscrl.maps import AvoidObstacles, SignedDistanceField
 
-        avoid = AvoidObstacles(SignedDistanceField(world.mask, world.extent), margin=self.robot_radius)
+        if world is not self._world:  # the SDF's distance transform once per map, not per replan
+            self._avoid = AvoidObstacles(SignedDistanceField(world.mask, world.extent), margin=self.robot_radius)
+            self._world = world
         points = torch.as_tensor(np.asarray(path, dtype=np.float32))[None]
-        return float(self.formula.robustness(points, semantics="exact", predicates={"avoid": avoid})[0])
+        return float(self.formula.robustness(points, semantics="exact", predicates={"avoid": self._avoid})[0])
 
 
 def _make_spec(task, regions, meta) -> _Spec | None:
@@ -240,7 +275,7 @@ class PolicyRuntime:
         if "max_linear_velocity" not in robot:
             raise ValueError(f"the runtime drives a differential-drive TurtleBot3; this pair was trained for "
                              f"{robot['preset']!r}")
-        self.side = int(meta["planner"]["inputs"][0]["shape"][-1])
+        self.side = int(meta["planner_map"]["inputs"][0]["shape"][-1])
         self.horizon = int(meta["task"]["horizon"])
         self.max_linear, self.max_angular = float(robot["max_linear_velocity"]), float(robot["max_angular_velocity"])
         self.goal_radius, self.subgoal_budget = float(robot["goal_radius"]), int(robot["subgoal_budget"])
@@ -263,9 +298,21 @@ class PolicyRuntime:
             world = DeployedMap.from_occupancy(world[0], world[1], self.side)
         else:
             raise TypeError(f"world must be a DeployedMap, a ROS map YAML path or (mask, extent), got {type(world).__name__}")
-        self.world = world
+        self._world = world
+        # the planner's inputs of this map, and its planner_map outputs now rather than at the first replan
+        self._planner_map = (world.mask.astype(np.float32), world.sdf, np.asarray(world.extent, dtype=np.float32))
+        self.pair.map_tensors(*self._planner_map)
         self.plan_ = None
         self.status = "no plan"
+
+    @property
+    def world(self) -> DeployedMap:
+        """The map being planned on (:meth:`set_map` changes it)."""
+        return self._world
+
+    @world.setter
+    def world(self, world) -> None:
+        self.set_map(world)
 
     def replan(self, pose) -> np.ndarray:
         """Plan from the robot's position ``pose[:2]`` (metres, map frame) and start following it at
@@ -273,14 +320,23 @@ class PolicyRuntime:
         x0 = np.asarray(pose, dtype=np.float32)[:2]
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"pose must be finite (x, y[, yaw]) metres, got {pose!r}")
-        self.plan_ = self.pair.plan(self.world.mask.astype(np.float32), self.world.sdf,
-                                    np.asarray(self.world.extent, dtype=np.float32), x0)
+        self.plan_ = self.pair.plan(*self._planner_map, x0)
         self.subgoal_index, self.subgoal_steps, self.steps = 1, 0, 0
         self._commanded = False
         self.executed = np.repeat(self.plan_[:1], self.horizon + 1, axis=0)
-        self.plan_robustness = self.spec.robustness(self.plan_, self.world) if self.spec else math.nan
+        self._plan_robustness = None
         self.status = "following"
         return self.plan_
+
+    @property
+    def plan_robustness(self) -> float:
+        """phi of the plan being followed (``nan`` without a spec or a plan); computed when first
+        read after a :meth:`replan`, so a replan costs the plan only."""
+        if self.spec is None or self.plan_ is None:
+            return math.nan
+        if self._plan_robustness is None:
+            self._plan_robustness = self.spec.robustness(self.plan_, self.world)
+        return self._plan_robustness
 
     @property
     def plan(self) -> np.ndarray | None:
