@@ -13,6 +13,6 @@ def git_commit() -> str:
     (an installed wheel) or without git."""
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+                              cwd=Path(__file__).parent, check=True, timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -30,12 +30,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import subprocess
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from dscrl.provenance import git_commit
 
 __all__ = ["PRETRAINED", "resolve_source", "load_pair", "PlannerMap", "PlannerFromMap", "DeterministicPlanner",
            "MeanActionController", "export_pair", "DEPLOY_JSON"]
@@ -417,14 +418,6 @@ _CONTROL_INPUT_UNITS = {
 }
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def describe(cfg, task, env, planner, controller: MeanActionController, source: Path, fmt: str) -> dict:
     """The ``deploy.json`` dictionary of an exported pair."""
     base = env.base_env if hasattr(env, "base_env") else env
@@ -456,7 +449,7 @@ def describe(cfg, task, env, planner, controller: MeanActionController, source: 
     return {
         "format": fmt,
         "source": str(source),
-        "commit": _commit(),
+        "commit": git_commit(),
         "task": {"name": cfg.task, "horizon": horizon, "formula": str(task.formula),
                  "regions": [{"name": r.name, "center": list(r.center), "radius": r.radius} for r in task.regions]},
         "robot": robot,
