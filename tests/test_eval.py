@@ -166,7 +166,7 @@ def test_executed_phi_sits_beside_plan_phi_and_counts_plans_met_but_executions_n
     assert [row["executed_satisfied"] for row in rows] == [True, False, False, True]
     assert EvalResult(**result.as_dict()) == result  # results.json round trip
     table = format_table({"sequence": {"aligned": result}}).splitlines()
-    assert "phi>0 plan / executed w." in table[0] and "plan met, execution not w." in table[0]
+    assert "phi>0 plan / executed with alignment" in table[0] and "plan met, execution not with alignment" in table[0]
     assert table[2].endswith("| 75.0% / 50.0% | 25.0% |")
 
 
