@@ -23,6 +23,7 @@ import datetime
 import io
 import json
 import lzma
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -274,3 +275,4 @@ def evaluate(config: dict, planner_weights: dict, actor_weights: dict, episodes:
 def save_bytes_atomic(path: Path, data: bytes) -> None:
     """``data`` to ``path`` through :func:`dscrl.checkpoint.save_atomic`'s temporary-file-and-replace."""
     save_atomic(data, path, keep_previous=False, writer=lambda blob, handle: handle.write(blob))
+    os.chmod(path, 0o644)  # package data: readable by every user (the temporary file was private)
