@@ -283,3 +283,21 @@ def test_a_state_dict_that_is_not_a_planner_is_named():
 
     with pytest.raises(ValueError, match="not a PlanningPolicy state_dict"):
         PlanningPolicy.architecture({"actor.weight": torch.zeros(2)})
+
+
+def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
+    import os
+
+    from dscrl.recipes.build import set_threads
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    try:
+        monkeypatch.setattr(os, "getloadavg", lambda: (3.2, 0.0, 0.0))
+        assert set_threads(0) == 1 and torch.get_num_threads() == 1  # 4 cores, 3 busy
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.4, 0.0, 0.0))
+        assert set_threads(0) == 2  # never more than 2 by default
+        monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 0.0, 0.0))
+        assert set_threads(0) == 1 and set_threads(3) == 3  # an explicit count is kept
+    finally:
+        torch.set_num_threads(before)

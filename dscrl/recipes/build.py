@@ -231,12 +231,23 @@ def reward_h_scale(cfg: Config, task) -> float:
 
 
 def set_threads(threads: int) -> int:
-    """Torch's CPU threads for a run: ``threads``, or with 0 the smaller of 2 and the cores this
-    process may use. Why not torch's default (every core): on a shared machine more threads than
-    free cores slow small-tensor work many times over."""
+    """Torch's CPU threads for a run: ``threads``, or with 0 the cores free now, between 1 and 2:
+    the cores this process may use less the machine's load (the 1-minute load average, the
+    processes already running). Why not torch's default (every core): on a shared machine more
+    threads than free cores slow small-tensor work many times over (measured: the quick start's
+    phi pre-training at 2 threads beside two busy processes on 2 cores ran 4 s per step)."""
+    threads = threads or min(2, max(1, free_cores()))
+    torch.set_num_threads(threads)
+    return threads
+
+
+def free_cores() -> int:
+    """Cores this process may use, less the machine's 1-minute load average (rounded), at least 0."""
     import os
 
     available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    threads = threads or min(2, available)
-    torch.set_num_threads(threads)
-    return threads
+    try:
+        busy = round(os.getloadavg()[0])
+    except (AttributeError, OSError):  # no load average on this platform
+        busy = 0
+    return max(0, available - busy)
