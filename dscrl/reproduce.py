@@ -48,6 +48,7 @@ from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEPLOYMENTS = ("paper", "full")
+ROBOT_NAMES = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}
 LOSSES = ("stl", "rs", "rm")
 LOSS_NAMES = {"stl": "Ours (eq. 4)", "rs": "RS (eq. 5)", "rm": "RM"}
 PAPER_TASKS = ("cover", "loop")  # the tasks of the paper's Table III and Fig. 4
@@ -118,7 +119,7 @@ def ablation_steps(robot: str, tasks, table1_dir: Path, episodes: int = 1000, se
 
 def ablation_markdown(rows: list[dict]) -> str:
     """One table: per task, the paper's deployment, then each addition alone, then all of them."""
-    robot = rows[0]["robot"] if rows else "?"
+    robot = ROBOT_NAMES.get(rows[0]["robot"], rows[0]["robot"]) if rows else "?"
     out = [f"**{robot}: Table I's pairs under the paper's deployment, each addition alone, and all of them**", "",
            "| task | deployment | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | episodes |",
            "|---|---|---|---|---|---|---|"]
@@ -165,7 +166,7 @@ def table1_rows(steps: list[dict], commit: str) -> list[dict]:
 
 def table1_markdown(rows: list[dict]) -> str:
     """The markdown of Table I from its JSON rows: one table per deployment, the paper's first."""
-    robot = rows[0]["robot"] if rows else "?"
+    robot = ROBOT_NAMES.get(rows[0]["robot"], rows[0]["robot"]) if rows else "?"
     out = []
     for deployment in DEPLOYMENTS:
         cells = {(r["task"], r["column"]): r for r in rows if r["deployment"] == deployment}
