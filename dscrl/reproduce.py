@@ -309,17 +309,21 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
 def table3_runs(robot: str, tasks, seeds: int, out: Path, overrides=()) -> list[dict]:
     """Table III's runs: per task, loss and seed, a from-scratch run of
     ``configs/table3/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``."""
+    return [spec for task in tasks for spec in _seed_runs("table3", "Table III", robot, task, seeds, out, overrides)]
+
+
+def _seed_runs(folder: str, title: str, robot: str, task: str, seeds: int, out: Path, extra) -> list[dict]:
+    """Per loss and seed, the run of ``configs/<folder>/<robot>/<loss>_<task>.yaml`` in
+    ``out/<task>/<loss>/seed<k>``: its ``dscrl train`` argv (``extra`` options last)."""
     runs = []
-    for task in tasks:
-        for loss in LOSSES:
-            config = CONFIGS / "table3" / robot / f"{loss}_{task}.yaml"
-            if not config.exists():
-                raise FileNotFoundError(f"no config for Table III {robot}/{task}/{loss}: {config}")
-            for seed in range(seeds):
-                run = out / task / loss / f"seed{seed}"
-                runs.append({"task": task, "loss": loss, "seed": seed, "run": run,
-                             "argv": ["--config", str(config), "--out-dir", str(run), "--seed", str(seed),
-                                      *overrides]})
+    for loss in LOSSES:
+        config = CONFIGS / folder / robot / f"{loss}_{task}.yaml"
+        if not config.exists():
+            raise FileNotFoundError(f"no config for {title} {robot}/{task}/{loss}: {config}")
+        for seed in range(seeds):
+            run = out / task / loss / f"seed{seed}"
+            runs.append({"task": task, "loss": loss, "seed": seed, "run": run,
+                         "argv": ["--config", str(config), "--out-dir", str(run), "--seed", str(seed), *extra]})
     return runs
 
 
@@ -393,17 +397,10 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
             if not needed.exists():
                 raise FileNotFoundError(f"Fig. 4 aligns Table I's unaligned {task} pair: {needed} is missing (run "
                                         f"dscrl reproduce table1 --robot {robot} first, or pass --table1-dir)")
-        for loss in LOSSES:
-            config = CONFIGS / "fig4" / robot / f"{loss}_{task}.yaml"
-            if not config.exists():
-                raise FileNotFoundError(f"no config for Fig. 4 {robot}/{task}/{loss}: {config}")
-            for seed in range(seeds):
-                run = out / task / loss / f"seed{seed}"
-                runs.append({"task": task, "loss": loss, "seed": seed, "run": run, "done": run / "results.json",
-                             "kind": "train", "name": f"align {task} with {loss}, seed {seed}",
-                             "argv": ["--config", str(config), "--out-dir", str(run), "--seed", str(seed),
-                                      "--planner-checkpoint", str(planner), "--control-checkpoint", str(control),
-                                      *overrides]})
+        extra = ["--planner-checkpoint", str(planner), "--control-checkpoint", str(control), *overrides]
+        for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra):
+            runs.append({**spec, "done": spec["run"] / "results.json", "kind": "train",
+                         "name": f"align {task} with {spec['loss']}, seed {spec['seed']}"})
     return runs
 
 
