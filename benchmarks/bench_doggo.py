@@ -14,6 +14,12 @@ For each ``num_envs`` it prints, on the same machine and in the same run:
 * ``ant``: torchrl's ``AntEnv(backend="mujoco")`` rollout with random actions (frame skip 5), the
   issue's reference (about 990 steps/s for one env on the quiet 2-core machine).
 
+With ``--training`` it also times the controller's training loop as it runs: ``PlanFollowCollector``
+batches of the Doggo behind ``TrotGait`` with the goal-conditioned gait actor in the loop
+(``make_gait_modules``, random subgoals), and splits each batch's wall clock into physics
+(``mujoco.rollout``), LiDAR (``mj_multiRay``), policy (the actor's forward) and the rest (the
+collector, the env's torch side, the gait transform, subgoal drawing and resets).
+
 An env step is one robot advanced by one control period (0.1 s = 10 physics steps for Doggo).
 """
 
@@ -76,6 +82,59 @@ def doggo_figures(num_envs: int, steps: int, threads: int, pool) -> dict:
     return out
 
 
+class _Stopwatch:
+    """Seconds spent inside wrapped callables, per name."""
+
+    def __init__(self):
+        self.seconds = {}
+
+    def wrap(self, name: str, function):
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+        return timed
+
+
+def training_loop_figures(num_envs: int, steps: int, batches: int, threads: int, pool) -> dict:
+    """Env steps/s of the controller's collection loop (policy in the loop) and where its time goes."""
+    from torchrl.envs import TransformedEnv
+
+    from dscrl.collectors import PlanFollowCollector, RandomSubgoals
+    from dscrl.envs.doggo import DoggoEnv
+    from dscrl.planner.gait import TrotGait, make_gait_modules
+
+    base = DoggoEnv(num_envs=num_envs, map_pool=pool, terminate_on_goal=False, max_episode_steps=None,
+                    include_map=False, seed=0, num_threads=threads)
+    env = TransformedEnv(base, TrotGait(2.0, base.control_period))
+    actor, _, _ = make_gait_modules(74, 3, lidar=base.lidar_block)
+    watch = _Stopwatch()
+    base._rollout.rollout = watch.wrap("physics", base._rollout.rollout)
+    base._lidar = watch.wrap("lidar", base._lidar)
+    policy_start = {}
+    actor.register_forward_pre_hook(lambda *_: policy_start.__setitem__("t", time.perf_counter()))
+    actor.register_forward_hook(lambda *_: watch.seconds.__setitem__(
+        "policy", watch.seconds.get("policy", 0.0) + time.perf_counter() - policy_start["t"]))
+    collector = PlanFollowCollector(env, RandomSubgoals(80, 0.2, 0.165, generator=torch.Generator().manual_seed(0),
+                                                        segment_checks=4),
+                                    actor, frames_per_batch=num_envs * steps, total_frames=-1, subgoal_budget=40)
+    iterator = iter(collector)
+    next(iterator)  # warm-up batch: first resets, lazy set-up
+    watch.seconds.clear()
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(iterator)
+    total = time.perf_counter() - start
+    collector.shutdown()
+    frames = batches * num_envs * steps
+    parts = {name: watch.seconds.get(name, 0.0) for name in ("physics", "lidar", "policy")}
+    parts["collector and rest"] = total - sum(parts.values())
+    return {"steps_per_s": frames / total, "frames": frames, "seconds": total,
+            "share": {name: seconds / total for name, seconds in parts.items()}}
+
+
 def ant_figure(num_envs: int, steps: int) -> float | None:
     try:
         from torchrl.envs import AntEnv
@@ -99,7 +158,15 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="mujoco.rollout threads")
     parser.add_argument("--maps", type=int, default=16, help="maps in the pool (one compiled model each)")
     parser.add_argument("--plot", default=None, help="write a matplotlib plot of the figures to this PNG")
+    parser.add_argument("--training", action="store_true",
+                        help="also time the controller's collection loop (gait actor in the loop) with a breakdown")
+    parser.add_argument("--batches", type=int, default=3, help="--training: timed collector batches per num_envs")
     args = parser.parse_args(argv)
+    for name in ("steps", "threads", "maps", "batches"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if min(args.num_envs) < 1:
+        parser.error(f"--num-envs must be >= 1, got {min(args.num_envs)}")
 
     from dscrl.maps import LayoutGenerator, MapPool
 
@@ -117,6 +184,17 @@ def main(argv=None):
         ant_text = f"{ant:9.0f}" if ant else f"{'-':>9}"
         print(f"{num_envs:>8} {figures['raw']:9.0f} {figures['env']:9.0f} {figures['env+resets']:11.0f} "
               f"{figures['env+resets, no map']:9.0f} {figures['resets']:7d} {ant_text} {ratio}", flush=True)
+    if args.training:
+        print(f"\ncontroller training loop: PlanFollowCollector, TrotGait + gait actor in the loop, "
+              f"{args.batches} batches of num_envs x {args.steps} steps (torch threads 1)")
+        print(f"{'num_envs':>8} {'steps/s':>9} {'physics':>8} {'lidar':>7} {'policy':>7} {'rest':>7} {'raw':>9} {'ratio':>6}")
+        for num_envs, figures, _ in table:
+            loop = training_loop_figures(num_envs, args.steps, args.batches, args.threads, pool)
+            share = loop["share"]
+            print(f"{num_envs:>8} {loop['steps_per_s']:9.0f} {share['physics']:8.1%} {share['lidar']:7.1%} "
+                  f"{share['policy']:7.1%} {share['collector and rest']:7.1%} {figures['raw']:9.0f} "
+                  f"{loop['steps_per_s'] / figures['raw']:6.2f}", flush=True)
+        print("(raw: mujoco.rollout alone from the table above; ratio: loop / raw)")
     print(f"load average after the run: {os.getloadavg()[0]:.1f}")
     if args.plot:
         plot(table, args.plot)

@@ -53,7 +53,8 @@ class _PresetLayout:
 
 TASK_PRESETS = {
     "turtlebot3": _PresetLayout((-1.21, -1.21, 1.21, 1.21), 0.105, 0.2, 60, 1.0),
-    "doggo": _PresetLayout((-1.5, -1.5, 1.5, 1.5), 0.15, 0.25, 80, 1.5 / 1.21),
+    # the Doggo's footprint: the disc its feet stay in when standing (dscrl.envs.doggo.ROBOT_RADIUS)
+    "doggo": _PresetLayout((-1.5, -1.5, 1.5, 1.5), 0.2, 0.25, 80, 1.5 / 1.21),
 }
 
 # Centres in the TurtleBot3 arena (metres). Loop/Signal use the triangle A, B, C with C the

@@ -4,10 +4,11 @@ The paper's control policy pi^l(o_t | g) (section 4-B) for the Doggo, pre-traine
 as in the two-stage recipe (``dscrl/recipes/colearn.py``): torchrl ``ClipPPOLoss`` + ``GAE`` on the
 control reward of eq. 10 (plus a collision and a stuck penalty), data from the project's
 :class:`~dscrl.collectors.PlanFollowCollector` following :class:`~dscrl.collectors.RandomSubgoals`
-(random walks of subgoals at the planner's spacing ``delta_g`` = 0.2 m per coordinate, 0.165 m
-clear of obstacles). The policy acts through the trot gait prior of :mod:`dscrl.planner.gait`
-(a 17-D command: per-leg stride, ankle swing, joint residual). ``docs/doggo_controller.md`` has
-the design and the figures.
+(random walks of subgoals at the planner's spacing ``delta_g`` = 0.2 m per coordinate, each and
+the segments to it 0.25 m clear of obstacles: the robot's 0.2 m footprint plus 0.05 m). The policy
+acts through the trot gait of :mod:`dscrl.planner.gait`: a 3-D velocity command (forward, left,
+turn), a learned residual over a goal-seeking prior. ``docs/doggo_controller.md`` has the design
+and the figures.
 
 Train (checkpoints every iteration, atomically, the previous one kept; ``--resume`` continues
 exactly, RNG states included)::
@@ -71,8 +72,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resolution", type=int, default=224)
     p.add_argument("--horizon", type=int, default=80, help="subgoals per training episode")
     p.add_argument("--delta-g", type=float, default=0.2, help="subgoal spacing per coordinate (the planner's)")
-    p.add_argument("--goal-clearance", type=float, default=TASK_PRESETS["doggo"].robot_radius + 0.015,
-                   help="metres of SDF every random subgoal keeps (robot radius + the recipe's plan clearance)")
+    p.add_argument("--goal-clearance", type=float, default=TASK_PRESETS["doggo"].robot_radius + 0.05,
+                   help="metres of SDF every random subgoal keeps (default: the robot's footprint radius, 0.2 m, "
+                        "plus 0.05 m, the clearance DoggoEnv keeps for its own starts and goals)")
     p.add_argument("--segment-checks", type=int, default=4,
                    help="points of each random segment (its end included) that keep --goal-clearance; 1: the subgoal only")
     p.add_argument("--subgoal-budget", type=int, default=40)
@@ -194,7 +196,7 @@ def summarize_subgoal_episodes(records: TensorDict, horizon: int) -> dict:
 
 
 def evaluate(actor, model: dict, episodes: int, horizon: int, seed: int = 0, subgoal_budget: int = 40,
-             delta_g: float = 0.2, goal_clearance: float = 0.165, resolution: int = 224, progress: bool = True,
+             delta_g: float = 0.2, goal_clearance: float = 0.25, resolution: int = 224, progress: bool = True,
              threads=None, segment_checks: int = 4, **env_kwargs) -> dict:
     """One random subgoal episode per held-out map (``MapPool.generate(seed=10_000 + seed)``), the
     policy's deterministic actions; :func:`summarize_subgoal_episodes` of the records."""
