@@ -74,7 +74,7 @@ def _quickstart(argv):
 def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
     """Both pairs of every task shipped with dscrl (``dscrl.pretrained``), on ``episodes`` held-out
     maps of ``seed`` under the paper's deployment; the table goes to ``out/shipped_pairs.md``."""
-    from dscrl.eval import format_table
+    from dscrl.eval import ROBOT_NAMES, format_table
     from dscrl.pretrained import available, evaluate, load_pair
 
     names = available()
@@ -98,7 +98,7 @@ def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
     progress.close()
     text = []
     for robot, results in tables.items():
-        title = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[robot]
+        title = ROBOT_NAMES[robot]
         text += [f"Shipped {title} pairs, {episodes} held-out maps per task (seed {seed}), the paper's deployment:",
                  format_table(results, robot=title), ""]
     print("\n".join(text))
@@ -164,7 +164,7 @@ def _eval(argv):
     import dataclasses
 
     from dscrl.checkpoint import load_checkpoint, state_dict_from
-    from dscrl.eval import EvalResult, episode_outcomes, format_table
+    from dscrl.eval import ROBOT_NAMES, EvalResult, episode_outcomes, format_table
     from dscrl.planner.deployment import ADDITIONS, WHEELED_ONLY, deployment_for
     from dscrl.recipes.build import evaluate_held_out, run_weights
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, ConfigError, check_option, config_from_checkpoint
@@ -237,7 +237,7 @@ def _eval(argv):
 
         save_episodes(args.plot_out, episode_panels(records, paths, task.regions, panels),
                       suptitle=f"{cfg.task} ({column}, {args.episodes} episodes, seed {args.seed})")
-    robot = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}[cfg.robot]
+    robot = ROBOT_NAMES[cfg.robot]
     source = f"shipped pair {args.pretrained}" if args.pretrained else f"{column} pair"
     deployment = " + ".join([args.deployment, *args.add])
     print(f"{source}, {deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")

@@ -258,6 +258,10 @@ def samples_to_converge(samples, scores, tolerance: float = 0.05, final_window: 
     return float(samples[min(first, samples.numel() - 1)])
 
 
+#: Each robot preset's name as tables print it.
+ROBOT_NAMES = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}
+
+
 def format_table(results: dict[str, dict[str, EvalResult]], robot: str = "TurtleBot3") -> str:
     """The paper's Table I layout as Markdown.
 

@@ -1,7 +1,9 @@
 """``dscrl reproduce TABLE --robot ROBOT``: every step of a published table, resumable, from configs.
 
 A table is a list of steps, each a ``dscrl train`` run from a config file in ``configs/`` or a
-``dscrl eval`` of such a run. A step whose output exists is skipped; a train step interrupted
+``dscrl eval`` of such a run (the Doggo's random-goal controller is a run of
+``examples/train_doggo_controller.py`` with the options of ``configs/table1/doggo/controller.yaml``,
+then its 1,000-episode evaluation). A step whose output exists is skipped; a train step interrupted
 half-way is resumed from its checkpoint (``--resume``), so the command can be run again after any
 interruption and picks up where it stopped. The figures are written as JSON rows, one per cell
 (``table1_<robot>.json``), and the markdown table is generated from them (``table1_<robot>.md``),
@@ -36,19 +38,22 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import json
 import math
 import statistics
 from pathlib import Path
 
+import yaml
 from tqdm.auto import tqdm
 
+from dscrl.eval import ROBOT_NAMES
 from dscrl.provenance import git_commit
 from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+DOGGO_CONTROLLER_SCRIPT = CONFIGS.parent / "examples" / "train_doggo_controller.py"
 DEPLOYMENTS = ("paper", "full")
-ROBOT_NAMES = {"turtlebot3": "TurtleBot3", "doggo": "Doggo"}
 LOSSES = ("stl", "rs", "rm")
 LOSS_NAMES = {"stl": "Ours (eq. 4)", "rs": "RS (eq. 5)", "rm": "RM"}
 PAPER_TASKS = ("cover", "loop")  # the tasks of the paper's Table III and Fig. 4
@@ -65,10 +70,19 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
     one training run per task from it (``configs/table1/<robot>/<task>.yaml``), then evaluations of
     both pairs under both deployments."""
     controller = out / "controller"
-    steps = [{"name": "train the random-goal controller", "kind": "train", "run": controller,
-              "done": controller / "results.json",
-              "argv": ["--config", str(CONFIGS / "table1" / robot / "controller.yaml"), "--out-dir", str(controller),
-                       *overrides]}]
+    if robot == "doggo":  # the gait controller's own PPO script (docs/doggo_controller.md)
+        steps = [{"name": "train the random-goal controller", "kind": "script", "run": controller,
+                  "done": controller / "results.json", "script": DOGGO_CONTROLLER_SCRIPT,
+                  "argv": ["--out", str(controller), *script_options(CONFIGS / "table1" / robot / "controller.yaml")],
+                  "eval_argv": ["--eval", str(controller / "controller.pt"), "--episodes", str(episodes),
+                                "--no-progress", "--json-out", str(controller / "results.json")]}]
+        control = controller / "controller.pt"
+    else:
+        steps = [{"name": "train the random-goal controller", "kind": "train", "run": controller,
+                  "done": controller / "results.json",
+                  "argv": ["--config", str(CONFIGS / "table1" / robot / "controller.yaml"), "--out-dir", str(controller),
+                           *overrides]}]
+        control = controller / "control_random_goals.pt"
     for task in tasks:
         config = CONFIGS / "table1" / robot / f"{task}.yaml"
         if not config.exists():
@@ -76,7 +90,7 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
         run = out / task
         steps.append({"name": f"train {task}", "kind": "train", "run": run, "done": run / "results.json",
                       "argv": ["--config", str(config), "--out-dir", str(run), "--control-checkpoint",
-                               str(controller / "control_random_goals.pt"), *overrides]})
+                               str(control), *overrides]})
         for column in COLUMNS:
             for deployment in DEPLOYMENTS:
                 result = run / f"eval_{column}_{deployment}.json"
@@ -138,6 +152,30 @@ def _cell(row, key, percent):
     return f"{100 * row[key]:.1f}%" if percent else f"{row[key]:.2f}"
 
 
+def script_options(path: Path) -> list[str]:
+    """A script's config file (``options:``, a mapping of the script's options) as its argv."""
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    options = data.get("options", {}) if isinstance(data, dict) else None
+    if not isinstance(options, dict):
+        raise ValueError(f"{path}: 'options' must map the script's options to values")
+    argv = []
+    for name, value in options.items():
+        flag = "--" + str(name).replace("_", "-")
+        if value is True:
+            argv.append(flag)
+        elif value is not False:
+            argv += [flag, *(map(str, value) if isinstance(value, list) else [str(value)])]
+    return argv
+
+
+def _script_main(path: Path):
+    """``main`` of an example script of the repository, loaded from its file."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
 def run_steps(steps: list[dict]) -> None:
     """Runs the steps not yet done, in order; a train step with a checkpoint resumes."""
     from dscrl.cli import _eval, _train
@@ -145,9 +183,13 @@ def run_steps(steps: list[dict]) -> None:
     todo = [step for step in steps if not Path(step["done"]).exists()]
     for step in tqdm(todo, desc="reproduce", unit="step"):
         print(f"step: {step['name']}")
+        resume = ["--resume"] if (Path(step["run"]) / "checkpoint.pt").exists() else []
         if step["kind"] == "train":
-            resume = ["--resume"] if (Path(step["run"]) / "checkpoint.pt").exists() else []
             _train(step["argv"] + resume)
+        elif step["kind"] == "script":  # train, then evaluate into the step's "done" file
+            main = _script_main(step["script"])
+            main(step["argv"] + resume)
+            main(step["eval_argv"])
         else:
             _eval(step["argv"])
 
@@ -174,7 +216,7 @@ def table1_markdown(rows: list[dict]) -> str:
             continue
         title = ("the paper's deployment (the plan as the planner gives it)" if deployment == "paper" else
                  "the full deployment (clearance projection, best of 8 plans, refinement, replanning round tight "
-                 "passages, steering collision monitor)")
+                 "passages" + (", steering collision monitor)" if rows[0]["robot"] == "turtlebot3" else ")"))
         out += [f"**{robot}, {title}**", "",
                 "| task | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | episodes |",
                 "|---|---|---|---|---|---|"]

@@ -61,6 +61,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--eval", metavar="CKPT", default=None, help="evaluate this checkpoint or controller.pt and exit")
     p.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (one held-out map each)")
+    p.add_argument("--json-out", default=None, help="--eval: also write the figures to this JSON file")
     p.add_argument("--eval-horizon", type=int, default=TASK_PRESETS["doggo"].horizon,
                    help="subgoals per evaluation episode (default: the doggo tasks' horizon, 80)")
     p.add_argument("--eval-seed", type=int, default=0, help="held-out maps: MapPool.generate(seed=10_000 + this)")
@@ -366,6 +367,9 @@ def main(argv=None):
                           segment_checks=args.segment_checks)
         result["checkpoint"] = str(args.eval)
         result["trained_frames"] = counters.get("frames")
+        result["training_wall_clock_s"] = counters.get("wall_clock_s")
+        if args.json_out:
+            Path(args.json_out).write_text(json.dumps(result, indent=2))
         print(json.dumps(result, indent=2))
         print(f"subgoal-reach rate without fall or collision: {100 * result['subgoal_reach_rate']:.2f}% of "
               f"{result['subgoals']:,} subgoals in {result['episodes']} held-out episodes "

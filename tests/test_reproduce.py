@@ -13,9 +13,50 @@ TINY = ("--horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 -
         "--control-pretrain-frames 128 --plot-episodes 0 --iterations 1 --threads 1").split()
 
 
-@pytest.mark.parametrize("config", sorted((reproduce.CONFIGS).rglob("*.yaml")), ids=lambda p: p.stem)
+SCRIPT_CONFIGS = {reproduce.CONFIGS / "table1" / "doggo" / "controller.yaml"}  # options of a script, not of dscrl train
+
+
+@pytest.mark.parametrize("config", sorted(set(reproduce.CONFIGS.rglob("*.yaml")) - SCRIPT_CONFIGS),
+                         ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_every_published_config_reads(config):
     assert read_config_file(config)
+
+
+def test_the_doggo_controller_step_runs_the_gait_script_with_its_config(tmp_path, monkeypatch):
+    steps = reproduce.table1_steps("doggo", ["loop"], tmp_path, episodes=7)
+    controller = steps[0]
+    assert controller["kind"] == "script" and controller["script"].exists()
+    main = reproduce._script_main(controller["script"])
+    parse_args = main.__globals__["parse_args"]
+    args = parse_args(controller["argv"])  # every option of the config is one of the script's
+    assert args.out == str(tmp_path / "controller") and args.frames == 1_500_000 and args.goal_clearance == 0.25
+    assert parse_args(controller["eval_argv"]).episodes == 7
+    assert steps[1]["argv"][steps[1]["argv"].index("--control-checkpoint") + 1] == str(tmp_path / "controller" /
+                                                                                          "controller.pt")
+    calls = []
+
+    def fake_main(argv):
+        calls.append(argv)
+        if "--json-out" in argv:
+            (tmp_path / "controller" / "results.json").write_text("{}")
+
+    monkeypatch.setattr(reproduce, "_script_main", lambda path: fake_main)
+    (tmp_path / "controller").mkdir()
+    (tmp_path / "controller" / "checkpoint.pt").write_bytes(b"")  # an interrupted run resumes
+    reproduce.run_steps(steps[:1])
+    assert calls == [controller["argv"] + ["--resume"], controller["eval_argv"]]
+    reproduce.run_steps(steps[:1])  # done: not again
+    assert len(calls) == 2
+
+
+def test_a_script_config_must_map_options(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("options: [1, 2]\n")
+    with pytest.raises(ValueError, match="'options' must map"):
+        reproduce.script_options(bad)
+    good = tmp_path / "good.yaml"
+    good.write_text("options:\n  num_cells: [64, 64]\n  no_progress: true\n  resume: false\n")
+    assert reproduce.script_options(good) == ["--num-cells", "64", "64", "--no-progress"]
 
 
 def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monkeypatch):

@@ -132,12 +132,12 @@ class RunFolder:
         """The run's report: ``results.json`` (config, evaluation ``results``, ``facts`` such as frames
         and wall clock, and the samples to converge of ``train/success_rate``, the paper's Table III
         criterion), ``table.md`` (Table I's layout) and ``training_curve.png``. Returns the report."""
-        from dscrl.eval import EvalResult, format_table, samples_to_converge
+        from dscrl.eval import ROBOT_NAMES, EvalResult, format_table, samples_to_converge
         from dscrl.plots import plot_training_curves, read_scalar
 
         cfg = self.cfg
         pairs = {k: EvalResult(**v) for k, v in results.items() if k in ("unaligned", "aligned")}
-        table = format_table({cfg.task: pairs})
+        table = format_table({cfg.task: pairs}, robot=ROBOT_NAMES[cfg.robot])
         report = {"config": dataclasses.asdict(cfg), "results": results, **facts}
         if (self.log_dir / "scalars" / "train" / "success_rate.csv").exists():
             samples, scores = read_scalar(self.log_dir, "train/success_rate")
