@@ -155,6 +155,9 @@ def _eval_parser() -> argparse.ArgumentParser:
                         "collision, robustness, steps, seconds), for comparing two evaluations episode by episode")
     parser.add_argument("--plot-out", default=None, help="also draw the first 8 episodes (map, regions, plan, "
                         "executed trajectory) to this image")
+    parser.add_argument("--clip-out", default=None, help="also write one episode as a top-down clip (.mp4 or .gif): "
+                        "the robot walking its plan")
+    parser.add_argument("--clip-episode", type=int, default=0, help="the episode --clip-out draws (0: the first)")
     return parser
 
 
@@ -181,6 +184,10 @@ def _eval(argv):
         return None
     if args.episodes < 1:
         raise SystemExit(f"dscrl eval: --episodes must be >= 1, got {args.episodes}")
+    if args.clip_out and not 0 <= args.clip_episode < args.episodes:
+        raise SystemExit(f"dscrl eval: --clip-episode must be in 0..{args.episodes - 1}, got {args.clip_episode}")
+    if args.clip_out and Path(args.clip_out).suffix.lower() not in (".mp4", ".gif"):
+        raise SystemExit(f"dscrl eval: --clip-out is written as .mp4 or .gif, got {args.clip_out!r}")
     if (args.run is None) == (args.pretrained is None):
         raise SystemExit("dscrl eval: give a run folder or --pretrained ROBOT/TASK (one of them)")
     column = "unaligned" if args.unaligned else "aligned"
@@ -221,8 +228,9 @@ def _eval(argv):
     if args.control_checkpoint:
         actor_weights = state_dict_from(args.control_checkpoint, "actor", "--control-checkpoint")
     panels = min(8 if args.plot_out else 0, args.episodes)
+    traced = max(panels, args.clip_episode + 1 if args.clip_out else 0)
     result, records, paths, task, env = evaluate_held_out(cfg, planner_weights, actor_weights, args.episodes,
-                                                          args.seed, trajectories=panels)
+                                                          args.seed, trajectories=traced)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
@@ -237,6 +245,17 @@ def _eval(argv):
 
         save_episodes(args.plot_out, episode_panels(records, paths, task.regions, panels),
                       suptitle=f"{cfg.task} ({column}, {args.episodes} episodes, seed {args.seed})")
+    if args.clip_out:
+        from dscrl.eval import success_flags
+        from dscrl.plots import save_episode_clip
+
+        k = args.clip_episode
+        outcome = "success" if bool(success_flags(records)[2][k]) else "failure"
+        clip = save_episode_clip(args.clip_out, records["map", "mask"][k], records["map", "extent"][k], task.regions,
+                                 records["plan"][k], paths[: int(records["steps"][k]) + 1, k],
+                                 title=f"{ROBOT_NAMES[cfg.robot]} {cfg.task}, {column} pair: {outcome}",
+                                 control_period=env.control_period, robot_radius=task.robot_radius)
+        print(f"clip of episode {k} written to {clip}")
     robot = ROBOT_NAMES[cfg.robot]
     source = f"shipped pair {args.pretrained}" if args.pretrained else f"{column} pair"
     deployment = " + ".join([args.deployment, *args.add])

@@ -6,6 +6,8 @@
   from torchrl ``CSVLogger`` folders.
 * :func:`plot_alignment_curves`: the paper's figure 4, SR in % against env samples while the
   unaligned pair is aligned with each planner loss, with Table I's levels as dashed lines.
+* :func:`save_episode_clip`: one episode as a top-down clip (MP4 through OpenCV, or GIF), the
+  robot walking its plan step by step.
 """
 
 from __future__ import annotations
@@ -85,6 +87,65 @@ def save_episodes(path, episodes, columns: int = 4, suptitle: str | None = None)
     if suptitle:
         fig.suptitle(suptitle)
     return _save(fig, path)
+
+
+def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None, title: str = "",
+                      control_period: float = 0.1, robot_radius: float = 0.1, max_frames: int = 300,
+                      fps: int = 10) -> Path:
+    """Writes one episode as a top-down clip: :func:`plot_episode`'s map, regions and plan, the
+    executed path so far and the robot's footprint, a frame every few control steps (at most
+    ``max_frames``), the time in seconds in the title. ``path`` ending in ``.mp4`` is written with
+    OpenCV (``mp4v``), ``.gif`` with Pillow.
+
+    Args:
+        trajectory: ``[S, 2]`` executed positions, one per control step (``S >= 1``).
+        control_period: seconds per control step (the env's ``control_period``).
+        robot_radius: radius of the footprint drawn (metres).
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"a clip is written as .mp4 or .gif, got {path.name!r}")
+    trajectory = _as_numpy(trajectory)
+    if trajectory is None or trajectory.ndim != 2 or trajectory.shape[0] < 1 or trajectory.shape[1] != 2:
+        raise ValueError(f"trajectory must be [S >= 1, 2] positions, got shape {getattr(trajectory, 'shape', None)}")
+    if max_frames < 1 or fps < 1:
+        raise ValueError(f"max_frames and fps must be >= 1, got {max_frames}, {fps}")
+    stride = max(1, int(np.ceil(trajectory.shape[0] / max_frames)))
+    steps = list(range(0, trajectory.shape[0], stride))
+    if steps[-1] != trajectory.shape[0] - 1:
+        steps.append(trajectory.shape[0] - 1)
+    fig, ax = plt.subplots(figsize=(4.8, 4.8), dpi=100)
+    plot_episode(ax, mask, extent, regions, plan)
+    walked, = ax.plot([], [], "-", color="tab:red", lw=1.5, label="robot path")
+    body = plt.Circle(trajectory[0], robot_radius, color="tab:red", alpha=0.6)
+    ax.add_patch(body)
+    ax.legend(loc="lower left", fontsize=7)
+    frames = []
+    for k in steps:
+        walked.set_data(trajectory[: k + 1, 0], trajectory[: k + 1, 1])
+        body.center = tuple(trajectory[k])
+        ax.set_title(f"{title}  t = {k * control_period:5.1f} s" if title else f"t = {k * control_period:5.1f} s",
+                     fontsize=9)
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(frame) for frame in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    else:
+        import cv2
+
+        height, width = frames[0].shape[:2]
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV cannot write {path} (no mp4v encoder here); write a .gif instead")
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
+    return path
 
 
 def episode_panels(records, paths, regions, count: int) -> list[dict]:
