@@ -29,7 +29,7 @@ def test_the_doggo_controller_step_runs_the_gait_script_with_its_config(tmp_path
     main = reproduce._script_main(controller["script"])
     parse_args = main.__globals__["parse_args"]
     args = parse_args(controller["argv"])  # every option of the config is one of the script's
-    assert args.out == str(tmp_path / "controller") and args.frames == 1_500_000 and args.goal_clearance == 0.25
+    assert args.out == str(tmp_path / "controller") and args.frames == 1_000_000 and args.goal_clearance == 0.25
     assert parse_args(controller["eval_argv"]).episodes == 7
     assert steps[1]["argv"][steps[1]["argv"].index("--control-checkpoint") + 1] == str(tmp_path / "controller" /
                                                                                           "controller.pt")

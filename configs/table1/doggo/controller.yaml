@@ -4,7 +4,7 @@
 # commanding a trot gait; PPO on random subgoal walks whose subgoals and segments keep 0.25 m
 # (the robot's 0.2 m footprint + 0.05 m). docs/doggo_controller.md has the design.
 options:
-  frames: 1500000
+  frames: 1000000
   seed: 0
   num_envs: 256
   steps: 64
