@@ -301,3 +301,25 @@ def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
         assert set_threads(0) == 1 and set_threads(3) == 3  # an explicit count is kept
     finally:
         torch.set_num_threads(before)
+
+
+def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_table(monkeypatch):
+    from dscrl.envs import lidar
+    from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.recipes.build import held_out_pool, make_env
+    from dscrl.recipes.config import Config
+    from dscrl.tasks import make_task
+
+    cfg, task = Config(task="loop", resolution=64), make_task("loop")
+    first = held_out_pool(cfg, task, 3, 123)
+    expected = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), num_maps=3,
+                                resolution=64, seed=123)
+    assert torch.equal(torch.as_tensor(first.mask), torch.as_tensor(expected.mask))  # the maps of that seed
+    builds = []
+    build = lidar.PolarRangeTable.from_masks.__func__
+    monkeypatch.setattr(lidar.PolarRangeTable, "from_masks",
+                        classmethod(lambda cls, *a, **k: builds.append(1) or build(cls, *a, **k)))
+    for _ in range(2):  # e.g. the paper's and the full deployment of one pair
+        make_env(cfg, held_out_pool(cfg, task, 3, 123), 3, seed=123).close()
+    assert held_out_pool(cfg, task, 3, 123) is first and len(builds) == 1
+    assert held_out_pool(cfg, task, 3, 124) is not first  # another seed, other maps

@@ -8,9 +8,8 @@ To be fast at thousands of robots, the cast is split in two:
 
 * **Build, once per map** (:meth:`PolarRangeTable.from_masks`): for each of ``num_angles`` world
   directions, the mask is resampled (``cv2.warpAffine``) onto a grid rotated so that the direction
-  runs along its rows; one reverse cumulative minimum per row then gives, for every sample, the
-  distance to the first obstacle ahead (and a cumulative maximum the one behind, for the opposite
-  direction). The result is warped back onto a ``resolution x resolution`` grid over the extent:
+  runs along its rows; a running count of the obstacle samples then gives, for every sample, the
+  first obstacle ahead (and the last one behind, for the opposite direction) as one gather. The result is warped back onto a ``resolution x resolution`` grid over the extent:
   a table ``[M, resolution, resolution, num_angles]`` (float16, metres) of the range seen from each
   cell centre in each direction.
 * **Look-up, every step** (:meth:`PolarRangeTable.ranges`): a robot's beams are the table's
@@ -157,9 +156,8 @@ class PolarRangeTable:
         cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
         occupancy = mask.astype(np.uint8)
         src = np.ascontiguousarray(occupancy)
-        columns_t = np.arange(size, dtype=np.int32)[:, None]
         grid_i, grid_j = np.mgrid[0:resolution, 0:resolution].astype(np.float64)
-        table = np.empty((resolution, resolution, num_angles), np.float32)
+        table = np.empty((num_angles, resolution, resolution), np.float32)
         half_turn = num_angles // 2
         # Table cell (it, jt) centre as continuous mask pixel coordinates (j, i).
         for a in range(half_turn):
@@ -186,25 +184,28 @@ class PolarRangeTable:
             rotated = cv2.warpAffine(
                 src, to_mask, (size, size), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT, borderValue=1,
-            ).astype(bool)
-            # Scans run down axis 0 of the transposed grid (k first), which numpy vectorises over
-            # whole rows. Ahead (+u): first obstacle sample at k' >= k; the surface is half a
-            # sample before it. Behind (-u), the opposite direction, from the same grid.
-            occupied = rotated.T
-            ahead = np.minimum.accumulate(np.where(occupied, columns_t, np.int32(size + 1))[::-1], axis=0)[::-1].T
-            behind = np.maximum.accumulate(np.where(occupied, columns_t, np.int32(-size - 1)), axis=0).T
+            ).ravel()
+            # Every rotated row starts and ends outside the extent (an obstacle), so the first obstacle
+            # at or past sample k of row r, and the last one at or before it, lie in row r: with the
+            # flat indices of all obstacle samples (sorted) and a running count of them, each is one
+            # gather, taken only at the samples the table cells need.
+            hits = np.flatnonzero(rotated)
+            count = np.cumsum(rotated, dtype=np.int32)
             # Back onto the table grid. Each table cell centre lands at a continuous rotated position
             # (k_f, r_f): take the nearest row and the first sample at or past k_f in the beam's
-            # direction, and measure from k_f itself, so that only the mask's own rasterisation and
-            # the half-sample hit estimate remain as error.
+            # direction (+u; -u for the opposite direction), and measure from k_f itself, so that only
+            # the mask's own rasterisation and the half-sample hit estimate remain as error (the
+            # surface is half a sample before the first obstacle sample).
             k_f = from_table[0, 0] * grid_j + from_table[0, 1] * grid_i + from_table[0, 2]
             r_f = from_table[1, 0] * grid_j + from_table[1, 1] * grid_i + from_table[1, 2]
-            rows = np.clip(np.rint(r_f), 0, size - 1).astype(np.int64)
-            k_ahead = np.clip(np.ceil(k_f), 0, size - 1).astype(np.int64)
-            k_behind = np.clip(np.floor(k_f), 0, size - 1).astype(np.int64)
-            table[:, :, a] = np.clip((ahead[rows, k_ahead] - k_f - 0.5) * step, 0.0, max_range)
-            table[:, :, a + half_turn] = np.clip((k_f - behind[rows, k_behind] - 0.5) * step, 0.0, max_range)
-        return table.astype(np.float16)
+            row_start = np.clip(np.rint(r_f), 0, size - 1).astype(np.int64) * size
+            at = row_start + np.clip(np.ceil(k_f), 0, size - 1).astype(np.int64)
+            ahead = hits[count[at] - rotated[at]] - row_start
+            at = row_start + np.clip(np.floor(k_f), 0, size - 1).astype(np.int64)
+            behind = hits[count[at] - 1] - row_start
+            table[a] = np.clip((ahead - k_f - 0.5) * step, 0.0, max_range)
+            table[a + half_turn] = np.clip((k_f - behind - 0.5) * step, 0.0, max_range)
+        return table.astype(np.float16).transpose(1, 2, 0)
 
     def beam_angles(self, heading: torch.Tensor) -> torch.Tensor:
         """World angles ``[N, num_beams]`` (rad) the beams of robots with ``heading [N]`` are cast along.

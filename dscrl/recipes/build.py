@@ -4,6 +4,7 @@ for evaluation on held-out maps."""
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import torch
@@ -184,9 +185,19 @@ def run_weights(run_dir, cfg: Config, state: dict, unaligned: bool = False) -> t
 
 
 def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
-    """``maps`` held-out maps of ``cfg.robot``'s layouts for ``task``, drawn with ``seed``."""
-    return MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free),
-                            num_maps=maps, resolution=cfg.resolution, seed=seed)
+    """``maps`` held-out maps of ``cfg.robot``'s layouts for ``task``, drawn with ``seed``.
+
+    The last pool drawn is kept and handed out again for the same arguments: the evaluations of
+    one task's pairs under each deployment run on the same maps, and share the pool's LiDAR table
+    (built once per pool, :func:`dscrl.envs.turtlebot.lidar_table_for`; 0.4 s a map on one core)."""
+    keep_free = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
+    return _generated_pool(cfg.robot, keep_free, int(maps), int(cfg.resolution), int(seed))
+
+
+@functools.lru_cache(maxsize=1)
+def _generated_pool(robot: str, keep_free: tuple, maps: int, resolution: int, seed: int) -> MapPool:
+    return MapPool.generate(LayoutGenerator.from_preset(robot, keep_free=list(keep_free)),
+                            num_maps=maps, resolution=resolution, seed=seed)
 
 
 def held_out_pair(cfg: Config, planner_weights: dict, actor_weights: dict, episodes: int, seed: int,
