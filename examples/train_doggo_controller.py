@@ -45,7 +45,7 @@ from dscrl.envs.doggo import DoggoEnv
 from dscrl.eval import run_episodes
 from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
-from dscrl.planner.gait import TrotGait, make_gait_modules
+from dscrl.planner.gait import ResidualOverPrior, TrotGait, make_gait_modules
 from dscrl.tasks import TASK_PRESETS
 
 CHECKPOINT = "checkpoint.pt"
@@ -62,6 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval", metavar="CKPT", default=None, help="evaluate this checkpoint or controller.pt and exit")
     p.add_argument("--episodes", type=int, default=1000, help="evaluation episodes (one held-out map each)")
     p.add_argument("--json-out", default=None, help="--eval: also write the figures to this JSON file")
+    p.add_argument("--prior-only", action="store_true",
+                   help="--eval: zero the learned residual, so the goal-seeking prior's command alone acts")
     p.add_argument("--eval-horizon", type=int, default=TASK_PRESETS["doggo"].horizon,
                    help="subgoals per evaluation episode (default: the doggo tasks' horizon, 80)")
     p.add_argument("--eval-seed", type=int, default=0, help="held-out maps: MapPool.generate(seed=10_000 + this)")
@@ -360,12 +362,19 @@ def main(argv=None):
         return table
     if args.eval:
         actor, model, state = load_actor(args.eval)
+        if args.prior_only:
+            residuals = [m for m in actor.modules() if isinstance(m, ResidualOverPrior)]
+            if not residuals:
+                raise SystemExit(f"--prior-only: {args.eval} has no goal-seeking prior (trained with --no-goal-prior)")
+            residuals[0].zero_residual()
         counters = state.get("counters", {})
         result = evaluate(actor, model, args.episodes, args.eval_horizon, seed=args.eval_seed,
                           subgoal_budget=args.subgoal_budget, delta_g=args.delta_g, goal_clearance=args.goal_clearance,
                           resolution=args.resolution, progress=not args.no_progress, threads=args.threads,
                           segment_checks=args.segment_checks)
         result["checkpoint"] = str(args.eval)
+        result["prior_only"] = bool(args.prior_only)
+        result["goal_clearance"] = args.goal_clearance
         result["trained_frames"] = counters.get("frames")
         result["training_wall_clock_s"] = counters.get("wall_clock_s")
         if args.json_out:

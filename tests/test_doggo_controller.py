@@ -135,6 +135,26 @@ def test_the_residual_policy_starts_at_the_goal_seeking_command():
         make_gait_modules(near_range=0.0, initial_scale=0.0)
 
 
+def test_zero_residual_leaves_the_prior_command_alone():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from dscrl.planner.gait import ResidualOverPrior
+
+    actor, _, _ = make_gait_modules(lidar=(slice(58, 74), 3.0))
+    residual = next(m for m in actor.modules() if isinstance(m, ResidualOverPrior))
+    for parameter in residual.net.parameters():  # a "trained" residual far from zero
+        torch.nn.init.normal_(parameter, std=0.5)
+    td = TensorDict({"observation": torch.randn(5, 74).abs(), "goal_obs": torch.randn(5, 2),
+                     "gait_phase": torch.randn(5, 2)}, [5])
+    prior = residual.prior(td["goal_obs"], td["observation"])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        trained = actor(td.clone())["action"]
+        residual.zero_residual()
+        alone = actor(td.clone())["action"]
+    torch.testing.assert_close(alone, 0.95 * prior, atol=1e-5, rtol=1e-5)
+    assert (trained - alone).abs().max() > 0.05
+
+
 def test_a_tiny_training_run_checkpoints_and_resumes_exactly(script, tmp_path):
     common = ["--num-envs", "4", "--steps", "16", "--num-maps", "2", "--resolution", "48", "--minibatch", "32",
               "--ppo-epochs", "1", "--num-cells", "32", "32", "--scaler-steps", "5", "--horizon", "5", "--no-progress"]

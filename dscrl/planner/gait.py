@@ -277,6 +277,14 @@ class ResidualOverPrior(nn.Module):
             last.weight.mul_(0.1)
             last.bias.zero_()
 
+    @torch.no_grad()
+    def zero_residual(self) -> None:
+        """Sets the residual's mean output to 0 (its scale is kept): the policy's deterministic
+        action is then the prior's command, e.g. to measure what the learned residual adds."""
+        last = [m for m in self.net.modules() if isinstance(m, nn.Linear)][-1]
+        last.weight[: self.command_dim].zero_()
+        last.bias[: self.command_dim].zero_()
+
     def forward(self, *inputs: torch.Tensor):
         loc, scale = self.net(*inputs)
         prior = self.prior(inputs[self.goal_index], inputs[self.observation_index])
