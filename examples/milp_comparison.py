@@ -297,7 +297,7 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
     from dscrl.checkpoint import load_checkpoint
     from dscrl.eval import run_episodes
     from dscrl.planner.deployment import deployed_planner, deployment_for
-    from dscrl.recipes.build import held_out_pair
+    from dscrl.recipes.build import held_out_pair, run_weights
     from dscrl.recipes.config import config_from_checkpoint
 
     state = load_checkpoint(run / "checkpoint.pt")
@@ -305,12 +305,13 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
     if cfg.task != "loop":
         raise SystemExit(f"milp_comparison: --run {run} trained task {cfg.task!r}; the comparison is on loop")
     cfg = dataclasses.replace(cfg, **deployment_for("paper", cfg.robot))
-    task, env, planner, actor = held_out_pair(run, cfg, state, maps, seed)
+    weights = run_weights(run, cfg, state)  # the aligned pair
+    task, env, planner, actor = held_out_pair(cfg, *weights, maps, seed)
     records, _ = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
                               plan_score(task), seed=seed)
     ours = {"sr": _sr(records), "horizon": task.horizon, "latency_s": planner_latency(task, planner=planner)}
     milp_task = make_task("loop", cfg.robot, horizon=horizon, M=loops)
-    _, env, _, actor = held_out_pair(run, cfg, state, maps, seed)  # the same maps and starts again
+    _, env, _, actor = held_out_pair(cfg, *weights, maps, seed)  # the same maps and starts again
     milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads)
     records, _ = run_episodes(env, milp, actor, cfg.subgoal_budget, plan_score(milp_task), seed=seed)
     return {"planner": ours, "milp": {"sr": _sr(records), "successes": int(round(_sr(records) * maps)),

@@ -23,3 +23,23 @@ def test_milp_paths_satisfy_the_loop_task_on_the_maps_signed_distance_field(tmp_
     # satisfies phi on the exact signed distance field too
     assert row["optimal"] == row["paths_found"] == 1
     assert row["phi_satisfied"] == 1 and min(row["phi"]) > 0
+
+
+def test_milp_paths_tracked_by_a_trained_loop_runs_controller(tmp_path):
+    from dscrl.recipes.colearn import main
+    from dscrl.recipes.config import parse_config
+
+    run = tmp_path / "loop"
+    main(parse_config(("--task loop --horizon 8 --num-maps 2 --eval-maps 2 --eval-episodes 2 --num-envs 2 "
+                       "--resolution 64 --frames-per-batch 32 --minibatch-size 16 --ppo-epochs 1 --control-batches 1 "
+                       "--planner-updates 1 --planner-batch 2 --subgoal-budget 5 --planner-pretrain-steps 2 "
+                       "--planner-pretrain-batch 2 --control-pretrain-frames 32 --plot-episodes 0 --iterations 1 "
+                       f"--threads 1 --mode two-stage --out-dir {run}").split()))
+    out = tmp_path / "milp.json"
+    subprocess.run([sys.executable, str(SCRIPT), "--run", str(run), "--horizons", "8", "--sweep-maps", "1",
+                    "--maps", "2", "--horizon", "8", "--time-limit", "20", "--out", str(out)], check=True,
+                   capture_output=True)
+    tracking = json.loads(out.read_text())["tracking"]
+    assert tracking["milp"]["horizon"] == 8 and tracking["milp"]["solves"]["maps"] == 2
+    assert 0 <= tracking["milp"]["sr"] <= 1 and 0 <= tracking["planner"]["sr"] <= 1
+    assert tracking["milp"]["successes"] == round(tracking["milp"]["sr"] * 2)
