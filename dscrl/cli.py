@@ -57,27 +57,37 @@ def _quickstart(argv):
         raise SystemExit(f"dscrl quickstart: {QUICKSTART_CONFIG} is missing (run it from a clone: pip install -e .)")
     probe = argparse.ArgumentParser(add_help=False)
     probe.add_argument("--shipped-episodes", type=int, default=100)
+    probe.add_argument("--shipped-robots", nargs="+", default=["turtlebot3"])
     known, argv = probe.parse_known_args(argv)
     if "-h" in argv or "--help" in argv:
-        print("dscrl quickstart [--shipped-episodes N (default 100; 0: skip)] [dscrl train options over "
+        print("dscrl quickstart [--shipped-episodes N (default 100; 0: skip)] [--shipped-robots ROBOT ... (default "
+              "turtlebot3; the Doggo's MuJoCo episodes take minutes each batch)] [dscrl train options over "
               f"{QUICKSTART_CONFIG.name}]\n")
     elif known.shipped_episodes < 0:
         raise SystemExit(f"dscrl quickstart: --shipped-episodes must be >= 0, got {known.shipped_episodes}")
+    from dscrl.eval import ROBOT_NAMES
+
+    unknown = sorted(set(known.shipped_robots) - set(ROBOT_NAMES))
+    if unknown:
+        raise SystemExit(f"dscrl quickstart: --shipped-robots: unknown robot {unknown[0]!r} (robots: "
+                         f"{', '.join(ROBOT_NAMES)})")
     print("dscrl quickstart, part 1 of 2: a small TurtleBot3 Sequence pair trained end to end (the planner on phi, "
           "the controller on random goals, then alignment) and evaluated on 200 held-out maps")
     report = _train(argv, "dscrl quickstart", config_from_file(QUICKSTART_CONFIG))
     if known.shipped_episodes:
-        report["shipped"] = _evaluate_shipped(known.shipped_episodes, Path(report["config"]["out_dir"]))
+        report["shipped"] = _evaluate_shipped(known.shipped_episodes, Path(report["config"]["out_dir"]),
+                                              robots=known.shipped_robots)
     return report
 
 
-def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000) -> dict:
-    """Both pairs of every task shipped with dscrl (``dscrl.pretrained``), on ``episodes`` held-out
-    maps of ``seed`` under the paper's deployment; the table goes to ``out/shipped_pairs.md``."""
+def _evaluate_shipped(episodes: int, out: Path, seed: int = 10_000, robots=("turtlebot3",)) -> dict:
+    """Both pairs of every task shipped with dscrl (``dscrl.pretrained``) for ``robots``, on
+    ``episodes`` held-out maps of ``seed`` under the paper's deployment; the table goes to
+    ``out/shipped_pairs.md``."""
     from dscrl.eval import ROBOT_NAMES, format_table
     from dscrl.pretrained import available, evaluate, load_pair
 
-    names = available()
+    names = [name for name in available() if name.split("/")[0] in robots]
     if not names:
         print("dscrl quickstart, part 2 of 2: skipped (no trained pairs are shipped with this copy of dscrl)")
         return {}

@@ -31,3 +31,8 @@ def test_console_entry_point_exits_zero_on_success():
     # `python -m dscrl --help` goes through the same main() the console script calls
     done = subprocess.run([sys.executable, "-m", "dscrl", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "quickstart" in done.stdout
+
+
+def test_quickstart_refuses_an_unknown_shipped_robot_before_training():
+    with pytest.raises(SystemExit, match="unknown robot 'roomba'"):
+        main(["quickstart", "--shipped-robots", "roomba"])

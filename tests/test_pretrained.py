@@ -93,6 +93,7 @@ def test_publish_a_tiny_run_and_evaluate_it_shipped(tmp_path, capsys):
         shipped_table = _evaluate_shipped(6, tmp_path, seed=123)
         assert shipped_table["turtlebot3"]["sequence"]["aligned"]["success_rate"] == result.success_rate
         assert "SR without alignment" in (tmp_path / "shipped_pairs.md").read_text()
+        assert _evaluate_shipped(6, tmp_path, seed=123, robots=("doggo",)) == {}  # another robot's pairs only
     finally:
         pretrained.PRETRAINED_DIR = original
 
