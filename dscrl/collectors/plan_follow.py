@@ -184,14 +184,16 @@ class RandomSubgoals(torch.nn.Module):
         batch = x0.shape[0]
         rows = torch.arange(batch)
         plan = [x0]
+        # the segment's inner points, as fractions of the step (its end is the candidate itself)
+        inner = (torch.arange(1, self.segment_checks, dtype=x0.dtype, device=x0.device) / self.segment_checks)
         for _ in range(self.horizon):
             noise = torch.randn(batch, self.candidates, 2, generator=self.generator).to(x0)
             step = torch.tanh(noise) * self.delta_g
             candidates = plan[-1].unsqueeze(1) + step
-            clearance = sdf(candidates)
-            for k in range(1, self.segment_checks):  # the segment's inner points
-                inner = plan[-1].unsqueeze(1) + step * (k / self.segment_checks)
-                clearance = torch.minimum(clearance, sdf(inner))
+            # every checked point of every candidate in one look-up: [B, C, checks, 2]
+            points = torch.cat([candidates.unsqueeze(2),
+                                plan[-1][:, None, None] + step.unsqueeze(2) * inner.view(1, 1, -1, 1)], 2)
+            clearance = sdf(points.reshape(batch, -1, 2)).view(batch, self.candidates, -1).amin(-1)
             free = clearance >= self.clearance
             # first free candidate, else the one with the most clearance
             pick = torch.where(free.any(1), free.float().argmax(1), clearance.argmax(1))
