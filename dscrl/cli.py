@@ -168,6 +168,9 @@ def _eval_parser() -> argparse.ArgumentParser:
     parser.add_argument("--clip-out", default=None, help="also write one episode as a top-down clip (.mp4 or .gif): "
                         "the robot walking its plan")
     parser.add_argument("--clip-episode", type=int, default=0, help="the episode --clip-out draws (0: the first)")
+    parser.add_argument("--clip-view", choices=("auto", "topdown", "mujoco"), default="auto",
+                        help="--clip-out's view: the top-down map, or MuJoCo's 3-D tracking camera (the Doggo; needs "
+                        "MUJOCO_GL=egl or osmesa); auto: MuJoCo's where it renders, else top-down")
     return parser
 
 
@@ -239,8 +242,25 @@ def _eval(argv):
         actor_weights = state_dict_from(args.control_checkpoint, "actor", "--control-checkpoint")
     panels = min(8 if args.plot_out else 0, args.episodes)
     traced = max(panels, args.clip_episode + 1 if args.clip_out else 0)
+    if args.clip_out and args.clip_view == "mujoco" and cfg.robot != "doggo":
+        raise SystemExit(f"dscrl eval --clip-view mujoco: the {cfg.robot} is not a MuJoCo robot (use topdown)")
+    frames = [] if args.clip_out and args.clip_view != "topdown" and cfg.robot == "doggo" else None
+
+    def render_clip_episode(base, done):  # MuJoCo's view of the clip's robot while its episode runs
+        nonlocal frames
+        if frames is None or bool(done[args.clip_episode]):
+            return
+        try:
+            frames.append(base.render_frame(args.clip_episode))
+        except RuntimeError as unavailable:
+            if args.clip_view == "mujoco":
+                raise SystemExit(f"dscrl eval --clip-view mujoco: {unavailable}") from None
+            print(f"MuJoCo cannot render here ({unavailable}); the clip is top-down")
+            frames = None
+
     result, records, paths, task, env = evaluate_held_out(cfg, planner_weights, actor_weights, args.episodes,
-                                                          args.seed, trajectories=traced)
+                                                          args.seed, trajectories=traced,
+                                                          on_step=render_clip_episode if frames is not None else None)
     print(json.dumps(result.as_dict(), indent=2))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
@@ -261,10 +281,13 @@ def _eval(argv):
 
         k = args.clip_episode
         outcome = "success" if bool(success_flags(records)[2][k]) else "failure"
-        clip = save_episode_clip(args.clip_out, records["map", "mask"][k], records["map", "extent"][k], task.regions,
-                                 records["plan"][k], paths[: int(records["steps"][k]) + 1, k],
-                                 title=f"{ROBOT_NAMES[cfg.robot]} {cfg.task}, {column} pair: {outcome}",
-                                 control_period=env.control_period, robot_radius=task.robot_radius)
+        title = f"{ROBOT_NAMES[cfg.robot]} {cfg.task}, {column} pair: {outcome}"
+        steps = int(records["steps"][k])
+        clip = save_episode_clip(args.clip_out, records["map", "mask"][k], records["map", "extent"][k],
+                                 task.regions, records["plan"][k], paths[: steps + 1, k], title=title,
+                                 control_period=env.control_period, robot_radius=task.robot_radius,
+                                 max_frames=steps + 1, fps=round(1 / env.control_period),
+                                 beside=frames[:steps] if frames else None)
         print(f"clip of episode {k} written to {clip}")
     robot = ROBOT_NAMES[cfg.robot]
     source = f"shipped pair {args.pretrained}" if args.pretrained else f"{column} pair"

@@ -140,6 +140,7 @@ def run_episodes(
     sample_actions: bool = False,
     seed: int = 0,
     sample_plans: bool = False,
+    on_step=None,
 ) -> tuple[TensorDict, torch.Tensor | None]:
     """Runs exactly one plan-following episode per robot of ``env``.
 
@@ -156,6 +157,8 @@ def run_episodes(
     ``robustness_fn`` its phi, ``"executed_robustness"``) and, when
     ``trajectories > 0``, the executed positions of the first ``trajectories`` robots as a
     ``[steps + 1, trajectories, 2]`` tensor (rows after an episode's end repeat its last position).
+    ``on_step(base_env, done)``, when given, is called after every env step with the robots whose
+    episode ended before it (e.g. to render a robot while its episode runs).
     """
     base = env.base_env if isinstance(env, TransformedEnv) else env  # behind a collision monitor
     transform = PlanFollowTransform(planner, subgoal_budget, robustness_fn, map_pool=getattr(base, "map_pool", None))
@@ -182,6 +185,8 @@ def run_episodes(
                 td = actor(td)
             heading_to = transform._state["subgoal_index"].clone()
             td = tenv.step(td)
+            if on_step is not None:
+                on_step(base, done)
             reached = transform._state["subgoal_index"] > heading_to
             if path is not None:
                 position = td["next", "position"][:trajectories].clone()

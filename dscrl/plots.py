@@ -7,7 +7,7 @@
 * :func:`plot_alignment_curves`: the paper's figure 4, SR in % against env samples while the
   unaligned pair is aligned with each planner loss, with Table I's levels as dashed lines.
 * :func:`save_episode_clip`: one episode as a top-down clip (MP4 through OpenCV, or GIF), the
-  robot walking its plan step by step.
+  robot walking its plan step by step; :func:`write_clip` writes any frames (e.g. MuJoCo's).
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def save_episodes(path, episodes, columns: int = 4, suptitle: str | None = None)
 
 def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None, title: str = "",
                       control_period: float = 0.1, robot_radius: float = 0.1, max_frames: int = 300,
-                      fps: int = 10) -> Path:
+                      fps: int = 10, beside=None) -> Path:
     """Writes one episode as a top-down clip: :func:`plot_episode`'s map, regions and plan, the
     executed path so far and the robot's footprint, a frame every few control steps (at most
     ``max_frames``), the time in seconds in the title. ``path`` ending in ``.mp4`` is written with
@@ -101,6 +101,8 @@ def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None
         trajectory: ``[S, 2]`` executed positions, one per control step (``S >= 1``).
         control_period: seconds per control step (the env's ``control_period``).
         robot_radius: radius of the footprint drawn (metres).
+        beside: optional RGB frames ``[H, W, 3]``, one after each control step (``S - 1`` of them,
+            e.g. MuJoCo's camera on the robot), drawn to the right of the map at the same step.
     """
     path = Path(path)
     if path.suffix.lower() not in (".mp4", ".gif"):
@@ -127,8 +129,35 @@ def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None
         ax.set_title(f"{title}  t = {k * control_period:5.1f} s" if title else f"t = {k * control_period:5.1f} s",
                      fontsize=9)
         fig.canvas.draw()
-        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        if beside is not None and len(beside):
+            import cv2
+
+            other = np.asarray(beside[min(max(k - 1, 0), len(beside) - 1)], dtype=np.uint8)
+            scale = frame.shape[0] / other.shape[0]
+            other = cv2.resize(other, (round(other.shape[1] * scale), frame.shape[0]), interpolation=cv2.INTER_AREA)
+            frame = np.concatenate([frame, other], 1)
+        frames.append(frame)
     plt.close(fig)
+    return write_clip(path, frames, fps)
+
+
+def write_clip(path, frames, fps: int = 10, captions=None) -> Path:
+    """Writes RGB ``uint8 [H, W, 3]`` frames as a clip: ``.mp4`` with OpenCV (``mp4v``), ``.gif``
+    with Pillow; ``captions`` (one string per frame) are drawn in the top-left corner."""
+    import cv2
+
+    path = Path(path)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"a clip is written as .mp4 or .gif, got {path.name!r}")
+    frames = [np.ascontiguousarray(frame, dtype=np.uint8) for frame in frames]
+    if not frames or any(f.ndim != 3 or f.shape[2] != 3 or f.shape != frames[0].shape for f in frames):
+        raise ValueError("frames must be a non-empty list of RGB images [H, W, 3] of one size")
+    if captions is not None:
+        if len(captions) != len(frames):
+            raise ValueError(f"one caption per frame: {len(captions)} captions for {len(frames)} frames")
+        frames = [cv2.putText(f.copy(), text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                              cv2.LINE_AA) for f, text in zip(frames, captions)]
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
         from PIL import Image
@@ -136,8 +165,6 @@ def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None
         images = [Image.fromarray(frame) for frame in frames]
         images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
     else:
-        import cv2
-
         height, width = frames[0].shape[:2]
         writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
         if not writer.isOpened():

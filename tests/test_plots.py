@@ -62,3 +62,22 @@ def test_dscrl_eval_refuses_a_bad_clip_request_before_loading_anything(tmp_path,
 
     with pytest.raises(SystemExit, match=match):
         _eval([str(tmp_path / "no_such_run"), "--episodes", "4", *extra])
+
+
+def test_a_clip_with_frames_beside_the_map_is_wider_and_write_clip_checks_its_frames(tmp_path):
+    from PIL import Image
+
+    from dscrl.plots import write_clip
+
+    beside = [np.full((60, 80, 3), 40 * (k % 6), np.uint8) for k in range(len(PATH) - 1)]
+    with Image.open(save_episode_clip(tmp_path / "plain.gif", MASK, EXTENT, trajectory=PATH)) as image:
+        plain = image.size
+    with Image.open(save_episode_clip(tmp_path / "both.gif", MASK, EXTENT, trajectory=PATH, beside=beside)) as image:
+        both = image.size
+        assert image.n_frames == len(PATH)
+    assert both[1] == plain[1] and both[0] == plain[0] + round(80 * plain[1] / 60)
+    with pytest.raises(ValueError, match="one caption per frame"):
+        write_clip(tmp_path / "c.gif", beside, captions=["only one"])
+    with pytest.raises(ValueError, match="of one size"):
+        write_clip(tmp_path / "c.gif", [beside[0], np.zeros((10, 10, 3), np.uint8)])
+    assert write_clip(tmp_path / "c.mp4", beside, captions=[f"t = {k}" for k in range(len(beside))]).exists()

@@ -220,9 +220,10 @@ def held_out_pair(cfg: Config, planner_weights: dict, actor_weights: dict, episo
 
 
 def evaluate_held_out(cfg: Config, planner_weights: dict, actor_weights: dict, episodes: int, seed: int,
-                      trajectories: int = 0, progress: bool = True, pool: MapPool | None = None):
+                      trajectories: int = 0, progress: bool = True, pool: MapPool | None = None, on_step=None):
     """SR, TtR and robustness (``dscrl.eval.summarize``) of a pair on ``episodes`` held-out maps of
-    ``seed`` (or ``pool``'s maps), deployed as ``cfg`` says. Returns ``(result, records, paths, task, env)``."""
+    ``seed`` (or ``pool``'s maps), deployed as ``cfg`` says (``on_step``: :func:`dscrl.eval.run_episodes`'s).
+    Returns ``(result, records, paths, task, env)``."""
     from dscrl.eval import run_episodes, summarize
     from dscrl.planner import plan_score
     from dscrl.planner.deployment import deployed_planner
@@ -230,7 +231,7 @@ def evaluate_held_out(cfg: Config, planner_weights: dict, actor_weights: dict, e
     task, env, planner, actor = held_out_pair(cfg, planner_weights, actor_weights, episodes, seed, pool)
     records, paths = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
                                   plan_score(task), trajectories=trajectories, progress=progress,
-                                  sample_actions=cfg.control_actions == "sample", seed=seed)
+                                  sample_actions=cfg.control_actions == "sample", seed=seed, on_step=on_step)
     return summarize(records, env.control_period), records, paths, task, env
 
 
