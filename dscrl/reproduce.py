@@ -183,7 +183,7 @@ def run_steps(steps: list[dict]) -> None:
     todo = [step for step in steps if not Path(step["done"]).exists()]
     for step in tqdm(todo, desc="reproduce", unit="step"):
         print(f"step: {step['name']}")
-        resume = ["--resume"] if (Path(step["run"]) / "checkpoint.pt").exists() else []
+        resume = ["--resume"] if "run" in step and (Path(step["run"]) / "checkpoint.pt").exists() else []
         if step["kind"] == "train":
             _train(step["argv"] + resume)
         elif step["kind"] == "script":  # train, then evaluate into the step's "done" file
