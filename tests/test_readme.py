@@ -17,3 +17,18 @@ def test_readme_quick_start_has_exactly_two_commands():
     assert len(commands) == 2
     assert "dscrl quickstart" in commands[0] and "pytest" in commands[1]
     assert commands[1].split("&& ", 1)[1] in (Path(__file__).parents[1] / ".ci" / "run").read_text()
+
+
+def test_generated_tables_in_the_docs_are_their_markdown_files():
+    root = Path(__file__).parents[1]
+    blocks = 0
+    for doc in ("README.md", "docs/results.md"):
+        text = (root / doc).read_text()
+        for match in re.finditer(r"<!-- BEGIN GENERATED: (\S+\.md)[^>]*-->(.*?)<!-- END GENERATED -->", text, re.S):
+            source, block = root / match.group(1), match.group(2)
+            blocks += 1
+            if source.exists():  # a table not generated yet has an empty block
+                assert source.read_text().strip() in block, f"{doc}: the block of {match.group(1)} differs from it"
+            else:
+                assert not block.strip(), f"{doc}: a block for {match.group(1)}, which does not exist"
+    assert blocks >= 2
