@@ -23,6 +23,7 @@ import datetime
 import io
 import json
 import lzma
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,8 +248,10 @@ def publish(run_dir, name: str, directory: Path | None = None, episodes: int = 2
         for column, source in (("unaligned", unaligned), ("aligned", aligned)):
             full = evaluate(shipped.config, source["planner"], source["actor"], episodes, seed, deployment)
             packed = evaluate(shipped.config, *shipped.state_dicts(column), episodes, seed, deployment)
+            # TtR is NaN when no episode succeeds: null in the index (strict JSON has no NaN)
             entry["check"][column] = {"sr_float32": full.success_rate, "sr_shipped": packed.success_rate,
-                                      "ttr_s_float32": full.time_to_reach, "ttr_s_shipped": packed.time_to_reach}
+                                      "ttr_s_float32": _finite_or_none(full.time_to_reach),
+                                      "ttr_s_shipped": _finite_or_none(packed.time_to_reach)}
     save_bytes_atomic(directory / file, data)
     index = read_index(directory)
     index[name] = entry
@@ -270,6 +273,10 @@ def evaluate(config: dict, planner_weights: dict, actor_weights: dict, episodes:
     if deployment != "run":
         cfg = dataclasses.replace(cfg, **deployment_for(deployment, cfg.robot))
     return evaluate_held_out(cfg, planner_weights, actor_weights, episodes, seed, progress=progress)[0]
+
+
+def _finite_or_none(value: float):
+    return float(value) if math.isfinite(value) else None
 
 
 def save_bytes_atomic(path: Path, data: bytes) -> None:

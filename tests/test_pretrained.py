@@ -65,6 +65,7 @@ def test_publish_a_tiny_run_and_evaluate_it_shipped(tmp_path, capsys):
     entry = publish(run, "turtlebot3/sequence", directory=shipped, episodes=6, seed=123)
     assert (shipped / entry["file"]).stat().st_size == entry["bytes"] < SIZE_LIMIT_BYTES
     assert list(read_index(shipped)) == ["turtlebot3/sequence"] and shipped_bytes(shipped) == entry["bytes"]
+    json.loads((shipped / "index.json").read_text(), parse_constant=lambda name: pytest.fail(f"{name} in index.json"))
     for column in ("unaligned", "aligned"):
         assert 0.0 <= entry["check"][column]["sr_shipped"] <= 1.0
     pair = load_pair("turtlebot3/sequence", shipped)
