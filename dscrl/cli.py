@@ -199,8 +199,13 @@ def _eval(argv):
         raise SystemExit(f"dscrl eval: --episodes must be >= 1, got {args.episodes}")
     if args.clip_out and not 0 <= args.clip_episode < args.episodes:
         raise SystemExit(f"dscrl eval: --clip-episode must be in 0..{args.episodes - 1}, got {args.clip_episode}")
-    if args.clip_out and Path(args.clip_out).suffix.lower() not in (".mp4", ".gif"):
-        raise SystemExit(f"dscrl eval: --clip-out is written as .mp4 or .gif, got {args.clip_out!r}")
+    if args.clip_out:
+        from dscrl.plots import clip_path
+
+        try:
+            clip_path(args.clip_out)
+        except ValueError as bad:
+            raise SystemExit(f"dscrl eval --clip-out: {bad}") from None
     if (args.run is None) == (args.pretrained is None):
         raise SystemExit("dscrl eval: give a run folder or --pretrained ROBOT/TASK (one of them)")
     column = "unaligned" if args.unaligned else "aligned"

@@ -104,9 +104,7 @@ def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None
         beside: optional RGB frames ``[H, W, 3]``, one after each control step (``S - 1`` of them,
             e.g. MuJoCo's camera on the robot), drawn to the right of the map at the same step.
     """
-    path = Path(path)
-    if path.suffix.lower() not in (".mp4", ".gif"):
-        raise ValueError(f"a clip is written as .mp4 or .gif, got {path.name!r}")
+    path = clip_path(path)
     trajectory = _as_numpy(trajectory)
     if trajectory is None or trajectory.ndim != 2 or trajectory.shape[0] < 1 or trajectory.shape[1] != 2:
         raise ValueError(f"trajectory must be [S >= 1, 2] positions, got shape {getattr(trajectory, 'shape', None)}")
@@ -142,14 +140,20 @@ def save_episode_clip(path, mask, extent, regions=(), plan=None, trajectory=None
     return write_clip(path, frames, fps)
 
 
+def clip_path(path) -> Path:
+    """``path`` as a :class:`~pathlib.Path` if a clip can be written there (``.mp4`` or ``.gif``)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"a clip is written as .mp4 or .gif, got {path.name!r}")
+    return path
+
+
 def write_clip(path, frames, fps: int = 10, captions=None) -> Path:
     """Writes RGB ``uint8 [H, W, 3]`` frames as a clip: ``.mp4`` with OpenCV (``mp4v``), ``.gif``
     with Pillow; ``captions`` (one string per frame) are drawn in the top-left corner."""
     import cv2
 
-    path = Path(path)
-    if path.suffix.lower() not in (".mp4", ".gif"):
-        raise ValueError(f"a clip is written as .mp4 or .gif, got {path.name!r}")
+    path = clip_path(path)
     frames = [np.ascontiguousarray(frame, dtype=np.uint8) for frame in frames]
     if not frames or any(f.ndim != 3 or f.shape[2] != 3 or f.shape != frames[0].shape for f in frames):
         raise ValueError("frames must be a non-empty list of RGB images [H, W, 3] of one size")

@@ -51,6 +51,9 @@ from dscrl.tasks import TASK_PRESETS
 CHECKPOINT = "checkpoint.pt"
 CONTROLLER = "controller.pt"
 #: Options that shape the policy and the gait: stored in every checkpoint and in the shipped weights.
+#: Metres of SDF every random subgoal and its segment keep: the robot's footprint radius plus the
+#: 0.05 m DoggoEnv keeps for its own starts and goals.
+GOAL_CLEARANCE = TASK_PRESETS["doggo"].robot_radius + 0.05
 MODEL_OPTIONS = ("num_cells", "near_range", "gait_frequency", "gait_elevation", "gait_ankle", "residual_scale",
                  "goal_prior", "prior_turn_gain", "prior_repulsion", "prior_repulsion_range", "initial_scale")
 
@@ -75,7 +78,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resolution", type=int, default=224)
     p.add_argument("--horizon", type=int, default=80, help="subgoals per training episode")
     p.add_argument("--delta-g", type=float, default=0.2, help="subgoal spacing per coordinate (the planner's)")
-    p.add_argument("--goal-clearance", type=float, default=TASK_PRESETS["doggo"].robot_radius + 0.05,
+    p.add_argument("--goal-clearance", type=float, default=GOAL_CLEARANCE,
                    help="metres of SDF every random subgoal keeps (default: the robot's footprint radius, 0.2 m, "
                         "plus 0.05 m, the clearance DoggoEnv keeps for its own starts and goals)")
     p.add_argument("--segment-checks", type=int, default=4,
@@ -199,7 +202,7 @@ def summarize_subgoal_episodes(records: TensorDict, horizon: int) -> dict:
 
 
 def evaluate(actor, model: dict, episodes: int, horizon: int, seed: int = 0, subgoal_budget: int = 40,
-             delta_g: float = 0.2, goal_clearance: float = 0.25, resolution: int = 224, progress: bool = True,
+             delta_g: float = 0.2, goal_clearance: float = GOAL_CLEARANCE, resolution: int = 224, progress: bool = True,
              threads=None, segment_checks: int = 4, **env_kwargs) -> dict:
     """One random subgoal episode per held-out map (``MapPool.generate(seed=10_000 + seed)``), the
     policy's deterministic actions; :func:`summarize_subgoal_episodes` of the records."""

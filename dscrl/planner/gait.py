@@ -272,16 +272,20 @@ class ResidualOverPrior(nn.Module):
         super().__init__()
         self.net, self.prior, self.command_dim = net, prior, int(command_dim)
         self.goal_index, self.observation_index = int(goal_index), int(observation_index)
-        last = [m for m in net.modules() if isinstance(m, nn.Linear)][-1]
+        last = self._output_layer()
         with torch.no_grad():
             last.weight.mul_(0.1)
             last.bias.zero_()
+
+    def _output_layer(self) -> nn.Linear:
+        """The residual network's last linear layer (its outputs: the loc residual, then the scale)."""
+        return [m for m in self.net.modules() if isinstance(m, nn.Linear)][-1]
 
     @torch.no_grad()
     def zero_residual(self) -> None:
         """Sets the residual's mean output to 0 (its scale is kept): the policy's deterministic
         action is then the prior's command, e.g. to measure what the learned residual adds."""
-        last = [m for m in self.net.modules() if isinstance(m, nn.Linear)][-1]
+        last = self._output_layer()
         last.weight[: self.command_dim].zero_()
         last.bias[: self.command_dim].zero_()
 
