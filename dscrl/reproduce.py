@@ -180,8 +180,10 @@ def run_steps(steps: list[dict]) -> None:
     """Runs the steps not yet done, in order; a train step with a checkpoint resumes."""
     from dscrl.cli import _eval, _train
 
+    from dscrl.recipes.build import forget_held_out_pools
+
     todo = [step for step in steps if not Path(step["done"]).exists()]
-    for step in tqdm(todo, desc="reproduce", unit="step"):
+    for index, step in enumerate(tqdm(todo, desc="reproduce", unit="step")):
         print(f"step: {step['name']}")
         resume = ["--resume"] if "run" in step and (Path(step["run"]) / "checkpoint.pt").exists() else []
         if step["kind"] == "train":
@@ -192,6 +194,9 @@ def run_steps(steps: list[dict]) -> None:
             main(step["eval_argv"])
         else:
             _eval(step["argv"])
+            following = todo[index + 1] if index + 1 < len(todo) else None
+            if following is None or following["kind"] != "eval" or following["row"]["task"] != step["row"]["task"]:
+                forget_held_out_pools()  # the task's held-out maps are not evaluated on again
 
 
 def table1_rows(steps: list[dict], commit: str) -> list[dict]:

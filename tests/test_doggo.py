@@ -453,6 +453,13 @@ def test_render_draws_the_map_and_render_frame_needs_gl(one_circle_pool):
         assert "MUJOCO_GL" in str(exc)
     else:
         assert frame.shape == (48, 64, 3) and frame.std() > 0
+        renderer = env._renderer[1]
+        assert np.array_equal(env.render_frame(0, width=64, height=48), frame)  # same state, same frame
+        assert env._renderer[1] is renderer  # one GL context for a clip, not one per frame
+        env.render_frame(0, width=32, height=32)
+        assert env._renderer[1] is not renderer  # another size: a new one, the old one closed
+        env.close()
+        assert env._renderer is None
 
 
 def test_importing_dscrl_envs_does_not_import_mujoco():

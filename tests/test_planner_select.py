@@ -130,11 +130,11 @@ def test_the_docstring_examples_run():
     import warnings
 
     from dscrl.collectors import plan_follow
-    from dscrl.planner import passages, policy, refine, select
+    from dscrl.planner import passages, phi_training, policy, refine, select
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for module in (select, refine, passages, plan_follow, policy):
+        for module in (select, refine, passages, plan_follow, policy, phi_training):
             result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
             assert result.attempted > 0 and result.failed == 0, module.__name__
 

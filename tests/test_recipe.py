@@ -306,7 +306,7 @@ def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
 def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_table(monkeypatch):
     from dscrl.envs import lidar
     from dscrl.maps import LayoutGenerator, MapPool
-    from dscrl.recipes.build import held_out_pool, make_env
+    from dscrl.recipes.build import forget_held_out_pools, held_out_pool, make_env
     from dscrl.recipes.config import Config
     from dscrl.tasks import make_task
 
@@ -323,3 +323,6 @@ def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_tabl
         make_env(cfg, held_out_pool(cfg, task, 3, 123), 3, seed=123).close()
     assert held_out_pool(cfg, task, 3, 123) is first and len(builds) == 1
     assert held_out_pool(cfg, task, 3, 124) is not first  # another seed, other maps
+    again = held_out_pool(cfg, task, 3, 123)
+    forget_held_out_pools()  # reproduce, once a task's evaluations are done: the table is freed
+    assert held_out_pool(cfg, task, 3, 123) is not again

@@ -578,6 +578,17 @@ class DoggoEnv(EnvBase):
         data = mujoco.MjData(model)
         mujoco.mj_setState(model, data, self._state[index], _FULL_STATE)
         mujoco.mj_forward(model, data)
+        renderer = self._frame_renderer(model, int(height), int(width))
+        renderer.update_scene(data, camera=camera)
+        return renderer.render().copy()
+
+    def _frame_renderer(self, model, height: int, width: int):
+        # One GL context for a whole clip: making one per frame costs more than the frame.
+        key = (id(model), height, width)
+        kept = getattr(self, "_renderer", None)
+        if kept is not None and kept[0] == key:
+            return kept[1]
+        self._close_renderer()
         try:
             renderer = mujoco.Renderer(model, height=height, width=width)
         except Exception as exc:  # no GL context on this machine
@@ -585,11 +596,14 @@ class DoggoEnv(EnvBase):
                 f"MuJoCo's offscreen renderer is unavailable ({exc}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa "
                 "with that library installed, or use render() for the top-down view"
             ) from exc
-        try:
-            renderer.update_scene(data, camera=camera)
-            return renderer.render().copy()
-        finally:
-            renderer.close()
+        self._renderer = (key, renderer, model)  # the model is kept alive while its renderer is
+        return renderer
+
+    def _close_renderer(self) -> None:
+        kept = getattr(self, "_renderer", None)
+        if kept is not None:
+            kept[1].close()
+            self._renderer = None
 
     @property
     def lidar_block(self) -> tuple[slice, float]:
@@ -630,6 +644,7 @@ class DoggoEnv(EnvBase):
         if ray_pool is not None:
             ray_pool.shutdown()
             self._ray_pool = None
+        self._close_renderer()
         return super().close(raise_if_closed=raise_if_closed)
 
 

@@ -194,6 +194,12 @@ def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
     return _generated_pool(cfg.robot, keep_free, int(maps), int(cfg.resolution), int(seed))
 
 
+def forget_held_out_pools() -> None:
+    """Drops the pool :func:`held_out_pool` keeps (with its LiDAR table, gigabytes for 1,000 maps
+    at 224 pixels) once no evaluation of its task is left to run."""
+    _generated_pool.cache_clear()
+
+
 @functools.lru_cache(maxsize=1)
 def _generated_pool(robot: str, keep_free: tuple, maps: int, resolution: int, seed: int) -> MapPool:
     return MapPool.generate(LayoutGenerator.from_preset(robot, keep_free=list(keep_free)),

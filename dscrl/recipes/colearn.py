@@ -33,7 +33,7 @@ from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
-from dscrl.planner.phi_training import draw_random_starts, phi_hinge_step
+from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
 from dscrl.plots import episode_panels, save_episodes
 from dscrl.recipes.build import (evaluate_held_out, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
@@ -72,6 +72,10 @@ def main(cfg: Config) -> dict:
     ppo, gae, control_optim = losses["ppo"], losses["gae"], losses["control_optim"]
     planner_loss, planner_optim = losses["planner_loss"], losses["planner_optim"]
     grouped = cfg.planner_group_size > 1
+    pretraining = PhiPretraining(planner, planner_optim, task, train_pool, None, cfg.planner_pretrain_steps,
+                                 cfg.lr_planner, cfg.planner_lr_end, cfg.temperature, cfg.planner_temperature_end,
+                                 cfg.phi_margin, cfg.planner_avoid_weight, cfg.planner_avoid_margin,
+                                 cfg.planner_avoid_segments, cfg.planner_ema)
 
     def ppo_phase(batch) -> dict:
         return ppo_update(batch, ppo, gae, control_optim, cfg.ppo_epochs, cfg.minibatch_size)
@@ -79,7 +83,8 @@ def main(cfg: Config) -> dict:
     counters = {"iteration": 0, "frames": 0, "stage": "pretrain_planner", "pretrain_step": 0, "pretrain_frames": 0}
     results: dict = {}
     modules = {"planner": planner, "actor": actor, "critic": critic, "planner_loss": planner_loss,
-               "planner_optim": planner_optim, "control_optim": control_optim}
+               "planner_optim": planner_optim, "control_optim": control_optim,
+               **({"planner_pretraining": pretraining} if cfg.planner_ema > 0 else {})}  # its weights' average
     if saved is not None:
         run.restore_training(saved, modules, generator, env)
         counters.update(saved["counters"])
@@ -118,20 +123,21 @@ def main(cfg: Config) -> dict:
         counters["stage"] = "align"
     if counters["stage"] == "pretrain_planner":
         print("planner on phi: the planner alone learns plans that satisfy phi on the training maps")
-        embeddings = encode_pool_maps(planner, train_pool.mask)
+        pretraining.embedding = encode_pool_maps(planner, train_pool.mask)
         if phi_trained is not None:
             planner.load_state_dict(phi_trained)
         steps = 0 if phi_trained is not None else cfg.planner_pretrain_steps
         for step in tqdm(range(counters["pretrain_step"], steps), desc="planner on phi", initial=counters["pretrain_step"],
                          total=steps):
             maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
-            _, rho = phi_hinge_step(planner, planner_optim, task, train_pool, embeddings, maps, x0,
-                                    cfg.temperature, cfg.phi_margin)
+            rho = pretraining.step(step, maps, x0)
             if step % 50 == 0:
                 logger.log({"pretrain/planner_satisfaction": (rho > 0).float().mean().item()}, step=step)
             counters["pretrain_step"] = step + 1
             if counters["pretrain_step"] % PRETRAIN_SAVE_EVERY == 0:
                 checkpoint()
+        if steps:
+            planner.load_state_dict(pretraining.weights())
         run.save_weights(planner.state_dict(), "planner_phi.pt")
         counters["stage"] = "pretrain_control"
         checkpoint()

@@ -105,6 +105,19 @@ class Config:
     temperature: float = option(100.0, "planner", "smooth min/max temperature (1/metres): sound semantics sit "
                                 "about log(n)/T below exact", low=0.0)
     phi_margin: float = option(0.03, "planner", "pre-training pushes every plan to phi >= this (metres)", low=0.0)
+    planner_avoid_weight: float = option(3.0, "planner", "pre-training: weight of the obstacle hinge on every "
+                                         "subgoal beside phi's (dscrl.planner.phi_training; 0: phi alone)", low=0.0)
+    planner_avoid_margin: float = option(0.07, "planner", "pre-training: the clearance the obstacle hinge asks of "
+                                         "every subgoal, beyond the robot radius (metres)", low=0.0)
+    planner_avoid_segments: int = option(3, "planner", "pre-training: the obstacle hinge also at this many points "
+                                         "inside every segment (0: at the subgoals only)", low=0)
+    planner_lr_end: float = option(3e-4, "planner", "pre-training's step size at its last step, decayed "
+                                   "geometrically from --lr-planner (0: constant)", low=0.0)
+    planner_temperature_end: float = option(400.0, "planner", "pre-training's temperature at its last step, "
+                                            "raised geometrically from --temperature (1/metres; 0: constant)",
+                                            low=0.0)
+    planner_ema: float = option(0.995, "planner", "pre-training hands on an exponential moving average of the "
+                                "weights with this decay per step (0: the weights themselves)", low=0.0)
     # the control policy and its env
     num_envs: int = option(256, "controller", "robots simulated in parallel", low=1)
     frames_per_batch: int = option(256 * 64, "controller", "env steps per PPO batch", low=1)
@@ -208,7 +221,8 @@ OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range":
                                "step_penalty": 0.0, "align_projected_samples": False,
                                "planner_estimator": "score", "overwrite": False, "threads": 0,
                                "collector": "single", "num_workers": 1, "device": "cpu", "ray_address": "",
-                               "doggo_gait": False}
+                               "doggo_gait": False, "planner_avoid_weight": 0.0, "planner_avoid_segments": 0,
+                               "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0}
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
 DEPLOYMENT_OPTIONS = [name for name, f in FIELDS.items() if f.metadata["group"] == "deployment"]
@@ -267,6 +281,8 @@ def validate(cfg: Config) -> Config:
                           f"projection, which --plan-clearance {cfg.plan_clearance} (< 0) turns off")
     if cfg.mode != "unaligned" and cfg.iterations == 0 and not cfg.resume:
         raise ConfigError("--iterations 0 aligns nothing: use --mode unaligned to stop after pre-training")
+    if cfg.planner_ema >= 1.0:
+        raise ConfigError(f"--planner-ema must be below 1 (1 would never move the average), got {cfg.planner_ema}")
     if cfg.doggo_gait and cfg.robot != "doggo":
         raise ConfigError(f"--doggo-gait drives the Doggo's legs; --robot is {cfg.robot}")
     if cfg.robot != "turtlebot3":
