@@ -12,7 +12,7 @@ task:
   num_maps: 512
   eval_maps: 1000
 planner:
-  planner_pretrain_steps: 3000
+  planner_pretrain_steps: 5000    # the recipe's pre-training: phi + the obstacle hinge at subgoals and 3 points per segment, lr decay, EMA
   planner_pretrain_batch: 256
 controller:
   num_envs: 256
@@ -25,4 +25,4 @@ alignment:
   planner_batch: 128
   planner_estimator: score
 evaluation:
-  eval_episodes: 1000
+  eval_episodes: 200    # the run's own check; dscrl reproduce evaluates each pair on 1,000 maps under both deployments
