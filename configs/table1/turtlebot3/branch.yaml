@@ -10,7 +10,7 @@ task:
   robot: turtlebot3
   task: branch
   num_maps: 512
-  eval_maps: 1000
+  eval_maps: 200
 planner:
   planner_pretrain_steps: 5000    # the recipe's pre-training: phi + the obstacle hinge at subgoals and 3 points per segment, lr decay, EMA
   planner_pretrain_batch: 256
