@@ -20,7 +20,7 @@ sizes (``--resolution``, ``--horizon``; the default projection) with fresh weigh
 not depend on the weights' values, but a projection that converges sooner is cheaper.
 
     python benchmarks/bench_deploy.py [--run RUN_OR_CHECKPOINT | --resolution 64 --horizon 8]
-                                      [--export-dir DIR] [--repeats 50]
+                                      [--deployment default|paper] [--export-dir DIR] [--repeats 50]
 """
 
 from __future__ import annotations
@@ -48,12 +48,13 @@ def _times(fn, repeats: int) -> tuple[float, float]:
     return min(samples) * 1e3, statistics.median(samples) * 1e3
 
 
-def default_run(folder: Path, resolution: int, horizon: int) -> Path:
+def default_run(folder: Path, resolution: int, horizon: int, paper: bool = False) -> Path:
     from dscrl.maps import LayoutGenerator, MapPool
     from dscrl.recipes.colearn import Config, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
-    cfg = Config(resolution=resolution, horizon=horizon)
+    # paper: the plan as the decoder gives it (no clearance projection in the exported planner)
+    cfg = Config(resolution=resolution, horizon=horizon, **({"plan_clearance": -1.0} if paper else {}))
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), num_maps=1,
                             resolution=cfg.resolution, seed=0, progress=False)
@@ -74,6 +75,9 @@ def main(argv=None):
     parser.add_argument("--run", default=None, help="run folder or checkpoint (default: fresh weights of the sizes below)")
     parser.add_argument("--resolution", type=int, default=224, help="map side of the fresh run (default: the recipe's)")
     parser.add_argument("--horizon", type=int, default=0, help="plan steps T of the fresh run (0: the task's)")
+    parser.add_argument("--deployment", choices=("default", "paper"), default="default",
+                        help="the fresh run's planner: the recipe's default (deterministic plans projected to "
+                             "the plan clearance) or the paper's (the plan as the decoder gives it)")
     parser.add_argument("--export-dir", default=None, help="reuse this `dscrl export` folder of --run")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--starts", type=int, default=5, help="replans timed from this many starts")
@@ -87,7 +91,8 @@ def main(argv=None):
     from dscrl.deploy.export import example_inputs, export_pair, load_pair
 
     scratch = Path(tempfile.mkdtemp(prefix="bench_deploy_"))
-    run = Path(args.run) if args.run else default_run(scratch / "run", args.resolution, args.horizon)
+    run = Path(args.run) if args.run else default_run(scratch / "run", args.resolution, args.horizon,
+                                                          args.deployment == "paper")
     export_dir = Path(args.export_dir) if args.export_dir else scratch / "exported"
     if not (export_dir / "deploy.json").exists():
         start = time.perf_counter()
