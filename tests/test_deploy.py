@@ -332,3 +332,17 @@ def test_the_ros2_example_imports_without_ros_and_its_loop_drives_the_runtime(ex
     if example["rclpy"] is None:
         with pytest.raises(SystemExit, match="needs ROS 2"):
             example["main"]([str(out), "map.yaml"])
+
+
+def test_a_shipped_pair_is_exported_by_its_name():
+    from dscrl.deploy.export import checkpoint_state, shipped_names
+    from dscrl.pretrained import load_pair as load_shipped
+
+    assert "turtlebot3/sequence" in shipped_names()
+    cfg, task, env, planner, actor = load_pair("turtlebot3/sequence")  # `dscrl export turtlebot3/sequence`
+    shipped_planner, shipped_actor = load_shipped("turtlebot3/sequence").state_dicts("aligned")
+    assert cfg.task == "sequence" and task.name == "sequence"
+    assert all(torch.equal(planner.state_dict()[k], v) for k, v in shipped_planner.items())
+    assert all(torch.equal(actor.state_dict()[k], v) for k, v in shipped_actor.items())
+    assert set(checkpoint_state("turtlebot3/sequence")) == {"config", "planner", "actor"}
+    env.close()

@@ -7,9 +7,9 @@ import json
 
 
 def export_parser() -> argparse.ArgumentParser:
-    from dscrl.deploy.export import FORMATS, PRETRAINED
+    from dscrl.deploy.export import FORMATS, shipped_names
 
-    names = ", ".join(sorted(PRETRAINED)) or "none shipped yet"
+    names = ", ".join(shipped_names()) or "none shipped yet"
     parser = argparse.ArgumentParser(
         prog="dscrl export",
         description="Export a trained planning + control pair for a robot: planner (obstacle mask, its SDF, "

@@ -38,22 +38,23 @@ from torch import nn
 
 from dscrl.provenance import git_commit
 
-__all__ = ["PRETRAINED", "resolve_source", "load_pair", "PlannerMap", "PlannerFromMap", "DeterministicPlanner",
+__all__ = ["shipped_names", "checkpoint_state", "resolve_source", "load_pair", "PlannerMap", "PlannerFromMap", "DeterministicPlanner",
            "MeanActionController", "export_pair", "DEPLOY_JSON"]
 
 DEPLOY_JSON = "deploy.json"
 FORMATS = ("onnx", "torch")
 OPSET = 18
 
-# Shipped weights by name ("turtlebot3/loop" -> a checkpoint file); filled when weights are shipped.
-PRETRAINED: dict[str, Path] = {}
+def shipped_names() -> list[str]:
+    """The shipped pairs a source may name (``robot/task``, :func:`dscrl.pretrained.available`)."""
+    from dscrl.pretrained import available
+
+    return available()
 
 
 def resolve_source(source: str | Path) -> Path:
-    """The checkpoint file of ``source``: a run folder (its ``checkpoint.pt``), a checkpoint file,
-    or the name of shipped weights in :data:`PRETRAINED`."""
-    if str(source) in PRETRAINED:
-        return Path(PRETRAINED[str(source)])
+    """The checkpoint file of ``source``: a run folder (its ``checkpoint.pt``) or a checkpoint file
+    (a shipped pair's name is read by :func:`load_pair` from the package instead)."""
     path = Path(source)
     if path.is_dir():
         path = path / "checkpoint.pt"
@@ -63,25 +64,37 @@ def resolve_source(source: str | Path) -> Path:
         return path
     if path.is_file():
         return path
-    known = ", ".join(sorted(PRETRAINED)) or "none shipped yet"
+    known = ", ".join(shipped_names()) or "none shipped yet"
     raise FileNotFoundError(f"{source} is neither a run folder, a checkpoint file nor the name of shipped "
                             f"weights (known names: {known})")
 
 
+def checkpoint_state(source: str | Path) -> dict:
+    """What :func:`load_pair` reads: a shipped pair's aligned weights and config when ``source``
+    names one (``turtlebot3/loop``), else the checkpoint of :func:`resolve_source` (loaded with
+    ``weights_only=True``)."""
+    if str(source) in shipped_names():
+        from dscrl.pretrained import load_pair as load_shipped
+
+        shipped = load_shipped(str(source))
+        planner, actor = shipped.state_dicts("aligned")
+        return {"config": shipped.config, "planner": planner, "actor": actor}
+    return torch.load(resolve_source(source), map_location="cpu", weights_only=True)
+
+
 def load_pair(source: str | Path):
-    """``(cfg, task, env, planner, actor)`` of a checkpoint (``torch.load(weights_only=True)``),
+    """``(cfg, task, env, planner, actor)`` of a run, a checkpoint or a shipped pair (:func:`checkpoint_state`),
     the planner and the actor in eval mode; ``env`` is a one-robot env of the run's options (it
     gives the observation layout, the action bounds and the robot's constants)."""
     from dscrl.maps import LayoutGenerator, MapPool
     from dscrl.recipes.colearn import config_from_checkpoint, load_planner, make_controller, make_env
     from dscrl.tasks import make_task
 
-    path = resolve_source(source)
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = checkpoint_state(source)
     missing = {"config", "planner", "actor"} - set(state) if isinstance(state, dict) else {"config", "planner", "actor"}
     if missing:
         found = sorted(state)[:8] if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"{path} is not a `dscrl train` checkpoint: it lacks {sorted(missing)} (found {found})")
+        raise ValueError(f"{source} is not a `dscrl train` checkpoint: it lacks {sorted(missing)} (found {found})")
     cfg = config_from_checkpoint(state)
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free), num_maps=1,
@@ -510,7 +523,7 @@ def export_pair(source: str | Path, out_dir: str | Path, fmt: str = "onnx", verb
     keeps about a third of its nodes, and a replan costs less per pass)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
-    path = resolve_source(source)
+    path = source if str(source) in shipped_names() else resolve_source(source)
     cfg, task, env, planner, actor = load_pair(path)
     planner_module, controller = DeterministicPlanner(planner).eval(), MeanActionController(actor).eval()
     meta = describe(cfg, task, env, planner, controller, path, fmt)
