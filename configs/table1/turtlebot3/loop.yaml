@@ -12,7 +12,7 @@ task:
   num_maps: 1024
   eval_maps: 200
 planner:
-  planner_pretrain_steps: 3000    # (Loop plans are longer: 3,000 steps cost what 5,000 do on Sequence) the recipe's pre-training: phi + the obstacle hinge at subgoals and 3 points per segment, lr decay, EMA
+  planner_pretrain_steps: 3000    # (a Loop step costs about 1.35 Sequence steps) the recipe's pre-training: phi + the obstacle hinge at subgoals and 3 points per segment, lr decay, EMA
   planner_pretrain_batch: 256
 controller:
   num_envs: 256
