@@ -91,8 +91,8 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
         steps.append({"name": f"train {task}", "kind": "train", "run": run, "done": run / "results.json",
                       "argv": ["--config", str(config), "--out-dir", str(run), "--control-checkpoint",
                                str(control), *overrides]})
-        for column in COLUMNS:
-            for deployment in DEPLOYMENTS:
+        for deployment in DEPLOYMENTS:  # the paper's first: a run cut short has its rows
+            for column in COLUMNS:
                 result = run / f"eval_{column}_{deployment}.json"
                 argv = [str(run), "--episodes", str(episodes), "--seed", str(seed), "--deployment", deployment,
                         "--json-out", str(result)] + (["--unaligned"] if column == "unaligned" else [])
