@@ -147,7 +147,7 @@ def ablation_markdown(rows: list[dict]) -> str:
 
 
 def _cell(row, key, percent):
-    if row is None or row[key] != row[key]:
+    if row is None or row.get(key) is None or row[key] != row[key]:
         return "-"
     return f"{100 * row[key]:.1f}%" if percent else f"{row[key]:.2f}"
 
@@ -223,14 +223,17 @@ def table1_markdown(rows: list[dict]) -> str:
                  "the full deployment (clearance projection, best of 8 plans, refinement, replanning round tight "
                  "passages" + (", steering collision monitor)" if rows[0]["robot"] == "turtlebot3" else ")"))
         out += [f"**{robot}, {title}**", "",
-                "| task | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | episodes |",
-                "|---|---|---|---|---|---|"]
+                "| task | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | "
+                "plans with phi > 0, without / with | collisions, without / with | episodes |",
+                "|---|---|---|---|---|---|---|---|"]
         for task in dict.fromkeys(task for task, _ in cells):
             u, a = cells.get((task, "unaligned")), cells.get((task, "aligned"))
 
             episodes = (a or u)["episodes"]
             out.append(f"| {task} | {_cell(u, 'sr', True)} | {_cell(a, 'sr', True)} | {_cell(u, 'ttr_s', False)} | "
-                       f"{_cell(a, 'ttr_s', False)} | {episodes} |")
+                       f"{_cell(a, 'ttr_s', False)} | {_cell(u, 'plan_satisfaction', True)} / "
+                       f"{_cell(a, 'plan_satisfaction', True)} | {_cell(u, 'collision_rate', True)} / "
+                       f"{_cell(a, 'collision_rate', True)} | {episodes} |")
         out.append("")
     return "\n".join(out)
 
