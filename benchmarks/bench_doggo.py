@@ -98,7 +98,8 @@ class _Stopwatch:
         return timed
 
 
-def training_loop_figures(num_envs: int, steps: int, batches: int, threads: int, pool) -> dict:
+def training_loop_figures(num_envs: int, steps: int, batches: int, threads: int, pool, goal_clearance: float = 0.165,
+                          subgoals: int = 80, subgoal_budget: int = 40) -> dict:
     """Env steps/s of the controller's collection loop (policy in the loop) and where its time goes."""
     from torchrl.envs import TransformedEnv
 
@@ -117,9 +118,10 @@ def training_loop_figures(num_envs: int, steps: int, batches: int, threads: int,
     actor.register_forward_pre_hook(lambda *_: policy_start.__setitem__("t", time.perf_counter()))
     actor.register_forward_hook(lambda *_: watch.seconds.__setitem__(
         "policy", watch.seconds.get("policy", 0.0) + time.perf_counter() - policy_start["t"]))
-    collector = PlanFollowCollector(env, RandomSubgoals(80, 0.2, 0.165, generator=torch.Generator().manual_seed(0),
-                                                        segment_checks=4),
-                                    actor, frames_per_batch=num_envs * steps, total_frames=-1, subgoal_budget=40)
+    collector = PlanFollowCollector(env, RandomSubgoals(subgoals, 0.2, goal_clearance,
+                                                        generator=torch.Generator().manual_seed(0), segment_checks=4),
+                                    actor, frames_per_batch=num_envs * steps, total_frames=-1,
+                                    subgoal_budget=subgoal_budget)
     iterator = iter(collector)
     next(iterator)  # warm-up batch: first resets, lazy set-up
     watch.seconds.clear()
@@ -161,6 +163,12 @@ def main(argv=None):
     parser.add_argument("--training", action="store_true",
                         help="also time the controller's collection loop (gait actor in the loop) with a breakdown")
     parser.add_argument("--batches", type=int, default=3, help="--training: timed collector batches per num_envs")
+    parser.add_argument("--goal-clearance", type=float, default=0.165,
+                        help="--training: SDF the random subgoals keep (metres; the controller trains at 0.25, "
+                             "examples/train_doggo_controller.py's GOAL_CLEARANCE)")
+    parser.add_argument("--subgoals", type=int, default=80, help="--training: random subgoals per episode")
+    parser.add_argument("--subgoal-budget", type=int, default=40,
+                        help="--training: control steps allowed per subgoal before the episode ends")
     args = parser.parse_args(argv)
     for name in ("steps", "threads", "maps", "batches"):
         if getattr(args, name) < 1:
@@ -189,7 +197,8 @@ def main(argv=None):
               f"{args.batches} batches of num_envs x {args.steps} steps (torch threads 1)")
         print(f"{'num_envs':>8} {'steps/s':>9} {'physics':>8} {'lidar':>7} {'policy':>7} {'rest':>7} {'raw':>9} {'ratio':>6}")
         for num_envs, figures, _ in table:
-            loop = training_loop_figures(num_envs, args.steps, args.batches, args.threads, pool)
+            loop = training_loop_figures(num_envs, args.steps, args.batches, args.threads, pool, args.goal_clearance,
+                                         args.subgoals, args.subgoal_budget)
             share = loop["share"]
             print(f"{num_envs:>8} {loop['steps_per_s']:9.0f} {share['physics']:8.1%} {share['lidar']:7.1%} "
                   f"{share['policy']:7.1%} {share['collector and rest']:7.1%} {figures['raw']:9.0f} "
