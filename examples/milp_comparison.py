@@ -288,6 +288,17 @@ def _sr(records) -> float:
     return float(success_flags(records)[2].float().mean())
 
 
+def _outcomes(records) -> dict:
+    """How the episodes ended: completed (g_T reached), collided, or neither (a subgoal's step
+    budget ran out), and how many plans satisfied phi."""
+    from dscrl.eval import success_flags
+
+    satisfied, followed, _ = success_flags(records)
+    collided = records["collision"].bool()
+    return {"phi_satisfied": int(satisfied.sum()), "completed": int(followed.sum()),
+            "collided": int(collided.sum()), "stalled": int((~followed & ~collided).sum())}
+
+
 def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit: float, threads: int) -> dict:
     """SR over ``maps`` held-out episodes of the run's pair (the paper's deployment: the plan as the
     planner gives it) and of the MILP's paths at ``horizon`` tracked by the run's controller, on the
@@ -309,13 +320,15 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
     task, env, planner, actor = held_out_pair(cfg, *weights, maps, seed)
     records, _ = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
                               plan_score(task), seed=seed)
-    ours = {"sr": _sr(records), "horizon": task.horizon, "latency_s": planner_latency(task, planner=planner)}
+    ours = {"sr": _sr(records), "horizon": task.horizon, "latency_s": planner_latency(task, planner=planner),
+            "outcomes": _outcomes(records)}
     milp_task = make_task("loop", cfg.robot, horizon=horizon, M=loops)
     _, env, _, actor = held_out_pair(cfg, *weights, maps, seed)  # the same maps and starts again
     milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads)
     records, _ = run_episodes(env, milp, actor, cfg.subgoal_budget, plan_score(milp_task), seed=seed)
     return {"planner": ours, "milp": {"sr": _sr(records), "successes": int(round(_sr(records) * maps)),
-                                      "horizon": horizon, "solves": _summary(milp.solved)}}
+                                      "horizon": horizon, "solves": _summary(milp.solved),
+                                      "outcomes": _outcomes(records)}}
 
 
 def _summary(solved: list[dict]) -> dict:
@@ -393,6 +406,8 @@ def main(argv=None):
         print(f"\nLoop, {args.maps} held-out maps (seed {args.seed}): MILP paths (T = {args.horizon}) tracked by the "
               f"run's controller: {t['milp']['successes']}/{args.maps} succeed (SR {100 * t['milp']['sr']:.1f}%); "
               f"the run's planner (T = {t['planner']['horizon']}): SR {100 * t['planner']['sr']:.1f}%")
+        for name in ("milp", "planner"):
+            print(f"  {name} episodes: " + ", ".join(f"{k} {v}" for k, v in t[name]["outcomes"].items()))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))

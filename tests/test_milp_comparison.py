@@ -43,3 +43,7 @@ def test_milp_paths_tracked_by_a_trained_loop_runs_controller(tmp_path):
     assert tracking["milp"]["horizon"] == 8 and tracking["milp"]["solves"]["maps"] == 2
     assert 0 <= tracking["milp"]["sr"] <= 1 and 0 <= tracking["planner"]["sr"] <= 1
     assert tracking["milp"]["successes"] == round(tracking["milp"]["sr"] * 2)
+    for name in ("milp", "planner"):  # every episode ends one way: completed, collided or stalled
+        outcomes = tracking[name]["outcomes"]
+        assert outcomes["completed"] + outcomes["collided"] + outcomes["stalled"] == 2
+        assert outcomes["completed"] >= round(tracking[name]["sr"] * 2)
