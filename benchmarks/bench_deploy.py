@@ -50,11 +50,12 @@ def _times(fn, repeats: int) -> tuple[float, float]:
 
 def default_run(folder: Path, resolution: int, horizon: int, paper: bool = False) -> Path:
     from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.planner.deployment import deployment_for
     from dscrl.recipes.colearn import Config, make_controller, make_env, make_planner
     from dscrl.tasks import make_task
 
     # paper: the plan as the decoder gives it (no clearance projection in the exported planner)
-    cfg = Config(resolution=resolution, horizon=horizon, **({"plan_clearance": -1.0} if paper else {}))
+    cfg = Config(resolution=resolution, horizon=horizon, **(deployment_for("paper", "turtlebot3") if paper else {}))
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
     pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), num_maps=1,
                             resolution=cfg.resolution, seed=0, progress=False)
