@@ -31,7 +31,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
@@ -39,7 +38,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from dscrl.checkpoint import load_checkpoint, load_file, save_atomic  # noqa: E402
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
 from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, exact_phi_score, plan_score  # noqa: E402
-from dscrl.planner.phi_training import draw_hard_starts, phi_hinge_step  # noqa: E402
+from dscrl.planner.phi_training import PhiPretraining, draw_hard_starts  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
 
@@ -268,11 +267,12 @@ def main(cfg: Config) -> dict:
     bank = 64
     start_bank = free_start_bank(train_pool, bank, clearance, torch.Generator().manual_seed(cfg.seed))
     optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=cfg.lr)
-    # Why an average: at a fixed lr the hinge's validation satisfaction swings by +-10 points between
-    # evaluations; the EMA of the weights is what is evaluated, kept and deployed.
-    ema = AveragedModel(planner, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True) \
-        if cfg.ema_decay > 0 else None
-    evaluated = planner if ema is None else ema.module
+    # the schedules and the weights' average (what is evaluated, kept and deployed), over the time budget
+    pretraining = PhiPretraining(planner, optimizer, train_task, train_pool, cfg.lr, cfg.lr_end,
+                                 cfg.temperature_start, cfg.temperature_end, cfg.margin, cfg.avoid_weight,
+                                 cfg.avoid_margin if cfg.avoid_margin >= 0 else None, cfg.avoid_segments,
+                                 cfg.others_weight, cfg.ema_decay)
+    evaluated = pretraining.averaged
     logger = CSVLogger(exp_name="train", log_dir=str(out))
     ckpt_path = out / "checkpoint.pt"
     step, elapsed, best = 0, 0.0, -1.0
@@ -280,8 +280,7 @@ def main(cfg: Config) -> dict:
     if cfg.resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         planner.load_state_dict(ckpt["planner"]), optimizer.load_state_dict(ckpt["optimizer"])
-        if ema is not None and "ema" in ckpt:
-            ema.load_state_dict(ckpt["ema"])
+        pretraining.load_state_dict(ckpt)  # the weights' average, when the checkpoint has one
         step, elapsed, best = ckpt["step"], ckpt["elapsed"], ckpt["best"]
         last_rho = ckpt.get("last_rho", last_rho)
         print(f"resumed from {ckpt_path} at step {step} ({elapsed:.0f} s trained)")
@@ -292,9 +291,7 @@ def main(cfg: Config) -> dict:
     t_start = time.perf_counter() - elapsed
     while step < cfg.max_steps and time.perf_counter() - t_start < cfg.time_budget_s:
         frac = min(1.0, (time.perf_counter() - t_start) / cfg.time_budget_s)
-        temperature = cfg.temperature_start * (cfg.temperature_end / cfg.temperature_start) ** frac
-        for group in optimizer.param_groups:
-            group["lr"] = cfg.lr * (cfg.lr_end / cfg.lr) ** frac
+        temperature = pretraining.schedule(frac)[1]  # logged below
         map_idx = torch.randint(cfg.train_maps, (cfg.maps_per_batch,), generator=gen_t)
         idx = map_idx.repeat_interleave(cfg.starts_per_map)
         start_idx = torch.randint(bank, idx.shape, generator=gen_t)
@@ -305,13 +302,8 @@ def main(cfg: Config) -> dict:
             start_idx[:len(replay[1])] = replay[1]
         x0 = start_bank[idx * bank + start_idx]
         # reparameterised tau, hinge on the sound robustness: -E[min(phi - margin, 0)]
-        loss, rho = phi_hinge_step(planner, optimizer, train_task, train_pool, embed["train"], map_idx, x0,
-                                   temperature, cfg.margin, avoid_weight=cfg.avoid_weight,
-                                   avoid_margin=cfg.avoid_margin if cfg.avoid_margin >= 0 else None,
-                                   avoid_segments=cfg.avoid_segments, others_weight=cfg.others_weight)
+        loss, rho = pretraining.step(frac, embed["train"], map_idx, x0)
         last_rho[idx, start_idx] = rho
-        if ema is not None:
-            ema.update_parameters(planner)
         step += 1
         bar.update(1)
         if step % 10 == 0:
@@ -329,7 +321,7 @@ def main(cfg: Config) -> dict:
             save_atomic({"planner": planner.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
                         "elapsed": elapsed, "best": max(best, val_sat), "config": dataclasses.asdict(cfg),
                         "last_rho": last_rho,
-                        **({"ema": ema.state_dict()} if ema is not None else {})}, ckpt_path)
+                        **pretraining.state_dict()}, ckpt_path)
             if val_sat >= best:  # ties go to the later, longer-trained weights
                 best = val_sat
                 save_atomic(evaluated.state_dict(), out / "planner_best.pt")

@@ -144,22 +144,23 @@ def test_pretraining_schedules_its_step_size_and_temperature_and_hands_on_the_we
     planner = PlanningPolicy(horizon=10, encoder=MapEncoder(resolution=32, token_grid=2).freeze(), init_scale=0.1,
                              d_model=16, dim_feedforward=16, num_layers=1)
     optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=1e-2)
-    training = PhiPretraining(planner, optimizer, task, pool, encode_pool_maps(planner, pool.mask), steps=5,
-                              lr=1e-2, lr_end=1e-3, temperature=50.0, temperature_end=200.0, ema_decay=0.5)
+    embedding = encode_pool_maps(planner, pool.mask)
+    training = PhiPretraining(planner, optimizer, task, pool, lr=1e-2, lr_end=1e-3, temperature=50.0,
+                              temperature_end=200.0, ema_decay=0.5)
     assert training.schedule(0) == pytest.approx((1e-2, 50.0))
-    assert training.schedule(2) == pytest.approx((1e-2 * 0.1 ** 0.5, 50.0 * 4 ** 0.5))  # geometric
-    assert training.schedule(4) == pytest.approx((1e-3, 200.0)) and training.schedule(9) == training.schedule(4)
-    for step in range(5):
-        training.step(step, torch.tensor([0, 1]), torch.zeros(4, 2))
+    assert training.schedule(0.5) == pytest.approx((1e-2 * 0.1 ** 0.5, 50.0 * 4 ** 0.5))  # geometric
+    assert training.schedule(1) == pytest.approx((1e-3, 200.0)) and training.schedule(2.25) == training.schedule(1)
+    for step in range(5):  # the recipe's progress: step / (steps - 1)
+        training.step(step / 4, embedding, torch.tensor([0, 1]), torch.zeros(4, 2))
     assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
     average, own = training.weights(), planner.state_dict()
     moved = [k for k in own if not torch.equal(average[k], own[k])]
     assert moved  # the average lags the weights it averages
     # the average survives a checkpoint: a fresh schedule loaded from the state hands on the same weights
-    again = PhiPretraining(planner, optimizer, task, pool, None, steps=5, lr=1e-2, ema_decay=0.5)
+    again = PhiPretraining(planner, optimizer, task, pool, lr=1e-2, ema_decay=0.5)
     again.load_state_dict(training.state_dict())
     assert all(torch.equal(again.weights()[k], average[k]) for k in average)
-    constant = PhiPretraining(planner, optimizer, task, pool, None, steps=5, lr=1e-2)
-    assert constant.schedule(4) == (1e-2, 100.0) and constant.weights() is not None  # 0: constant, no average
+    constant = PhiPretraining(planner, optimizer, task, pool, lr=1e-2)
+    assert constant.schedule(1) == (1e-2, 100.0) and constant.weights() is not None  # 0: constant, no average
     with pytest.raises(ValueError, match="ema_decay"):
-        PhiPretraining(planner, optimizer, task, pool, None, steps=5, lr=1e-2, ema_decay=1.0)
+        PhiPretraining(planner, optimizer, task, pool, lr=1e-2, ema_decay=1.0)

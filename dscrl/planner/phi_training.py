@@ -137,23 +137,23 @@ def draw_hard_starts(last_rho: torch.Tensor, margin: float, maps: int, starts_pe
 
 
 class PhiPretraining:
-    """The unaligned planner's pre-training on phi: :func:`phi_hinge_step` over ``steps`` steps with
-    its step size decayed geometrically from ``lr`` to ``lr_end``, the sound semantics' temperature
-    raised geometrically from ``temperature`` to ``temperature_end``, and an exponential moving
-    average of the weights (``ema_decay``) that is what the pre-training hands on.
+    """The unaligned planner's pre-training on phi: :func:`phi_hinge_step` with its step size
+    decayed geometrically from ``lr`` to ``lr_end`` and the sound semantics' temperature raised
+    geometrically from ``temperature`` to ``temperature_end`` over the training's progress (0 to 1:
+    the recipe's share of its steps, ``examples/train_planner_stl.py``'s share of its time budget),
+    and an exponential moving average of the weights (``ema_decay``) that is what is evaluated and
+    handed on.
 
     Why each: the sound min sits up to log(n) / T below the exact one, so a low temperature early
     gives every subgoal a gradient and a high one late makes phi_sound > margin mean what it says;
     at a fixed step size the hinge's held-out satisfaction swings by +-10 points from one step to
-    the next, which the decay and the average both damp (``examples/train_planner_stl.py`` trains
-    the same way, over a time budget instead of a step count).
+    the next, which the decay and the average both damp.
 
     Args:
-        planner, optimizer, task, pool, embedding: as for :func:`phi_hinge_step`.
-        steps: the pre-training's length (the schedules' end).
-        lr, lr_end: step size at the first and the last step (``lr_end`` 0: ``lr`` throughout).
+        planner, optimizer, task, pool: as for :func:`phi_hinge_step`.
+        lr, lr_end: step size at progress 0 and 1 (``lr_end`` 0: ``lr`` throughout).
         temperature, temperature_end: likewise for the temperature (``temperature_end`` 0: constant).
-        margin, avoid_weight, avoid_margin, avoid_segments: passed to :func:`phi_hinge_step`.
+        margin, avoid_weight, avoid_margin, avoid_segments, others_weight: passed to :func:`phi_hinge_step`.
         ema_decay: weight of the old average per step (0: no average; the weights themselves).
 
     Example:
@@ -166,52 +166,59 @@ class PhiPretraining:
         ...                         num_maps=2, resolution=32, seed=0, progress=False)
         >>> planner = PlanningPolicy(horizon=task.horizon, d_model=16, dim_feedforward=16, num_layers=1)
         >>> optimizer = torch.optim.Adam(planner.decoder_parameters(), lr=3e-3)
-        >>> training = PhiPretraining(planner, optimizer, task, pool, planner.encode_maps(pool.mask), steps=2,
-        ...                           lr=3e-3, lr_end=3e-4, avoid_weight=3.0, avoid_segments=3, ema_decay=0.9)
+        >>> training = PhiPretraining(planner, optimizer, task, pool, lr=3e-3, lr_end=3e-4, avoid_weight=3.0,
+        ...                           avoid_segments=3, ema_decay=0.9)
         >>> maps, x0 = draw_random_starts(pool, 4, 2, task.robot_radius + 0.02)
-        >>> rho = training.step(0, maps, x0)
+        >>> loss, rho = training.step(0.0, planner.encode_maps(pool.mask), maps, x0)
         >>> rho.shape, optimizer.param_groups[0]["lr"]
         (torch.Size([4]), 0.003)
         >>> sorted(training.weights()) == sorted(planner.state_dict())
         True
     """
 
-    def __init__(self, planner, optimizer, task, pool, embedding: torch.Tensor, steps: int, lr: float,
-                 lr_end: float = 0.0, temperature: float = 100.0, temperature_end: float = 0.0,
-                 margin: float = 0.03, avoid_weight: float = 0.0, avoid_margin: float | None = None,
-                 avoid_segments: int = 0, ema_decay: float = 0.0):
+    def __init__(self, planner, optimizer, task, pool, lr: float, lr_end: float = 0.0, temperature: float = 100.0,
+                 temperature_end: float = 0.0, margin: float = 0.03, avoid_weight: float = 0.0,
+                 avoid_margin: float | None = None, avoid_segments: int = 0, others_weight: float = 0.05,
+                 ema_decay: float = 0.0):
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         if not 0.0 <= ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {ema_decay}")
-        self.planner, self.optimizer, self.task, self.pool, self.embedding = planner, optimizer, task, pool, embedding
-        self.steps, self.margin = max(int(steps), 1), float(margin)
+        self.planner, self.optimizer, self.task, self.pool, self.margin = planner, optimizer, task, pool, float(margin)
         self.lr, self.lr_end = float(lr), float(lr_end) or float(lr)
         self.temperature, self.temperature_end = float(temperature), float(temperature_end) or float(temperature)
-        self.avoid = {"avoid_weight": avoid_weight, "avoid_margin": avoid_margin, "avoid_segments": avoid_segments}
+        self.hinge = {"avoid_weight": avoid_weight, "avoid_margin": avoid_margin, "avoid_segments": avoid_segments,
+                      "others_weight": others_weight}
         self.ema = (AveragedModel(planner, multi_avg_fn=get_ema_multi_avg_fn(ema_decay), use_buffers=True)
                     if ema_decay > 0 else None)
 
-    def schedule(self, step: int) -> tuple[float, float]:
-        """``(step size, temperature)`` at ``step``."""
-        frac = min(step / max(self.steps - 1, 1), 1.0)
+    def schedule(self, progress: float) -> tuple[float, float]:
+        """``(step size, temperature)`` at ``progress`` (0: the first step, 1 and beyond: the last)."""
+        frac = min(max(float(progress), 0.0), 1.0)
         return (self.lr * (self.lr_end / self.lr) ** frac,
                 self.temperature * (self.temperature_end / self.temperature) ** frac)
 
-    def step(self, step: int, map_index: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-        """One step at ``step`` of the schedule; returns the sampled plans' sound phi (detached)."""
-        lr, temperature = self.schedule(step)
+    def step(self, progress: float, embedding: torch.Tensor, map_index: torch.Tensor,
+             x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step at ``progress`` of the schedule on the pool's frozen-encoder ``embedding``;
+        returns :func:`phi_hinge_step`'s ``(loss, rho)``."""
+        lr, temperature = self.schedule(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        _, rho = phi_hinge_step(self.planner, self.optimizer, self.task, self.pool, self.embedding, map_index, x0,
-                                temperature, self.margin, **self.avoid)
+        loss, rho = phi_hinge_step(self.planner, self.optimizer, self.task, self.pool, embedding, map_index, x0,
+                                   temperature, self.margin, **self.hinge)
         if self.ema is not None:
             self.ema.update_parameters(self.planner)
-        return rho
+        return loss, rho
+
+    @property
+    def averaged(self):
+        """The planner whose weights are evaluated and handed on: the average, or the planner itself."""
+        return self.planner if self.ema is None else self.ema.module
 
     def weights(self) -> dict:
-        """The weights the pre-training hands on: the average's, or the planner's own without one."""
-        return (self.planner if self.ema is None else self.ema.module).state_dict()
+        """The weights the pre-training hands on (:attr:`averaged`'s)."""
+        return self.averaged.state_dict()
 
     def state_dict(self) -> dict:
         return {} if self.ema is None else {"ema": self.ema.state_dict()}

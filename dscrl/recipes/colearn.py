@@ -72,10 +72,10 @@ def main(cfg: Config) -> dict:
     ppo, gae, control_optim = losses["ppo"], losses["gae"], losses["control_optim"]
     planner_loss, planner_optim = losses["planner_loss"], losses["planner_optim"]
     grouped = cfg.planner_group_size > 1
-    pretraining = PhiPretraining(planner, planner_optim, task, train_pool, None, cfg.planner_pretrain_steps,
-                                 cfg.lr_planner, cfg.planner_lr_end, cfg.temperature, cfg.planner_temperature_end,
-                                 cfg.phi_margin, cfg.planner_avoid_weight, cfg.planner_avoid_margin,
-                                 cfg.planner_avoid_segments, cfg.planner_ema)
+    pretraining = PhiPretraining(planner, planner_optim, task, train_pool, cfg.lr_planner, cfg.planner_lr_end,
+                                 cfg.temperature, cfg.planner_temperature_end, cfg.phi_margin,
+                                 cfg.planner_avoid_weight, cfg.planner_avoid_margin, cfg.planner_avoid_segments,
+                                 ema_decay=cfg.planner_ema)
 
     def ppo_phase(batch) -> dict:
         return ppo_update(batch, ppo, gae, control_optim, cfg.ppo_epochs, cfg.minibatch_size)
@@ -123,14 +123,14 @@ def main(cfg: Config) -> dict:
         counters["stage"] = "align"
     if counters["stage"] == "pretrain_planner":
         print("planner on phi: the planner alone learns plans that satisfy phi on the training maps")
-        pretraining.embedding = encode_pool_maps(planner, train_pool.mask)
+        embeddings = encode_pool_maps(planner, train_pool.mask)
         if phi_trained is not None:
             planner.load_state_dict(phi_trained)
         steps = 0 if phi_trained is not None else cfg.planner_pretrain_steps
         for step in tqdm(range(counters["pretrain_step"], steps), desc="planner on phi", initial=counters["pretrain_step"],
                          total=steps):
             maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
-            rho = pretraining.step(step, maps, x0)
+            _, rho = pretraining.step(step / max(steps - 1, 1), embeddings, maps, x0)
             if step % 50 == 0:
                 logger.log({"pretrain/planner_satisfaction": (rho > 0).float().mean().item()}, step=step)
             counters["pretrain_step"] = step + 1
