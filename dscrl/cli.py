@@ -71,9 +71,10 @@ def _quickstart(argv):
     if unknown:
         raise SystemExit(f"dscrl quickstart: --shipped-robots: unknown robot {unknown[0]!r} (robots: "
                          f"{', '.join(ROBOT_NAMES)})")
+    defaults = config_from_file(QUICKSTART_CONFIG)
     print("dscrl quickstart, part 1 of 2: a small TurtleBot3 Sequence pair trained end to end (the planner on phi, "
-          "the controller on random goals, then alignment) and evaluated on 200 held-out maps")
-    report = _train(argv, "dscrl quickstart", config_from_file(QUICKSTART_CONFIG))
+          f"the controller on random goals, then alignment) and evaluated on {defaults.eval_episodes} held-out maps")
+    report = _train(argv, "dscrl quickstart", defaults)
     if known.shipped_episodes:
         report["shipped"] = _evaluate_shipped(known.shipped_episodes, Path(report["config"]["out_dir"]),
                                               robots=known.shipped_robots)

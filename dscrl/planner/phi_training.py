@@ -18,9 +18,11 @@ Why segment points too (``avoid_segments``). phi reads the subgoals only, so a p
 subgoals on either side of a gap narrower than the robot needs and still satisfy phi; the robot
 then drives through a gap it cannot pass (the co-learning evaluation's collisions and stalls end
 1-2 cm beyond the robot radius). The same hinge at K points inside every segment asks for room
-along the way, not only at the subgoals. Measured once per task (3 points): it cost phi
-satisfaction (Sequence 99.5% -> 98.9%, Loop 98.5% -> 96.8%) and did not raise the Sequence pair's
-success rate (91.5% -> 90.8%), so it is off by default.
+along the way, not only at the subgoals. The recipe uses 3 points (``planner_avoid_segments``):
+under the paper's deployment, where no projection moves the plan afterwards, the raw plan's
+segments are what the robot drives. ``examples/train_planner_stl.py`` keeps 0 by default: for
+the planner judged on phi alone, the points cost phi satisfaction (Sequence 99.5% -> 98.9%, Loop
+98.5% -> 96.8%, measured once per task).
 
 Why a winner-takes-all hinge for several hypotheses (``PlanningPolicy(hypotheses=K)``). What the
 one-plan planner still fails (1-3% of held-out plans, ``docs/results/planner.md``) is mostly a
