@@ -12,7 +12,7 @@ task:
   num_maps: 64
   eval_maps: 100
 planner:
-  planner_pretrain_steps: 300
+  planner_pretrain_steps: 600
   planner_pretrain_batch: 128
 controller:
   num_envs: 256
