@@ -290,8 +290,11 @@ def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
 
     from dscrl.recipes.build import set_threads
 
+    from dscrl.recipes import build
+
     before = torch.get_num_threads()
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(build, "runnable_elsewhere", lambda: None)  # the load average's branch first
     try:
         monkeypatch.setattr(os, "getloadavg", lambda: (3.2, 0.0, 0.0))
         assert set_threads(0) == 1 and torch.get_num_threads() == 1  # 4 cores, 3 busy
@@ -299,8 +302,24 @@ def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
         assert set_threads(0) == 2  # never more than 2 by default
         monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 0.0, 0.0))
         assert set_threads(0) == 1 and set_threads(3) == 3  # an explicit count is kept
+        # where the runnable tasks can be read, they decide, not a load average left by ended work
+        monkeypatch.setattr(build, "runnable_elsewhere", lambda: 0)
+        assert set_threads(0) == 2
+        monkeypatch.setattr(build, "runnable_elsewhere", lambda: 3)
+        assert set_threads(0) == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_runnable_elsewhere_reads_the_running_field_less_the_reader(tmp_path):
+    from dscrl.recipes.build import runnable_elsewhere
+
+    loadavg = tmp_path / "loadavg"
+    loadavg.write_text("1.02 1.18 1.85 3/345 12345\n")
+    assert runnable_elsewhere(reads=2, interval_s=0.0, path=str(loadavg)) == 2
+    loadavg.write_text("garbage\n")
+    assert runnable_elsewhere(reads=1, path=str(loadavg)) is None
+    assert runnable_elsewhere(reads=1, path=str(tmp_path / "missing")) is None
 
 
 def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_table(monkeypatch):

@@ -250,8 +250,8 @@ def reward_h_scale(cfg: Config, task) -> float:
 
 def set_threads(threads: int) -> int:
     """Torch's CPU threads for a run: ``threads``, or with 0 the cores free now, between 1 and 2:
-    the cores this process may use less the machine's load (the 1-minute load average, the
-    processes already running). Why not torch's default (every core): on a shared machine more
+    the cores this process may use less the threads other processes are running
+    (:func:`free_cores`). Why not torch's default (every core): on a shared machine more
     threads than free cores slow small-tensor work many times over (measured: the quick start's
     phi pre-training at 2 threads beside two busy processes on 2 cores ran 4 s per step)."""
     threads = threads or min(2, max(1, free_cores()))
@@ -260,12 +260,38 @@ def set_threads(threads: int) -> int:
 
 
 def free_cores() -> int:
-    """Cores this process may use, less the machine's 1-minute load average (rounded), at least 0."""
+    """Cores this process may use, less the threads other processes are running now, at least 0.
+
+    Now: the fewest runnable tasks other than this one in 5 reads of ``/proc/loadavg`` over
+    0.2 s (busy processes are runnable in every read; a command that has just ended is in none).
+    Why not the 1-minute load average alone: it still counts work that ended a minute ago (the
+    ``pip install`` before ``dscrl quickstart`` held it near 1 on a quiet 2-core machine, and the
+    run took one thread). Where ``/proc/loadavg`` is missing, the 1-minute load average (rounded)."""
     import os
 
     available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    try:
-        busy = round(os.getloadavg()[0])
-    except (AttributeError, OSError):  # no load average on this platform
-        busy = 0
+    busy = runnable_elsewhere()
+    if busy is None:
+        try:
+            busy = round(os.getloadavg()[0])
+        except (AttributeError, OSError):  # no load average on this platform
+            busy = 0
     return max(0, available - busy)
+
+
+def runnable_elsewhere(reads: int = 5, interval_s: float = 0.05, path: str = "/proc/loadavg") -> int | None:
+    """The fewest runnable tasks (threads) besides the caller over ``reads`` reads of ``path``
+    (its fourth field, ``running/total``, counts the reader), or None where it cannot be read."""
+    import time
+
+    counts = []
+    for read in range(reads):
+        try:
+            with open(path) as handle:
+                running = int(handle.read().split()[3].split("/")[0])
+        except (OSError, ValueError, IndexError):
+            return None
+        counts.append(max(0, running - 1))
+        if read + 1 < reads:
+            time.sleep(interval_s)
+    return min(counts)

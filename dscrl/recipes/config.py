@@ -78,7 +78,7 @@ class Config:
     ray_address: str = option("", "run", "with --collector ray: the Ray cluster to join (e.g. auto, or "
                               "ray://head:10001); empty: a local cluster of --num-workers CPUs")
     threads: int = option(0, "run", "torch CPU threads (0: the cores free at the start, 1 or 2: the cores "
-                          "available less the 1-minute load average)", low=0)
+                          "available less the threads other processes are running)", low=0)
     # task and maps
     num_maps: int = option(256, "task", "training maps in the pool", low=1)
     eval_maps: int = option(1000, "task", "held-out maps, one episode each in the run's final evaluation", low=1)
