@@ -123,10 +123,11 @@ def main(cfg: Config) -> dict:
         counters["stage"] = "align"
     if counters["stage"] == "pretrain_planner":
         print("planner on phi: the planner alone learns plans that satisfy phi on the training maps")
-        embeddings = encode_pool_maps(planner, train_pool.mask)
         if phi_trained is not None:
             planner.load_state_dict(phi_trained)
         steps = 0 if phi_trained is not None else cfg.planner_pretrain_steps
+        # the frozen encoder's maps, only where steps are left (a phi-trained planner runs none)
+        embeddings = encode_pool_maps(planner, train_pool.mask) if counters["pretrain_step"] < steps else None
         for step in tqdm(range(counters["pretrain_step"], steps), desc="planner on phi", initial=counters["pretrain_step"],
                          total=steps):
             maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
