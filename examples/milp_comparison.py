@@ -326,7 +326,8 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
     _, env, _, actor = held_out_pair(cfg, *weights, maps, seed)  # the same maps and starts again
     milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads)
     records, _ = run_episodes(env, milp, actor, cfg.subgoal_budget, plan_score(milp_task), seed=seed)
-    return {"planner": ours, "milp": {"sr": _sr(records), "successes": int(round(_sr(records) * maps)),
+    milp_sr = _sr(records)
+    return {"planner": ours, "milp": {"sr": milp_sr, "successes": int(round(milp_sr * maps)),
                                       "horizon": horizon, "solves": _summary(milp.solved),
                                       "outcomes": _outcomes(records)}}
 

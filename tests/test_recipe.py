@@ -288,9 +288,8 @@ def test_a_state_dict_that_is_not_a_planner_is_named():
 def test_default_threads_are_the_free_cores_between_one_and_two(monkeypatch):
     import os
 
-    from dscrl.recipes.build import set_threads
-
     from dscrl.recipes import build
+    from dscrl.recipes.build import set_threads
 
     before = torch.get_num_threads()
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
