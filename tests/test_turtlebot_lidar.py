@@ -170,3 +170,18 @@ def test_beam_angles_are_the_cast_directions(table):
     # Casting at the snapped heading gives the same scan as at the raw heading.
     assert torch.equal(table.ranges(torch.zeros(3, dtype=torch.long), point, angles[:, 0]),
                        table.ranges(torch.zeros(3, dtype=torch.long), point, heading))
+
+
+def test_threaded_build_equals_the_serial_one_map_for_map():
+    rng = np.random.default_rng(0)
+    masks = rng.random((5, 32, 32)) < 0.15
+    extents = np.tile(np.array([-1.0, -1.0, 1.0, 1.0]), (5, 1))
+    serial = PolarRangeTable.from_masks(masks, extents, num_angles=36, num_beams=36, workers=1)
+    threaded = PolarRangeTable.from_masks(masks, extents, num_angles=36, num_beams=36, workers=3)
+    assert torch.equal(serial.table, threaded.table)
+    # Each map's table is its own: shuffling the maps shuffles the tables.
+    order = [3, 0, 4, 1, 2]
+    shuffled = PolarRangeTable.from_masks(masks[order], extents, num_angles=36, num_beams=36, workers=3)
+    assert torch.equal(shuffled.table, serial.table[order])
+    with pytest.raises(ValueError, match="workers"):
+        PolarRangeTable.from_masks(masks, extents, workers=-1)

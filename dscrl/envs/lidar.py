@@ -26,6 +26,8 @@ analytic ray-circle and ray-box distances, and against sphere tracing on generat
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -33,6 +35,10 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["PolarRangeTable", "sphere_trace_ranges"]
+
+
+def _usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _check_masks_extents(masks, extents) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +124,7 @@ class PolarRangeTable:
         resolution: int | None = None,
         oversample: int = 2,
         device=None,
+        workers: int | None = None,
     ) -> "PolarRangeTable":
         """Build the table of ``masks [M, H, W]`` (True = obstacle) over ``extents [M, 4]``.
 
@@ -127,6 +134,10 @@ class PolarRangeTable:
             max_range: cap on the ranges, metres.
             resolution: cells per side of the table grid (default: the mask's width).
             oversample: samples per mask pixel along each beam while building (finer = closer hits).
+            workers: threads building maps side by side (default: the cores this process may run
+                on). OpenCV's warp and NumPy's passes release the GIL, and the maps share nothing, so
+                no thread waits on another: on a busy machine a slow core delays only its own maps
+                (unlike torch's intra-op threads, which the run sizes to the free cores).
         """
         masks, extents = _check_masks_extents(masks, extents)
         if int(num_angles) != num_angles or num_angles < 2 or num_angles % 2:
@@ -137,9 +148,20 @@ class PolarRangeTable:
         resolution = int(resolution or width)
         if resolution < 2:
             raise ValueError(f"resolution must be >= 2 cells, got {resolution!r}")
+        workers = int(workers or _usable_cores())
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers!r}")
         out = np.empty((num_maps, resolution, resolution, num_angles), np.float16)
-        for m in range(num_maps):
+
+        def build(m: int) -> None:
             out[m] = cls._build_one(masks[m], extents[m], num_angles, max_range, resolution, oversample)
+
+        if workers == 1 or num_maps == 1:
+            for m in range(num_maps):
+                build(m)
+        else:
+            with ThreadPoolExecutor(min(workers, num_maps)) as pool:
+                list(pool.map(build, range(num_maps)))  # list(): re-raises a worker's error here
         return cls(torch.from_numpy(out).to(device or "cpu"), torch.from_numpy(extents).float(), max_range, num_beams)
 
     @staticmethod
