@@ -189,7 +189,7 @@ def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
 
     The last pool drawn is kept and handed out again for the same arguments: the evaluations of
     one task's pairs under each deployment run on the same maps, and share the pool's LiDAR table
-    (built once per pool, :func:`dscrl.envs.turtlebot.lidar_table_for`; 0.4 s a map on one core)."""
+    (built once per pool, :func:`dscrl.envs.turtlebot.lidar_table_for`; about 0.25 s a map on one core, on a thread per core)."""
     keep_free = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
     return _generated_pool(cfg.robot, keep_free, int(maps), int(cfg.resolution), int(seed))
 
