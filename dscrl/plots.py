@@ -216,7 +216,7 @@ def normalised_score(values: np.ndarray, low: float, high: float) -> np.ndarray:
     return (values - low) / (high - low)
 
 
-SCALAR_NAMES = {"train/success_rate": "success rate during training", "eval/success_rate": "held-out success rate",
+SCALAR_NAMES = {"train/success_rate": "SR of the sampled plans followed in training", "eval/success_rate": "held-out success rate",
                 "train/reward_h": "r_h (steps to reach g_T, "
                 "negated)", "pretrain/control_follow_rate": "random-goal paths followed"}
 
