@@ -344,3 +344,20 @@ def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_tabl
     again = held_out_pool(cfg, task, 3, 123)
     forget_held_out_pools()  # reproduce, once a task's evaluations are done: the table is freed
     assert held_out_pool(cfg, task, 3, 123) is not again
+
+
+def test_eval_every_logs_held_out_sr_at_those_iterations_and_the_last_one_equals_the_final_evaluation(tmp_path):
+    import csv
+
+    report = main(parse_config(TINY + ["--mode", "colearn", "--iterations", "4", "--eval-every", "2",
+                                       "--out-dir", str(tmp_path)]))
+    with open(tmp_path / "logs" / "scalars" / "eval" / "success_rate.csv") as rows:
+        logged = [tuple(map(float, row)) for row in csv.reader(rows)]
+    train_steps = []
+    with open(tmp_path / "logs" / "scalars" / "train" / "success_rate.csv") as rows:
+        train_steps = [float(row[0]) for row in csv.reader(rows)]
+    # one point after iterations 2 and 4, at the env samples those iterations ended on
+    assert [step for step, _ in logged] == [train_steps[1], train_steps[3]]
+    assert all(0.0 <= sr <= 1.0 for _, sr in logged)
+    # the last point is the pair the run ends with, on the same maps: its final evaluation
+    assert logged[-1][1] == report["results"]["aligned"]["success_rate"]

@@ -252,6 +252,11 @@ def main(cfg: Config) -> dict:
             progress.set_postfix(sr=f"{success:.3f}", lam=f"{float(planner_loss.lagrangian()):.2f}",
                                  frames=counters["frames"])
             counters["iteration"] = iteration + 1
+            if cfg.eval_every and counters["iteration"] % cfg.eval_every == 0:
+                # before the checkpoint: a run resumed from it continues with the random states after this
+                held_out = evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes,
+                                             10_000 + cfg.seed, pool=eval_pool, progress=False)[0]
+                logger.log({"eval/success_rate": held_out.success_rate}, step=counters["frames"])
             checkpoint(in_flight)
         collector.shutdown()
     if counters["stage"] == "align":

@@ -208,6 +208,9 @@ class Config:
     eval_episodes: int = option(1000, "evaluation", "episodes of the run's final evaluation (one per held-out map)",
                                 low=1)
     plot_episodes: int = option(8, "evaluation", "episodes drawn in episodes_*.png", low=0)
+    eval_every: int = option(0, "evaluation", "during alignment, every this many iterations the pair as it is "
+                             "on the held-out maps (eval_episodes of them, deployed as the run's evaluation): "
+                             "eval/success_rate against env samples, for held-out learning curves (0: off)", low=0)
 
 
 # Values of options added after a checkpoint was written: what those runs used.
@@ -222,13 +225,15 @@ OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range":
                                "planner_estimator": "score", "overwrite": False, "threads": 0,
                                "collector": "single", "num_workers": 1, "device": "cpu", "ray_address": "",
                                "doggo_gait": False, "planner_avoid_weight": 0.0, "planner_avoid_segments": 0,
-                               "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0}
+                               "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0,
+                               "eval_every": 0}
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
 DEPLOYMENT_OPTIONS = [name for name, f in FIELDS.items() if f.metadata["group"] == "deployment"]
 # Options a resumed run may change: they decide how long it trains, where it logs and how it is
 # evaluated, not what was trained so far.
 RESUMABLE = {"resume", "overwrite", "iterations", "logger", "device", "threads", "eval_episodes", "plot_episodes",
+             "eval_every",
              "out_dir", "collector", "num_workers", "ray_address", *DEPLOYMENT_OPTIONS}
 _CASTS = {"int": int, "float": float, "str": str, "bool": bool}
 
