@@ -323,7 +323,8 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
     iterations, each ending in the run's held-out evaluation (a row of ``heldout.csv``), until
     held-out SR is within ``tolerance`` of ``target`` or ``max_samples`` transitions are spent.
     Interrupted, it resumes from the run's checkpoint and its ``heldout.csv``; a chunk trained but
-    not yet recorded is recorded from its ``results.json``. Returns (and writes as ``table3.json``)
+    not yet recorded is recorded from its ``results.json``; a run that gave up at a smaller
+    ``max_samples`` (or another target) trains on from where it stopped. Returns (and writes as ``table3.json``)
     ``{"converged", "samples", "samples_run", "wall_clock_s", "target", ...}``."""
     from dscrl.cli import _train
 
@@ -332,7 +333,11 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
     run = Path(run)
     done = run / "table3.json"
     if done.exists():
-        return json.loads(done.read_text())
+        outcome = json.loads(done.read_text())
+        # a run that gave up below a larger budget trains on; a converged one, or one asked the same, answers
+        if outcome["converged"] or (outcome["max_samples"] >= max_samples and outcome["target"] == target):
+            return outcome
+        done.unlink()
     results = run / "results.json"
     while True:
         chunks = _chunks(run)

@@ -89,6 +89,12 @@ def test_train_until_converged_gives_up_at_max_samples(tmp_path, monkeypatch):
                                               chunk=3, max_samples=7000)
     assert not outcome["converged"] and outcome["samples"] is None and outcome["samples_run"] == 9000
     assert [c[0] for c in calls] == [3, 6, 9]
+    # asked again with a larger budget, it trains on from iteration 9 instead of answering "not converged"
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: 0.9 if frames >= 12_000 else 0.5))
+    more = reproduce.train_until_converged(tmp_path / "r", ["--out-dir", str(tmp_path / "r")], target=0.9,
+                                           chunk=3, max_samples=20_000)
+    assert [c for c in calls[3:]] == [(12, True)]
+    assert more["converged"] and more["samples"] == 12_000 and more["max_samples"] == 20_000
 
 
 def test_the_recipes_logged_held_out_sr_is_preferred(tmp_path):
