@@ -472,6 +472,12 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
     return paths
 
 
+def fig4_markdown(rows: list[dict]) -> str:
+    """The images of Fig. 4's tasks (``fig4_<robot>_<task>.png``, beside the JSON) from its rows."""
+    return "".join(f"![Fig. 4, {r['robot']}, {r['task']}](fig4_{r['robot']}_{r['task']}.png)\n"
+                   for r in {(r["robot"], r["task"]): r for r in rows}.values())
+
+
 def _table3(args, out: Path, table1_json) -> list[dict]:
     targets = {task: table1_levels(args.robot, task, table1_json, args.target_deployment) for task in args.tasks}
     runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override)
@@ -532,15 +538,12 @@ def reproduce_main(argv=None):
         steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
         run_steps(steps)
         rows = table1_rows(steps, git_commit())
-        markdown = table1_markdown(rows)
     elif args.table == "ablation":
         steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
         run_steps(steps)
         rows = table1_rows(steps, git_commit())
-        markdown = ablation_markdown(rows)
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
-        markdown = table3_markdown(rows)
     else:
         runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override)
         run_steps(runs)
@@ -549,12 +552,18 @@ def reproduce_main(argv=None):
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)
             levels[task] = {f"{column} pair, held-out SR, Table I ({found['source']}, {args.target_deployment} "
                             "deployment)": found[column] for column in ("unaligned", "aligned") if column in found}
-        paths = fig4_plots(args.robot, runs, out, levels)
+        fig4_plots(args.robot, runs, out, levels)
         rows = [{"table": "fig4", "robot": args.robot, "task": r["task"], "loss": r["loss"], "seed": r["seed"],
                  "run": str(r["run"]), "commit": git_commit()} for r in runs]
-        markdown = "\n".join(f"![Fig. 4, {p.stem}]({p.name})" for p in paths) + "\n"
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.table}_{args.robot}.json").write_text(json.dumps(rows, indent=1))
+    table_json = out / f"{args.table}_{args.robot}.json"
+    # rows of the tasks this call did not run are kept: a table built task by task holds them all
+    kept = [r for r in json.loads(table_json.read_text()) if r.get("task") not in args.tasks] \
+        if table_json.exists() else []
+    every = sorted(kept + rows, key=lambda r: TASK_NAMES.index(r["task"]) if r.get("task") in TASK_NAMES else 99)
+    markdown = {"table1": table1_markdown, "ablation": ablation_markdown, "table3": table3_markdown,
+                "fig4": fig4_markdown}[args.table](every)
+    table_json.write_text(json.dumps(every, indent=1))
     (out / f"{args.table}_{args.robot}.md").write_text(markdown)
     print(markdown)
     return rows

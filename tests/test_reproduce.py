@@ -115,3 +115,21 @@ def test_eval_add_switches_on_one_addition(tmp_path):
     assert args.add == ["refine", "monitor"]
     with pytest.raises(SystemExit):
         _eval_parser().parse_args(["run", "--add", "teleport"])
+
+
+def test_a_table_built_task_by_task_keeps_the_rows_of_the_tasks_not_run(tmp_path, monkeypatch):
+    def row(task, sr):
+        return {"table": "table1", "robot": "turtlebot3", "deployment": "paper", "task": task,
+                "column": "aligned", "episodes": 4, "seed": 10000, "sr": sr, "ttr_s": 20.0,
+                "collision_rate": 0.1, "plan_satisfaction": 0.9, "commit": "abc"}
+
+    (tmp_path / "table1_turtlebot3.json").write_text(json.dumps([row("loop", 0.5), row("sequence", 0.1)]))
+    monkeypatch.setattr(reproduce, "table1_steps", lambda *a, **k: [])
+    monkeypatch.setattr(reproduce, "run_steps", lambda steps: None)
+    monkeypatch.setattr(reproduce, "table1_rows", lambda steps, commit: [row("sequence", 0.7)])
+    rows = reproduce.reproduce_main(["table1", "--tasks", "sequence", "--out-dir", str(tmp_path)])
+    written = json.loads((tmp_path / "table1_turtlebot3.json").read_text())
+    # sequence's row replaced, loop's kept, in the tasks' order
+    assert rows == [row("sequence", 0.7)] and written == [row("sequence", 0.7), row("loop", 0.5)]
+    markdown = (tmp_path / "table1_turtlebot3.md").read_text()
+    assert markdown.index("| sequence |") < markdown.index("| loop |")
