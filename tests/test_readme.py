@@ -32,3 +32,24 @@ def test_generated_tables_in_the_docs_are_their_markdown_files():
             else:
                 assert not block.strip(), f"{doc}: a block for {match.group(1)}, which does not exist"
     assert blocks >= 2
+
+
+def test_published_markdown_tables_are_generated_from_their_json_rows():
+    import json
+
+    from dscrl import reproduce
+
+    build = {"table1": reproduce.table1_markdown, "ablation": reproduce.ablation_markdown,
+             "table3": reproduce.table3_markdown, "fig4": reproduce.fig4_markdown}
+    published = sorted((Path(__file__).parents[1] / "docs" / "results").glob("*_*.json"))
+    checked = 0
+    for rows_file in published:
+        table = rows_file.stem.split("_")[0]
+        if table not in build:
+            continue
+        markdown = rows_file.with_suffix(".md")
+        assert markdown.exists(), f"{rows_file.name} has no markdown beside it"
+        assert build[table](json.loads(rows_file.read_text())) == markdown.read_text(), \
+            f"{markdown.name} is not what its JSON rows generate"
+        checked += 1
+    assert checked >= 2
