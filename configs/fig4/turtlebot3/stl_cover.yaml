@@ -1,8 +1,8 @@
 # Fig. 4, TurtleBot3, cover, loss stl: ours: eq. 4 as written (score-function term on r_h + lambda * phi, phi differentiated, PID lambda).
 # Aligns Table I's unaligned cover pair (dscrl reproduce fig4 passes its planner_phi.pt as
 # --planner-checkpoint and the random-goal controller as --control-checkpoint), seeds 0..4; the
-# figure plots the SR of the plans followed during alignment (train/success_rate) against env
-# transitions, with Table I's unaligned and aligned SR as dashed lines.
+# figure plots the held-out SR every 5 iterations (eval/success_rate; the SR of the sampled plans
+# followed in training, train/success_rate, for runs without it) against env transitions, with Table I's unaligned and aligned SR as dashed lines.
 # Same settings for the three losses (stl, rs, rm); only `loss` differs. Tuned per loss, with the
 # same grid for each: lr_planner in {1e-3, 3e-3} and pid_kp in {0.5, 1.0} (lambda's gain, which
 # scales how strongly phi or the shaped reward enters), by `--override --lr-planner X --pid-kp Y`
@@ -28,6 +28,16 @@ alignment:
   planner_estimator: score
   lr_align: 0.0001
   pid_kp: 1.0
+deployment:            # the paper's (the plan as the planner gives it), as Table I's reference lines
+  plan_clearance: -1.0
+  plan_segments: 0
+  plan_preferred_clearance: 0.0
+  plan_candidates: 1
+  plan_refine_steps: 0
+  plan_min_room: 0.0
+  collision_monitor: false
+  collision_monitor_steer: false
 evaluation:
   eval_episodes: 200
+  eval_every: 5       # held-out SR every 5 iterations: the figure's curve when every run logs it
   plot_episodes: 0
