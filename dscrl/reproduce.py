@@ -550,8 +550,8 @@ def reproduce_main(argv=None):
         levels = {}
         for task in args.tasks:
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)
-            levels[task] = {f"{column} pair, held-out SR, Table I ({found['source']}, {args.target_deployment} "
-                            "deployment)": found[column] for column in ("unaligned", "aligned") if column in found}
+            levels[task] = {f"{column} pair, held-out SR, Table I ({found['source']})": found[column]
+                            for column in ("unaligned", "aligned") if column in found}
         fig4_plots(args.robot, runs, out, levels)
         rows = [{"table": "fig4", "robot": args.robot, "task": r["task"], "loss": r["loss"], "seed": r["seed"],
                  "run": str(r["run"]), "commit": git_commit()} for r in runs]
