@@ -440,12 +440,14 @@ def table3_markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
-def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overrides=()) -> list[dict]:
-    """Fig. 4's runs: per task, loss and seed, Table I's unaligned pair of the task (its run's
+def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overrides=(), episodes: int = 1000,
+              seed: int = 10_000, deployment: str = "paper") -> list[dict]:
+    """Fig. 4's steps: per task, loss and seed, Table I's unaligned pair of the task (its run's
     ``planner_phi.pt``, the random-goal controller's ``control_random_goals.pt``) aligned by
-    ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``."""
+    ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``, then the aligned
+    pair on ``episodes`` held-out maps (``seed``) under ``deployment``, as Table I evaluates it."""
     control = table1_dir / "controller" / "control_random_goals.pt"
-    runs = []
+    steps = []
     for task in tasks:
         planner = table1_dir / task / "planner_phi.pt"
         for needed in (planner, control):
@@ -454,9 +456,33 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
                                         f"dscrl reproduce table1 --robot {robot} first, or pass --table1-dir)")
         extra = ["--planner-checkpoint", str(planner), "--control-checkpoint", str(control), *overrides]
         for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra):
-            runs.append({**spec, "done": spec["run"] / "results.json", "kind": "train",
-                         "name": f"align {task} with {spec['loss']}, seed {spec['seed']}"})
-    return runs
+            run = spec["run"]
+            steps.append({**spec, "done": run / "results.json", "kind": "train",
+                          "name": f"align {task} with {spec['loss']}, seed {spec['seed']}"})
+            result = run / f"eval_aligned_{deployment}.json"
+            steps.append({"name": f"eval {task} {spec['loss']} seed {spec['seed']} aligned {deployment}",
+                          "kind": "eval", "done": result, "run_dir": run,
+                          "argv": [str(run), "--episodes", str(episodes), "--seed", str(seed), "--deployment",
+                                   deployment, "--json-out", str(result)],
+                          "row": {"table": "fig4", "robot": robot, "task": task, "loss": spec["loss"],
+                                  "seed": spec["seed"], "deployment": deployment, "episodes": episodes,
+                                  "eval_seed": seed}})
+    return steps
+
+
+def fig4_rows(steps: list[dict], commit: str) -> list[dict]:
+    """One JSON row per aligned run: its held-out SR and TtR after alignment and the env samples it took."""
+    rows = []
+    for step in steps:
+        if step["kind"] != "eval":
+            continue
+        result = json.loads(Path(step["done"]).read_text())
+        report = json.loads((Path(step["run_dir"]) / "results.json").read_text())
+        rows.append({**step["row"], "run": str(step["run_dir"]), "sr": result["success_rate"],
+                     "ttr_s": result["time_to_reach"], "plan_satisfaction": result["plan_satisfaction"],
+                     "collision_rate": result["collision_rate"], "samples": report["frames"],
+                     "wall_clock_s": report["wall_clock_s"], "commit": commit})
+    return rows
 
 
 def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Path]:
@@ -464,6 +490,7 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
     from dscrl.plots import plot_alignment_curves
 
     paths = []
+    runs = [r for r in runs if r["kind"] == "train"]
     for task in dict.fromkeys(r["task"] for r in runs):
         by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
                    for loss in LOSSES}
@@ -473,9 +500,29 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
 
 
 def fig4_markdown(rows: list[dict]) -> str:
-    """The images of Fig. 4's tasks (``fig4_<robot>_<task>.png``, beside the JSON) from its rows."""
-    return "".join(f"![Fig. 4, {r['robot']}, {r['task']}](fig4_{r['robot']}_{r['task']}.png)\n"
-                   for r in {(r["robot"], r["task"]): r for r in rows}.values())
+    """Fig. 4's images (``fig4_<robot>_<task>.png``, beside the JSON) and, per task and loss, the
+    held-out SR after alignment (mean +- std over the seeds) and the env samples spent."""
+    if not rows:
+        return ""
+    out = [f"![Fig. 4, {r['robot']}, {r['task']}](fig4_{r['robot']}_{r['task']}.png)"
+           for r in {(r["robot"], r["task"]): r for r in rows}.values()]
+    first = rows[0]
+    out += ["", f"**{ROBOT_NAMES.get(first['robot'], first['robot'])}: the unaligned pair aligned with each loss, "
+            f"then {first['episodes']:,} held-out maps (seed {first['eval_seed']}), {first['deployment']} deployment**",
+            "", "| task | loss | seeds | SR after alignment | TtR (s) | plans with phi > 0 | collisions | "
+            "env samples (x 10^6) |", "|---|---|---|---|---|---|---|---|"]
+    for (task, loss) in dict.fromkeys((r["task"], r["loss"]) for r in rows):
+        cell = [r for r in rows if r["task"] == task and r["loss"] == loss]
+
+        def spread(key, scale=1.0, digits=1):
+            values = [scale * float(r[key]) for r in cell]
+            mean = statistics.fmean(values)
+            return f"{mean:.{digits}f}" + (f" +- {statistics.pstdev(values):.{digits}f}" if len(values) > 1 else "")
+
+        out.append(f"| {task} | {LOSS_NAMES[loss]} | {len(cell)} | {spread('sr', 100)}% | {spread('ttr_s', 1, 2)} | "
+                   f"{spread('plan_satisfaction', 100)}% | {spread('collision_rate', 100)}% | "
+                   f"{spread('samples', 1e-6, 2)} |")
+    return "\n".join(out) + "\n"
 
 
 def _table3(args, out: Path, table1_json) -> list[dict]:
@@ -545,7 +592,8 @@ def reproduce_main(argv=None):
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
     else:
-        runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override)
+        runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override, args.episodes,
+                         args.seed, args.target_deployment)
         run_steps(runs)
         levels = {}
         for task in args.tasks:
@@ -553,8 +601,7 @@ def reproduce_main(argv=None):
             levels[task] = {f"{column} pair, held-out SR, Table I ({found['source']})": found[column]
                             for column in ("unaligned", "aligned") if column in found}
         fig4_plots(args.robot, runs, out, levels)
-        rows = [{"table": "fig4", "robot": args.robot, "task": r["task"], "loss": r["loss"], "seed": r["seed"],
-                 "run": str(r["run"]), "commit": git_commit()} for r in runs]
+        rows = fig4_rows(runs, git_commit())
     out.mkdir(parents=True, exist_ok=True)
     table_json = out / f"{args.table}_{args.robot}.json"
     # rows of the tasks this call did not run are kept: a table built task by task holds them all

@@ -158,16 +158,31 @@ def test_fig4_plot_from_synthetic_logs(tmp_path, monkeypatch):
         seed = int(argv[argv.index("--seed") + 1])
         assert argv[argv.index("--planner-checkpoint") + 1] == str(table1 / "cover" / "planner_phi.pt")
         _write_scalar(out / "logs", "train/success_rate", [(k * 1000, 0.7 + 0.02 * k + 0.01 * seed) for k in range(10)])
-        (out / "results.json").write_text("{}")
+        (out / "results.json").write_text(json.dumps({"frames": 9000 + seed, "wall_clock_s": 60.0}))
+
+    evaluated = []
+
+    def evaluate(argv):  # the aligned pair on the held-out maps, as dscrl eval --json-out writes it
+        evaluated.append(argv)
+        seed = int(Path(argv[0]).name[-1])
+        Path(argv[argv.index("--json-out") + 1]).write_text(json.dumps(
+            {"success_rate": 0.5 + 0.1 * seed, "time_to_reach": 20.0, "plan_satisfaction": 0.9,
+             "collision_rate": 0.1}))
 
     monkeypatch.setattr("dscrl.cli._train", train)
+    monkeypatch.setattr("dscrl.cli._eval", evaluate)
     out = tmp_path / "fig4"
     rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "3", "--out-dir", str(out),
-                                     "--table1-dir", str(table1)])
+                                     "--table1-dir", str(table1), "--episodes", "50"])
     assert len(rows) == 9 and {r["loss"] for r in rows} == {"stl", "rs", "rm"}
+    # each aligned pair evaluated once, under the paper's deployment, on the asked maps
+    assert len(evaluated) == 9 and all(a[a.index("--deployment") + 1] == "paper" and a[a.index("--episodes") + 1]
+                                       == "50" for a in evaluated)
+    assert [r["sr"] for r in rows if r["loss"] == "stl"] == [0.5, 0.6, 0.7] and rows[0]["samples"] == 9000
     png = out / "fig4_turtlebot3_cover.png"
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
-    assert "fig4_turtlebot3_cover.png" in (out / "fig4_turtlebot3.md").read_text()
+    markdown = (out / "fig4_turtlebot3.md").read_text()
+    assert "fig4_turtlebot3_cover.png" in markdown and "| cover | Ours" in markdown and "60.0 +- 8.2%" in markdown
 
 
 def test_plot_alignment_curves_levels_and_legend(tmp_path):
