@@ -500,14 +500,13 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
 
 
 def fig4_markdown(rows: list[dict]) -> str:
-    """Fig. 4's images (``fig4_<robot>_<task>.png``, beside the JSON) and, per task and loss, the
-    held-out SR after alignment (mean +- std over the seeds) and the env samples spent."""
+    """Per task and loss, the held-out SR after alignment (mean +- std over the seeds) and the env
+    samples spent, and the names of Fig. 4's plots (``fig4_<robot>_<task>.png``, beside the JSON)."""
     if not rows:
         return ""
-    out = [f"![Fig. 4, {r['robot']}, {r['task']}](fig4_{r['robot']}_{r['task']}.png)"
-           for r in {(r["robot"], r["task"]): r for r in rows}.values()]
+    plots = [f"`fig4_{r['robot']}_{r['task']}.png`" for r in {(r["robot"], r["task"]): r for r in rows}.values()]
     first = rows[0]
-    out += ["", f"**{ROBOT_NAMES.get(first['robot'], first['robot'])}: the unaligned pair aligned with each loss, "
+    out = [f"**{ROBOT_NAMES.get(first['robot'], first['robot'])}: the unaligned pair aligned with each loss, "
             f"then {first['episodes']:,} held-out maps (seed {first['eval_seed']}), {first['deployment']} deployment**",
             "", "| task | loss | seeds | SR after alignment | TtR (s) | plans with phi > 0 | collisions | "
             "env samples (x 10^6) |", "|---|---|---|---|---|---|---|---|"]
@@ -522,6 +521,7 @@ def fig4_markdown(rows: list[dict]) -> str:
         out.append(f"| {task} | {LOSS_NAMES[loss]} | {len(cell)} | {spread('sr', 100)}% | {spread('ttr_s', 1, 2)} | "
                    f"{spread('plan_satisfaction', 100)}% | {spread('collision_rate', 100)}% | "
                    f"{spread('samples', 1e-6, 2)} |")
+    out += ["", f"The curves: {', '.join(plots)}, beside this table."]
     return "\n".join(out) + "\n"
 
 
