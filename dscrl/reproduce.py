@@ -471,17 +471,13 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
 
 
 def fig4_rows(steps: list[dict], commit: str) -> list[dict]:
-    """One JSON row per aligned run: its held-out SR and TtR after alignment and the env samples it took."""
+    """One JSON row per aligned run: its held-out SR and TtR after alignment (as Table I's rows) and
+    the env samples and wall clock its alignment took."""
+    runs = [step["run_dir"] for step in steps if step["kind"] == "eval"]
     rows = []
-    for step in steps:
-        if step["kind"] != "eval":
-            continue
-        result = json.loads(Path(step["done"]).read_text())
-        report = json.loads((Path(step["run_dir"]) / "results.json").read_text())
-        rows.append({**step["row"], "run": str(step["run_dir"]), "sr": result["success_rate"],
-                     "ttr_s": result["time_to_reach"], "plan_satisfaction": result["plan_satisfaction"],
-                     "collision_rate": result["collision_rate"], "samples": report["frames"],
-                     "wall_clock_s": report["wall_clock_s"], "commit": commit})
+    for row, run in zip(table1_rows(steps, commit), runs):
+        report = json.loads((Path(run) / "results.json").read_text())
+        rows.append({**row, "run": str(run), "samples": report["frames"], "wall_clock_s": report["wall_clock_s"]})
     return rows
 
 
