@@ -361,3 +361,24 @@ def test_eval_every_logs_held_out_sr_at_those_iterations_and_the_last_one_equals
     assert all(0.0 <= sr <= 1.0 for _, sr in logged)
     # the last point is the pair the run ends with, on the same maps: its final evaluation
     assert logged[-1][1] == report["results"]["aligned"]["success_rate"]
+
+
+def test_planner_phi_steps_train_the_planner_without_env_samples(tmp_path):
+    import csv
+
+    args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-batches", "0", "--planner-updates", "0"]
+    plain = main(parse_config(args + ["--planner-phi-steps", "0", "--control-batches", "1",
+                                      "--out-dir", str(tmp_path / "plain")]))
+    phi = main(parse_config(args + ["--planner-phi-steps", "3", "--out-dir", str(tmp_path / "phi")]))
+    # phi steps alone: an iteration that moves the planner and spends no env sample
+    assert phi["frames"] == 0 and plain["frames"] > 0
+    start = torch.load(tmp_path / "phi" / "checkpoint.pt", weights_only=True)["planner"]
+    fresh = main(parse_config(args + ["--planner-phi-steps", "3", "--iterations", "1", "--out-dir",
+                                      str(tmp_path / "phi2")]))
+    assert fresh["frames"] == 0
+    again = torch.load(tmp_path / "phi2" / "checkpoint.pt", weights_only=True)["planner"]
+    assert all(torch.equal(start[k], again[k]) for k in start)  # the same seed, the same steps
+    untouched = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=True)["planner"]
+    assert any(not torch.equal(start[k], untouched[k]) for k in start)  # the phi steps moved the planner
+    with open(tmp_path / "phi" / "logs" / "scalars" / "train" / "planner_phi_steps_satisfaction.csv") as rows:
+        assert [0.0 <= float(v) <= 1.0 for _, v in csv.reader(rows)] == [True]

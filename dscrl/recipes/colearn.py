@@ -33,7 +33,7 @@ from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
-from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
+from dscrl.planner.phi_training import PhiPretraining, draw_random_starts, phi_hinge_step
 from dscrl.plots import episode_panels, save_episodes
 from dscrl.recipes.build import (evaluate_held_out, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
@@ -201,6 +201,7 @@ def main(cfg: Config) -> dict:
         resume_collection(*in_flight)
         batches = iter(collector)
         reward_scale = reward_h_scale(cfg, task)
+        phi_embeddings = encode_pool_maps(planner, train_pool.mask) if cfg.planner_phi_steps else None
         progress = tqdm(range(counters["iteration"], cfg.iterations), desc=f"aligning ({cfg.loss})",
                         initial=counters["iteration"], total=cfg.iterations)
         for iteration in progress:
@@ -237,6 +238,14 @@ def main(cfg: Config) -> dict:
                 records["reward_h"] = records["reward_h"] / reward_scale
                 loss_stats = {k: float(v.float().mean()) for k, v in
                               planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
+            for _ in range(cfg.planner_phi_steps):  # sample-free: phi and the obstacles need no robot
+                maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02,
+                                              generator)
+                _, rho = phi_hinge_step(planner, planner_optim, task, train_pool, phi_embeddings, maps, x0,
+                                        cfg.temperature, cfg.phi_margin, avoid_weight=cfg.planner_avoid_weight,
+                                        avoid_margin=cfg.planner_avoid_margin,
+                                        avoid_segments=cfg.planner_avoid_segments)
+                loss_stats["phi_steps_satisfaction"] = (rho > 0).float().mean().item()
             # a control-only iteration follows deployed plans: logged apart, so that train/success_rate (the
             # score samples_to_converge reads) keeps one meaning along the run
             prefix = "train/" if cfg.planner_updates else "train/control_"

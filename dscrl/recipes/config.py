@@ -172,6 +172,9 @@ class Config:
     align_projected_samples: bool = option(False, "alignment", "sampled plans are followed as deployment makes them "
                                            "(projected to the plan clearance)")
     lr_align: float = option(1e-4, "alignment", "Adam step size of the planner during two-stage alignment", low=0.0)
+    planner_phi_steps: int = option(0, "alignment", "after each planner phase, this many steps of the pre-training "
+                                    "loss (phi's hinge + the obstacle hinge) on --planner-pretrain-batch random starts "
+                                    "of the training maps: no env samples (not in eq. 4; 0: off)", low=0)
     pid_kp: float = option(1.0, "alignment", "PID Lagrangian: proportional gain on phi's violation", low=0.0)
     pid_ki: float = option(0.1, "alignment", "PID Lagrangian: integral gain", low=0.0)
     pid_kd: float = option(0.0, "alignment", "PID Lagrangian: derivative gain", low=0.0)
@@ -226,7 +229,7 @@ OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range":
                                "collector": "single", "num_workers": 1, "device": "cpu", "ray_address": "",
                                "doggo_gait": False, "planner_avoid_weight": 0.0, "planner_avoid_segments": 0,
                                "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0,
-                               "eval_every": 0}
+                               "eval_every": 0, "planner_phi_steps": 0}
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
 DEPLOYMENT_OPTIONS = [name for name, f in FIELDS.items() if f.metadata["group"] == "deployment"]
@@ -278,9 +281,9 @@ def validate(cfg: Config) -> Config:
     if cfg.planner_group_size == 1 or (cfg.planner_group_size > 1 and cfg.planner_batch % cfg.planner_group_size):
         raise ConfigError(f"--planner-group-size must be 0 (off) or an integer > 1 dividing --planner-batch="
                           f"{cfg.planner_batch}, got {cfg.planner_group_size}")
-    if cfg.control_batches + cfg.planner_updates == 0 and cfg.mode != "unaligned":
-        raise ConfigError("--control-batches and --planner-updates are both 0: an alignment iteration would train "
-                          "nothing")
+    if cfg.control_batches + cfg.planner_updates + cfg.planner_phi_steps == 0 and cfg.mode != "unaligned":
+        raise ConfigError("--control-batches, --planner-updates and --planner-phi-steps are all 0: an alignment "
+                          "iteration would train nothing")
     if cfg.align_projected_samples and cfg.plan_clearance < 0:
         raise ConfigError(f"--align-projected-samples follows samples through the deployed plan's clearance "
                           f"projection, which --plan-clearance {cfg.plan_clearance} (< 0) turns off")
