@@ -37,7 +37,8 @@ import torch.nn.functional as F
 __all__ = ["PolarRangeTable", "sphere_trace_ranges"]
 
 
-def _usable_cores() -> int:
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the platform has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
@@ -148,7 +149,7 @@ class PolarRangeTable:
         resolution = int(resolution or width)
         if resolution < 2:
             raise ValueError(f"resolution must be >= 2 cells, got {resolution!r}")
-        workers = int(workers or _usable_cores())
+        workers = int(workers or usable_cores())
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers!r}")
         out = np.empty((num_maps, resolution, resolution, num_angles), np.float16)

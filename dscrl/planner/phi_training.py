@@ -207,11 +207,18 @@ class PhiPretraining:
         lr, temperature = self.schedule(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        loss, rho = phi_hinge_step(self.planner, self.optimizer, self.task, self.pool, embedding, map_index, x0,
-                                   temperature, self.margin, **self.hinge)
+        loss, rho = self.hinge_step(embedding, map_index, x0, temperature)
         if self.ema is not None:
             self.ema.update_parameters(self.planner)
         return loss, rho
+
+    def hinge_step(self, embedding: torch.Tensor, map_index: torch.Tensor, x0: torch.Tensor,
+                   temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """One :func:`phi_hinge_step` with this training's margin and hinges, at the optimiser's
+        step size as it is and ``temperature``, without the schedule or the average (the recipe's
+        sample-free phi steps during alignment, ``--planner-phi-steps``)."""
+        return phi_hinge_step(self.planner, self.optimizer, self.task, self.pool, embedding, map_index, x0,
+                              temperature, self.margin, **self.hinge)
 
     @property
     def averaged(self):

@@ -269,7 +269,9 @@ def free_cores() -> int:
     run took one thread). Where ``/proc/loadavg`` is missing, the 1-minute load average (rounded)."""
     import os
 
-    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from dscrl.envs.lidar import usable_cores
+
+    available = usable_cores()
     busy = runnable_elsewhere()
     if busy is None:
         try:

@@ -33,7 +33,7 @@ from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
-from dscrl.planner.phi_training import PhiPretraining, draw_random_starts, phi_hinge_step
+from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
 from dscrl.plots import episode_panels, save_episodes
 from dscrl.recipes.build import (evaluate_held_out, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
@@ -104,15 +104,20 @@ def main(cfg: Config) -> dict:
             set_random_states(saved["random_states"])
             generator.set_state(saved["generator"])
 
+    def random_starts():  # a batch of (map, start) of the training maps for the planner's phi steps
+        return draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
+
     def follow(plans, **options):  # the plan-then-follow collector of cfg.collector over the training robots
         return make_follow_collector(cfg, env, train_pool, plans, actor, **options)
 
     exact = cfg.collector == "single"  # the robots' in-flight state is saved where it lives in this process
 
-    def evaluate_pair(label: str) -> dict:  # on the held-out maps, deployed as cfg says, with episode plots
-        result, records, paths, _, _ = evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(),
-                                                         cfg.eval_episodes, 10_000 + cfg.seed,
-                                                         trajectories=cfg.plot_episodes, pool=eval_pool)
+    def held_out(**options):  # the pair as it is on the held-out maps, deployed as cfg says
+        return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes, 10_000 + cfg.seed,
+                                 pool=eval_pool, **options)
+
+    def evaluate_pair(label: str) -> dict:  # held_out, with episode plots
+        result, records, paths, _, _ = held_out(trajectories=cfg.plot_episodes)
         save_episodes(run.path / f"episodes_{label}.png", episode_panels(records, paths, task.regions,
                       cfg.plot_episodes), suptitle=f"{cfg.task}: {label} pair, first {cfg.plot_episodes} held-out maps")
         return result.as_dict()
@@ -130,7 +135,7 @@ def main(cfg: Config) -> dict:
         embeddings = encode_pool_maps(planner, train_pool.mask) if counters["pretrain_step"] < steps else None
         for step in tqdm(range(counters["pretrain_step"], steps), desc="planner on phi", initial=counters["pretrain_step"],
                          total=steps):
-            maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02, generator)
+            maps, x0 = random_starts()
             _, rho = pretraining.step(step / max(steps - 1, 1), embeddings, maps, x0)
             if step % 50 == 0:
                 logger.log({"pretrain/planner_satisfaction": (rho > 0).float().mean().item()}, step=step)
@@ -239,12 +244,7 @@ def main(cfg: Config) -> dict:
                 loss_stats = {k: float(v.float().mean()) for k, v in
                               planner_step(planner_loss, planner_optim, records, max_grad_norm=1.0).items()}
             for _ in range(cfg.planner_phi_steps):  # sample-free: phi and the obstacles need no robot
-                maps, x0 = draw_random_starts(train_pool, cfg.planner_pretrain_batch, 8, task.robot_radius + 0.02,
-                                              generator)
-                _, rho = phi_hinge_step(planner, planner_optim, task, train_pool, phi_embeddings, maps, x0,
-                                        cfg.temperature, cfg.phi_margin, avoid_weight=cfg.planner_avoid_weight,
-                                        avoid_margin=cfg.planner_avoid_margin,
-                                        avoid_segments=cfg.planner_avoid_segments)
+                _, rho = pretraining.hinge_step(phi_embeddings, *random_starts(), cfg.temperature)
                 loss_stats["phi_steps_satisfaction"] = (rho > 0).float().mean().item()
             # a control-only iteration follows deployed plans: logged apart, so that train/success_rate (the
             # score samples_to_converge reads) keeps one meaning along the run
@@ -263,9 +263,7 @@ def main(cfg: Config) -> dict:
             counters["iteration"] = iteration + 1
             if cfg.eval_every and counters["iteration"] % cfg.eval_every == 0:
                 # before the checkpoint: a run resumed from it continues with the random states after this
-                held_out = evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes,
-                                             10_000 + cfg.seed, pool=eval_pool, progress=False)[0]
-                logger.log({"eval/success_rate": held_out.success_rate}, step=counters["frames"])
+                logger.log({"eval/success_rate": held_out(progress=False)[0].success_rate}, step=counters["frames"])
             checkpoint(in_flight)
         collector.shutdown()
     if counters["stage"] == "align":
