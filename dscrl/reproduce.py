@@ -55,7 +55,12 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DOGGO_CONTROLLER_SCRIPT = CONFIGS.parent / "examples" / "train_doggo_controller.py"
 DEPLOYMENTS = ("paper", "full")
 LOSSES = ("stl", "rs", "rm")
-LOSS_NAMES = {"stl": "Ours (eq. 4)", "rs": "RS (eq. 5)", "rm": "RM"}
+# A variant is a loss run with an addition the paper does not have, in rows of its own beside the
+# loss's: config ``<variant>_<task>.yaml`` (its ``loss`` is the variant's base loss).
+VARIANTS = {"stl_phi": "stl"}
+LOSS_NAMES = {"stl": "Ours (eq. 4)", "rs": "RS (eq. 5)", "rm": "RM",
+              "stl_phi": "Ours (eq. 4) + phi steps"}
+ROWS = LOSSES + tuple(VARIANTS)  # the order of a table's columns
 PAPER_TASKS = ("cover", "loop")  # the tasks of the paper's Table III and Fig. 4
 TOLERANCE = 0.05  # "near Table I (+-5%)": relative to the Table I SR
 HELDOUT = "heldout.csv"  # a Table III run's held-out SR after every chunk: frames, success_rate, wall_clock_s
@@ -361,18 +366,30 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
     return outcome
 
 
-def table3_runs(robot: str, tasks, seeds: int, out: Path, overrides=()) -> list[dict]:
-    """Table III's runs: per task, loss and seed, a from-scratch run of
-    ``configs/table3/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``."""
-    return [spec for task in tasks for spec in _seed_runs("table3", "Table III", robot, task, seeds, out, overrides)]
+def table3_runs(robot: str, tasks, seeds: int, out: Path, overrides=(), losses=None) -> list[dict]:
+    """Table III's runs: per task, loss (``losses``; default: the three and the variants that have a
+    config) and seed, a from-scratch run of ``configs/table3/<robot>/<loss>_<task>.yaml`` in
+    ``out/<task>/<loss>/seed<k>``."""
+    return [spec for task in tasks
+            for spec in _seed_runs("table3", "Table III", robot, task, seeds, out, overrides, losses)]
 
 
-def _seed_runs(folder: str, title: str, robot: str, task: str, seeds: int, out: Path, extra) -> list[dict]:
-    """Per loss and seed, the run of ``configs/<folder>/<robot>/<loss>_<task>.yaml`` in
+def _seed_runs(folder: str, title: str, robot: str, task: str, seeds: int, out: Path, extra,
+               losses=None) -> list[dict]:
+    """Per loss (``losses``, in table order; default: :data:`LOSSES` and the variants with a config
+    here) and seed, the run of ``configs/<folder>/<robot>/<loss>_<task>.yaml`` in
     ``out/<task>/<loss>/seed<k>``: its ``dscrl train`` argv (``extra`` options last)."""
+    def config_of(loss):
+        return CONFIGS / folder / robot / f"{loss}_{task}.yaml"
+
+    if losses is None:
+        losses = LOSSES + tuple(v for v in VARIANTS if config_of(v).exists())
+    unknown = [loss for loss in losses if loss not in ROWS]
+    if unknown:
+        raise ValueError(f"unknown loss {unknown[0]!r}: one of {', '.join(ROWS)}")
     runs = []
-    for loss in LOSSES:
-        config = CONFIGS / folder / robot / f"{loss}_{task}.yaml"
+    for loss in (loss for loss in ROWS if loss in losses):
+        config = config_of(loss)
         if not config.exists():
             raise FileNotFoundError(f"no config for {title} {robot}/{task}/{loss}: {config}")
         for seed in range(seeds):
@@ -408,7 +425,7 @@ def table3_markdown(rows: list[dict]) -> str:
         return ""
     robot = rows[0]["robot"]
     cells = {(r["task"], r["loss"]): r for r in rows}
-    losses = [loss for loss in LOSSES if any(r["loss"] == loss for r in rows)]
+    losses = [loss for loss in ROWS if any(r["loss"] == loss for r in rows)]
     out = [f"**{robot}: env samples (x 10^6) until held-out SR is within {100 * TOLERANCE:.0f}% of Table I, "
            "trained from scratch, mean +- std over the converged seeds**", "",
            "| task | target SR | " + " | ".join(LOSS_NAMES[loss] for loss in losses) + " | "
@@ -441,7 +458,7 @@ def table3_markdown(rows: list[dict]) -> str:
 
 
 def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overrides=(), episodes: int = 1000,
-              seed: int = 10_000, deployment: str = "paper") -> list[dict]:
+              seed: int = 10_000, deployment: str = "paper", losses=None) -> list[dict]:
     """Fig. 4's steps: per task, loss and seed, Table I's unaligned pair of the task (its run's
     ``planner_phi.pt``, the random-goal controller's ``control_random_goals.pt``) aligned by
     ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``, then the aligned
@@ -455,7 +472,7 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
                 raise FileNotFoundError(f"Fig. 4 aligns Table I's unaligned {task} pair: {needed} is missing (run "
                                         f"dscrl reproduce table1 --robot {robot} first, or pass --table1-dir)")
         extra = ["--planner-checkpoint", str(planner), "--control-checkpoint", str(control), *overrides]
-        for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra):
+        for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra, losses):
             run = spec["run"]
             steps.append({**spec, "done": run / "results.json", "kind": "train",
                           "name": f"align {task} with {spec['loss']}, seed {spec['seed']}"})
@@ -489,7 +506,7 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
     runs = [r for r in runs if r["kind"] == "train"]
     for task in dict.fromkeys(r["task"] for r in runs):
         by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
-                   for loss in LOSSES}
+                   for loss in ROWS if any(r["loss"] == loss for r in runs)}
         paths.append(plot_alignment_curves(by_loss, out / f"fig4_{robot}_{task}.png", levels=levels[task],
                                            title=f"{robot}, {task}: aligning the unaligned pair"))
     return paths
@@ -523,7 +540,7 @@ def fig4_markdown(rows: list[dict]) -> str:
 
 def _table3(args, out: Path, table1_json) -> list[dict]:
     targets = {task: table1_levels(args.robot, task, table1_json, args.target_deployment) for task in args.tasks}
-    runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override)
+    runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override, args.losses)
     outcomes: dict = {}
     for spec in tqdm(runs, desc="table3", unit="run"):
         print(f"run: {spec['task']} {spec['loss']} seed {spec['seed']} (target SR "
@@ -548,6 +565,10 @@ def reproduce_main(argv=None):
     parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
                         help="tasks (rows; default: all five for table1, cover and loop for table3 and fig4)")
     parser.add_argument("--seeds", type=int, default=5, help="table3, fig4: seeds per task and loss (0..N-1)")
+    parser.add_argument("--losses", nargs="+", choices=ROWS, default=None,
+                        help="table3, fig4: the planner losses (columns) to run: stl (eq. 4), rs (eq. 5), rm (the "
+                        "reward machine), stl_phi (eq. 4 with sample-free phi steps, an addition); default: the "
+                        "three and each variant that has a config for the table")
     parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
                         "before it counts as not converged (the paper's 100 x 10^6)")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
@@ -589,7 +610,7 @@ def reproduce_main(argv=None):
         rows = _table3(args, out, table1_json)
     else:
         runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override, args.episodes,
-                         args.seed, args.target_deployment)
+                         args.seed, args.target_deployment, args.losses)
         run_steps(runs)
         levels = {}
         for task in args.tasks:
@@ -600,8 +621,10 @@ def reproduce_main(argv=None):
         rows = fig4_rows(runs, git_commit())
     out.mkdir(parents=True, exist_ok=True)
     table_json = out / f"{args.table}_{args.robot}.json"
-    # rows of the tasks this call did not run are kept: a table built task by task holds them all
-    kept = [r for r in json.loads(table_json.read_text()) if r.get("task") not in args.tasks] \
+    # rows of the tasks (and losses) this call did not run are kept: a table built piece by piece holds them all
+    ran = {(r.get("task"), r.get("loss")) for r in rows}
+    kept = [r for r in json.loads(table_json.read_text())
+            if r.get("task") not in args.tasks or (r.get("loss") is not None and (r["task"], r["loss"]) not in ran)] \
         if table_json.exists() else []
     every = sorted(kept + rows, key=lambda r: TASK_NAMES.index(r["task"]) if r.get("task") in TASK_NAMES else 99)
     markdown = {"table1": table1_markdown, "ablation": ablation_markdown, "table3": table3_markdown,

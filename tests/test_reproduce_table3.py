@@ -128,7 +128,7 @@ def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
     monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: min(1.0, frames / 4000)))
     argv = ["table3", "--tasks", "loop", "--seeds", "2", "--out-dir", str(tmp_path), "--max-samples", "5000",
             "--chunk-iterations", "2", "--table1-dir", str(tmp_path / "no_table1")]
-    rows = reproduce.reproduce_main(argv)
+    rows = reproduce.reproduce_main(argv + ["--losses", "rm", "stl", "rs"])  # run in table order
     assert [(r["task"], r["loss"], r["seeds"], r["converged"]) for r in rows] == [("loop", loss, 2, 2)
                                                                               for loss in ("stl", "rs", "rm")]
     assert all(r["samples_mean"] == 4000 and r["target_sr"] == 0.982 for r in rows)  # 0.95 * 0.982 <= SR at 4,000
@@ -140,6 +140,32 @@ def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
     assert seeds == {4000}
     argv_seed1 = [a for a in reproduce.table3_runs("turtlebot3", ["loop"], 2, tmp_path)[1]["argv"]]
     assert argv_seed1[argv_seed1.index("--seed") + 1] == "1" and "colearn" in Path(argv_seed1[1]).read_text()
+    # a variant run later adds its column; the three losses' rows stay
+    variant = reproduce.reproduce_main(argv + ["--losses", "stl_phi"])
+    assert [(r["loss"], r["converged"]) for r in variant] == [("stl_phi", 2)] and len(calls) == 16
+    every = json.loads((tmp_path / "table3_turtlebot3.json").read_text())
+    assert [r["loss"] for r in every] == ["stl", "rs", "rm", "stl_phi"]
+    header = next(line for line in (tmp_path / "table3_turtlebot3.md").read_text().splitlines()
+                  if line.startswith("| task"))
+    assert header.index("Ours (eq. 4) |") < header.index("RM |") < header.index("Ours (eq. 4) + phi steps |")
+
+
+def test_table3_variant_configs_are_the_loss_plus_their_addition():
+    from dscrl.recipes.config import config_from_file
+
+    default = reproduce.table3_runs("turtlebot3", ["cover"], 1, Path("out"))
+    assert [r["loss"] for r in default] == ["stl", "rs", "rm", "stl_phi"]
+    with pytest.raises(ValueError, match="unknown loss 'ppo'"):
+        reproduce.table3_runs("turtlebot3", ["cover"], 1, Path("out"), losses=["ppo"])
+    with pytest.raises(FileNotFoundError, match="no config for Fig. 4 turtlebot3/cover/stl_phi"):
+        reproduce._seed_runs("fig4", "Fig. 4", "turtlebot3", "cover", 1, Path("out"), (), ["stl_phi"])
+    for task in reproduce.PAPER_TASKS:
+        for variant, loss in reproduce.VARIANTS.items():
+            base = config_from_file(str(reproduce.CONFIGS / "table3" / "turtlebot3" / f"{loss}_{task}.yaml"))
+            with_it = config_from_file(str(reproduce.CONFIGS / "table3" / "turtlebot3" / f"{variant}_{task}.yaml"))
+            assert with_it.loss == loss and with_it.planner_phi_steps > 0 and base.planner_phi_steps == 0
+            changed = {k for k, v in vars(with_it).items() if vars(base)[k] != v}
+            assert changed == {"planner_phi_steps"}
 
 
 def test_fig4_needs_table1s_unaligned_pairs(tmp_path):
