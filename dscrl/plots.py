@@ -6,6 +6,8 @@
   from torchrl ``CSVLogger`` folders.
 * :func:`plot_alignment_curves`: the paper's figure 4, SR in % against env samples while the
   unaligned pair is aligned with each planner loss, with Table I's levels as dashed lines.
+* :func:`plot_heldout_runs`: the paper's Table III as curves, held-out SR against env samples of
+  runs trained from scratch, one line per seed, each loss in its colour, the target dashed.
 * :func:`save_episode_clip`: one episode as a top-down clip (MP4 through OpenCV, or GIF), the
   robot walking its plan step by step; :func:`write_clip` writes any frames (e.g. MuJoCo's).
 """
@@ -251,6 +253,38 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
     ax.set_ylabel(f"{name} (%)" if rate else name)
     ax.set_xlabel(xlabel)
     ax.set_title(title or f"{name} against env samples")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_heldout_runs(runs: dict, path, levels: dict | None = None, title: str | None = None,
+                      markers: dict | None = None):
+    """Table III (paper section 5-C): held-out SR in % against env samples (transitions) of runs
+    trained from scratch, ``{label: [(samples, success_rate), ...]}`` (one pair of sequences per
+    seed), one thin line per seed in the label's colour (seeds stop where they converge, so they are
+    not averaged), with ``levels`` ``{label: SR}`` as labelled dashed lines and ``markers``
+    ``{label: [samples, ...]}`` (e.g. where each seed converged) as crosses on the label's
+    lines."""
+    runs = {label: list(seeds) for label, seeds in runs.items() if seeds}
+    if not runs:
+        raise ValueError("plot_heldout_runs needs at least one run")
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for label, seeds in runs.items():
+        color = None
+        for k, (samples, sr) in enumerate(seeds):
+            line, = ax.plot(np.asarray(samples, float), 100.0 * np.asarray(sr, float), lw=1.0, marker=".", ms=3,
+                            color=color, label=f"{label} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
+                            if k == 0 else None)
+            color = line.get_color()
+            for at in (markers or {}).get(label, [])[k:k + 1]:
+                if at is not None and at == at:
+                    ax.plot([at], [100.0 * float(np.interp(at, samples, sr))], "x", color=color, ms=7, mew=1.5)
+    for (label, value), style in zip((levels or {}).items(), ("--", ":", "-.")):
+        ax.axhline(100.0 * value, ls=style, color="k", lw=0.9, label=f"{label}: {100.0 * value:.1f}%")
+    ax.set_xlabel("env samples (transitions)")
+    ax.set_ylabel("held-out success rate (%)")
+    ax.set_title(title or "trained from scratch: held-out SR against env samples")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)

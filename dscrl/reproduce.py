@@ -538,6 +538,36 @@ def fig4_markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def table3_plots(robot: str, tasks, out: Path, targets: dict) -> list[Path]:
+    """One PNG per task (``table3_<robot>_<task>.png`` in ``out``): the held-out SR against env
+    samples (:func:`heldout_curve`) of every run in ``out/<task>/<loss>/seed<k>``, whichever call
+    trained it, a cross where it converged (its ``table3.json``), and the task's convergence
+    threshold and Table I level as dashed lines."""
+    from dscrl.plots import plot_heldout_runs
+
+    paths = []
+    for task in tasks:
+        curves, converged = {}, {}
+        for loss in ROWS:
+            seeds = sorted((out / task / loss).glob("seed*"), key=lambda d: int(d.name[4:]) if d.name[4:].isdigit() else 0)
+            for run in seeds:
+                samples, sr, _ = heldout_curve(run)
+                if not samples:
+                    continue
+                done = run / "table3.json"
+                outcome = json.loads(done.read_text()) if done.exists() else {}
+                curves.setdefault(LOSS_NAMES[loss], []).append((samples, sr))
+                converged.setdefault(LOSS_NAMES[loss], []).append(outcome.get("samples"))
+        if not curves:
+            continue
+        level = targets[task]["aligned"]
+        levels = {f"converged: within {100 * TOLERANCE:.0f}% of Table I": (1 - TOLERANCE) * level,
+                  f"Table I aligned SR ({targets[task]['source']})": level}
+        paths.append(plot_heldout_runs(curves, out / f"table3_{robot}_{task}.png", levels=levels, markers=converged,
+                                       title=f"{ROBOT_NAMES.get(robot, robot)}, {task}: trained from scratch (x: converged)"))
+    return paths
+
+
 def _table3(args, out: Path, table1_json) -> list[dict]:
     targets = {task: table1_levels(args.robot, task, table1_json, args.target_deployment) for task in args.tasks}
     runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override, args.losses)
@@ -551,6 +581,7 @@ def _table3(args, out: Path, table1_json) -> list[dict]:
         outcome = train_until_converged(spec["run"], spec["argv"], targets[spec["task"]]["aligned"], chunk,
                                         args.max_samples)
         outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
+    table3_plots(args.robot, args.tasks, out, targets)
     return table3_rows(args.robot, outcomes, targets, git_commit())
 
 

@@ -145,6 +145,7 @@ def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
     assert [(r["loss"], r["converged"]) for r in variant] == [("stl_phi", 2)] and len(calls) == 16
     every = json.loads((tmp_path / "table3_turtlebot3.json").read_text())
     assert [r["loss"] for r in every] == ["stl", "rs", "rm", "stl_phi"]
+    assert (tmp_path / "table3_turtlebot3_loop.png").stat().st_size > 10_000  # all four losses' curves
     header = next(line for line in (tmp_path / "table3_turtlebot3.md").read_text().splitlines()
                   if line.startswith("| task"))
     assert header.index("Ours (eq. 4) |") < header.index("RM |") < header.index("Ours (eq. 4) + phi steps |")
@@ -242,3 +243,21 @@ def test_plot_alignment_curves_levels_and_legend(tmp_path):
     assert path.exists() and max(ax.lines[0].get_ydata()) == pytest.approx(70.0)  # SR in %
     with pytest.raises(ValueError, match="at least one run"):
         plot_alignment_curves({"RM": []}, tmp_path / "none.png")
+
+
+def test_plot_heldout_runs_one_line_per_seed_and_the_levels(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from dscrl.plots import plot_heldout_runs
+
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_heldout_runs({"ours": []}, tmp_path / "none.png")
+    drawn = []
+    original = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda self, *a, **k: drawn.append(k.get("label")) or
+                        original(self, *a, **k))
+    runs = {"ours": [([1e5, 2e5], [0.1, 0.5]), ([1e5, 2e5, 3e5], [0.0, 0.2, 0.6])], "RS": [([1e5], [0.0])]}
+    path = plot_heldout_runs(runs, tmp_path / "t3.png", levels={"target": 0.49}, markers={"ours": [2e5, 3e5]})
+    assert path.stat().st_size > 10_000
+    lines = [label for label in drawn if label != "_nolegend_"]
+    assert lines == ["ours (2 seeds)", None, None, None, "RS (1 seed)"]  # 3 seed lines + 2 crosses, labelled once
