@@ -323,14 +323,16 @@ def _append_chunk(run: Path, report: dict, wall_clock_s: float) -> None:
 
 
 def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_samples: float,
-                          tolerance: float = TOLERANCE) -> dict:
+                          tolerance: float = TOLERANCE, train: bool = True) -> dict:
     """Trains the run of ``argv`` (``dscrl train`` options) in chunks of ``chunk`` alignment
     iterations, each ending in the run's held-out evaluation (a row of ``heldout.csv``), until
     held-out SR is within ``tolerance`` of ``target`` or ``max_samples`` transitions are spent.
     Interrupted, it resumes from the run's checkpoint and its ``heldout.csv``; a chunk trained but
     not yet recorded is recorded from its ``results.json``; a run that gave up at a smaller
     ``max_samples`` (or another target) trains on from where it stopped. Returns (and writes as ``table3.json``)
-    ``{"converged", "samples", "samples_run", "wall_clock_s", "target", ...}``."""
+    ``{"converged", "samples", "samples_run", "wall_clock_s", "target", ...}``. With ``train=False``
+    nothing is trained: the outcome of the run as it is, ``"finished": False`` (and no
+    ``table3.json``) where it has neither converged nor spent ``max_samples``."""
     from dscrl.cli import _train
 
     if chunk < 1:
@@ -340,7 +342,8 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
     if done.exists():
         outcome = json.loads(done.read_text())
         # a run that gave up below a larger budget trains on; a converged one, or one asked the same, answers
-        if outcome["converged"] or (outcome["max_samples"] >= max_samples and outcome["target"] == target):
+        if outcome["converged"] or (outcome["max_samples"] >= max_samples and outcome["target"] == target) \
+                or not train:
             return outcome
         done.unlink()
     results = run / "results.json"
@@ -348,12 +351,12 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
         chunks = _chunks(run)
         recorded = chunks[-1] if chunks else {"iteration": 0.0, "frames": 0.0, "wall_clock_s": 0.0}
         report = json.loads(results.read_text()) if results.exists() else None
-        if report and report["iteration"] > recorded["iteration"]:  # trained, not yet recorded (a kill between)
+        if report and report["iteration"] > recorded["iteration"] and train:  # trained, not recorded (a kill between)
             _append_chunk(run, report, recorded["wall_clock_s"] + report["wall_clock_s"])
             continue
         samples, sr, wall = heldout_curve(run)
         converged_at = samples_to_target(samples, sr, target, tolerance, max_samples)
-        if converged_at == converged_at or recorded["frames"] >= max_samples:
+        if converged_at == converged_at or recorded["frames"] >= max_samples or not train:
             break
         resume = ["--resume"] if (run / "checkpoint.pt").exists() else []
         _train(argv + ["--iterations", str(int(recorded["iteration"]) + chunk)] + resume)
@@ -362,6 +365,8 @@ def train_until_converged(run: Path, argv: list, target: float, chunk: int, max_
                "samples_run": recorded["frames"],
                "wall_clock_s": wall[samples.index(converged_at)] if converged else recorded["wall_clock_s"],
                "target": target, "tolerance": tolerance, "max_samples": max_samples}
+    if not converged and recorded["frames"] < max_samples:  # only without training: the run goes on later
+        return {**outcome, "finished": False}
     done.write_text(json.dumps(outcome, indent=1))
     return outcome
 
@@ -410,7 +415,8 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
         clocks = [float(s["wall_clock_s"]) for s in hit if s["wall_clock_s"] is not None
                   and s["wall_clock_s"] == s["wall_clock_s"]]
         rows.append({"table": "table3", "robot": robot, "task": task, "loss": loss, "seeds": len(seeds),
-                     "converged": len(hit), "samples_mean": statistics.fmean(samples) if samples else None,
+                     "converged": len(hit), "running": sum(not s.get("finished", True) for s in seeds),
+                     "samples_mean": statistics.fmean(samples) if samples else None,
                      "samples_std": statistics.pstdev(samples) if len(samples) > 1 else (0.0 if samples else None),
                      "wall_clock_s_mean": statistics.fmean(clocks) if clocks else None,
                      "samples_run_max": max(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
@@ -437,13 +443,18 @@ def table3_markdown(rows: list[dict]) -> str:
         samples, clocks = [], []
         for loss in losses:
             row = cells.get((task, loss))
-            if row is None or not row["converged"]:
-                samples.append("-")
-                clocks.append("-")
-                if row is not None:
-                    notes.add(row["samples_run_max"])
+            if row is None:
+                samples.append("")
+                clocks.append("")
                 continue
-            part = "" if row["converged"] == row["seeds"] else f" ({row['converged']}/{row['seeds']} seeds)"
+            running = row.get("running", 0)
+            part = "" if row["converged"] == row["seeds"] else \
+                f" ({row['converged']}/{row['seeds']} seeds" + (f", {running} running)" if running else ")")
+            if not row["converged"]:
+                samples.append("-" + part)
+                clocks.append("-")
+                notes.add(row["samples_run_max"])
+                continue
             samples.append(f"{row['samples_mean'] / 1e6:.2f} +- {row['samples_std'] / 1e6:.2f}{part}")
             clocks.append("-" if row["wall_clock_s_mean"] is None else f"{row['wall_clock_s_mean']:.0f}")
         out.append(f"| {task} | {100 * first['target_sr']:.1f}% | " + " | ".join(samples) + " | "
@@ -454,6 +465,9 @@ def table3_markdown(rows: list[dict]) -> str:
     if notes:
         out.append(f"A dash: no seed converged within the samples run (at most {max(notes) / 1e6:.2f} x 10^6 "
                    "per seed).")
+    if any(r.get("running") for r in rows):
+        out.append("A running seed has neither converged nor spent its samples yet: the table shows the runs "
+                   "as they are (`--report-only`).")
     return "\n".join(out) + "\n"
 
 
@@ -573,13 +587,15 @@ def _table3(args, out: Path, table1_json) -> list[dict]:
     runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override, args.losses)
     outcomes: dict = {}
     for spec in tqdm(runs, desc="table3", unit="run"):
+        if args.report_only and not _chunks(spec["run"]) and not (spec["run"] / "results.json").exists():
+            continue  # not started: not a seed of the report
         print(f"run: {spec['task']} {spec['loss']} seed {spec['seed']} (target SR "
               f"{100 * targets[spec['task']]['aligned']:.1f}%, {targets[spec['task']]['source']})")
         from dscrl.recipes.config import config_from_file
 
         chunk = args.chunk_iterations or config_from_file(spec["argv"][1]).iterations
         outcome = train_until_converged(spec["run"], spec["argv"], targets[spec["task"]]["aligned"], chunk,
-                                        args.max_samples)
+                                        args.max_samples, train=not args.report_only)
         outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
     table3_plots(args.robot, args.tasks, out, targets)
     return table3_rows(args.robot, outcomes, targets, git_commit())
@@ -602,6 +618,9 @@ def reproduce_main(argv=None):
                         "three and each variant that has a config for the table")
     parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
                         "before it counts as not converged (the paper's 100 x 10^6)")
+    parser.add_argument("--report-only", action="store_true", help="table3: train nothing; write the table and "
+                        "plots from the runs as they are (runs not started are left out, unfinished ones are "
+                        "marked running), e.g. while another call is training them")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
                         "held-out evaluations (0: the config's iterations)")
     parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "

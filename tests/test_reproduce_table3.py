@@ -119,7 +119,7 @@ def test_table3_rows_and_markdown():
     assert rm["converged"] == 1 and rm["samples_mean"] == 9e6 and rm["samples_std"] == 0.0
     markdown = reproduce.table3_markdown(json.loads(json.dumps(rows)))  # what the JSON file gives back
     line = next(row for row in markdown.splitlines() if row.startswith("| cover"))
-    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - | 9.00 +- 0.00 (1/2 seeds) |")
+    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds) | 9.00 +- 0.00 (1/2 seeds) |")
     assert "A dash: no seed converged within the samples run (at most 2.00 x 10^6" in markdown
 
 
@@ -261,3 +261,24 @@ def test_plot_heldout_runs_one_line_per_seed_and_the_levels(tmp_path, monkeypatc
     assert path.stat().st_size > 10_000
     lines = [label for label in drawn if label != "_nolegend_"]
     assert lines == ["ours (2 seeds)", None, None, None, "RS (1 seed)"]  # 3 seed lines + 2 crosses, labelled once
+
+
+def test_report_only_trains_nothing_and_marks_unfinished_runs(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: 0.2))
+    argv = ["table3", "--tasks", "cover", "--seeds", "3", "--out-dir", str(tmp_path), "--chunk-iterations", "2",
+            "--table1-dir", str(tmp_path / "no_table1"), "--losses", "stl"]
+    run = tmp_path / "cover" / "stl" / "seed0"
+    reproduce.train_until_converged(run, ["--out-dir", str(run)], target=0.9, chunk=2, max_samples=4000)  # gave up
+    seed1 = tmp_path / "cover" / "stl" / "seed1"
+    with pytest.raises(KeyboardInterrupt):  # stopped half-way: one chunk recorded
+        monkeypatch.setattr("dscrl.cli._train", _stand_in_trainer(calls, lambda frames: 0.2, fail_at=4))
+        reproduce.train_until_converged(seed1, ["--out-dir", str(seed1)], target=0.9, chunk=2, max_samples=1e6)
+    calls.clear()
+    monkeypatch.setattr("dscrl.cli._train", lambda argv: pytest.fail("--report-only trained"))
+    rows = reproduce.reproduce_main(argv + ["--report-only", "--max-samples", "4000"])
+    assert calls == [] and not (seed1 / "table3.json").exists()  # seed 2 never started: not a seed of the report
+    assert [(r["seeds"], r["converged"], r["running"]) for r in rows] == [(2, 0, 1)]
+    markdown = (tmp_path / "table3_turtlebot3.md").read_text()
+    assert "| - (0/2 seeds, 1 running) |" in markdown and "--report-only" in markdown
+    assert (tmp_path / "table3_turtlebot3_cover.png").exists()
