@@ -415,7 +415,7 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
         clocks = [float(s["wall_clock_s"]) for s in hit if s["wall_clock_s"] is not None
                   and s["wall_clock_s"] == s["wall_clock_s"]]
         rows.append({"table": "table3", "robot": robot, "task": task, "loss": loss, "seeds": len(seeds),
-                     "converged": len(hit), "running": sum(not s.get("finished", True) for s in seeds),
+                     "converged": len(hit), "unfinished": sum(not s.get("finished", True) for s in seeds),
                      "samples_mean": statistics.fmean(samples) if samples else None,
                      "samples_std": statistics.pstdev(samples) if len(samples) > 1 else (0.0 if samples else None),
                      "wall_clock_s_mean": statistics.fmean(clocks) if clocks else None,
@@ -447,9 +447,9 @@ def table3_markdown(rows: list[dict]) -> str:
                 samples.append("")
                 clocks.append("")
                 continue
-            running = row.get("running", 0)
+            unfinished = row.get("unfinished", 0)
             part = "" if row["converged"] == row["seeds"] else \
-                f" ({row['converged']}/{row['seeds']} seeds" + (f", {running} running)" if running else ")")
+                f" ({row['converged']}/{row['seeds']} seeds" + (f", {unfinished} unfinished)" if unfinished else ")")
             if not row["converged"]:
                 samples.append("-" + part)
                 clocks.append("-")
@@ -465,9 +465,10 @@ def table3_markdown(rows: list[dict]) -> str:
     if notes:
         out.append(f"A dash: no seed converged within the samples run (at most {max(notes) / 1e6:.2f} x 10^6 "
                    "per seed).")
-    if any(r.get("running") for r in rows):
-        out.append("A running seed has neither converged nor spent its samples yet: the table shows the runs "
-                   "as they are (`--report-only`).")
+    if any(r.get("unfinished") for r in rows):
+        out.append("An unfinished seed has neither converged nor spent its samples yet (stopped, or still "
+                   "training): the table shows the runs as they are (`--report-only`); the command without it "
+                   "trains them on.")
     return "\n".join(out) + "\n"
 
 
@@ -620,7 +621,7 @@ def reproduce_main(argv=None):
                         "before it counts as not converged (the paper's 100 x 10^6)")
     parser.add_argument("--report-only", action="store_true", help="table3: train nothing; write the table and "
                         "plots from the runs as they are (runs not started are left out, unfinished ones are "
-                        "marked running), e.g. while another call is training them")
+                        "counted as such), e.g. while another call is training them")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
                         "held-out evaluations (0: the config's iterations)")
     parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "

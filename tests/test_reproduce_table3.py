@@ -278,7 +278,7 @@ def test_report_only_trains_nothing_and_marks_unfinished_runs(tmp_path, monkeypa
     monkeypatch.setattr("dscrl.cli._train", lambda argv: pytest.fail("--report-only trained"))
     rows = reproduce.reproduce_main(argv + ["--report-only", "--max-samples", "4000"])
     assert calls == [] and not (seed1 / "table3.json").exists()  # seed 2 never started: not a seed of the report
-    assert [(r["seeds"], r["converged"], r["running"]) for r in rows] == [(2, 0, 1)]
+    assert [(r["seeds"], r["converged"], r["unfinished"]) for r in rows] == [(2, 0, 1)]
     markdown = (tmp_path / "table3_turtlebot3.md").read_text()
-    assert "| - (0/2 seeds, 1 running) |" in markdown and "--report-only" in markdown
+    assert "| - (0/2 seeds, 1 unfinished) |" in markdown and "--report-only" in markdown
     assert (tmp_path / "table3_turtlebot3_cover.png").exists()
