@@ -269,7 +269,7 @@ def plot_heldout_runs(runs: dict, path, levels: dict | None = None, title: str |
     runs = {label: list(seeds) for label, seeds in runs.items() if seeds}
     if not runs:
         raise ValueError("plot_heldout_runs needs at least one run")
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig, ax = plt.subplots(figsize=(9, 3.8))
     for label, seeds in runs.items():
         color = None
         for k, (samples, sr) in enumerate(seeds):
@@ -285,7 +285,7 @@ def plot_heldout_runs(runs: dict, path, levels: dict | None = None, title: str |
     ax.set_xlabel("env samples (transitions)")
     ax.set_ylabel("held-out success rate (%)")
     ax.set_title(title or "trained from scratch: held-out SR against env samples")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside: seeds start at 0 together
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
