@@ -460,8 +460,9 @@ def table3_markdown(rows: list[dict]) -> str:
         out.append(f"| {task} | {100 * first['target_sr']:.1f}% | " + " | ".join(samples) + " | "
                    + " | ".join(clocks) + " |")
     sources = sorted({r["target_source"] for r in rows})
+    counts = sorted({r["seeds"] for r in rows})
     out += ["", f"Targets: the aligned SR of {', '.join(sources)}. Seeds per cell: "
-            f"{max(r['seeds'] for r in rows)}."]
+            + (f"{counts[0]}." if len(counts) == 1 else f"{counts[0]} to {counts[-1]} (each cell's count beside it).")]
     if notes:
         out.append(f"A dash: no seed converged within the samples run (at most {max(notes) / 1e6:.2f} x 10^6 "
                    "per seed).")
