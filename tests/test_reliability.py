@@ -207,3 +207,24 @@ def test_a_config_file_is_read_by_group_and_overridden_by_flags(tmp_path):
     config.write_text("task: [unclosed\n")
     with pytest.raises(SystemExit):
         parse_config(["--config", str(config)])
+
+
+def test_a_config_file_inherits_its_base_and_a_cycle_or_missing_base_is_named(tmp_path):
+    from dscrl.recipes.config import read_config_file
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "base.yaml").write_text("task:\n  task: loop\n  num_maps: 32\ncontroller:\n  num_envs: 8\n")
+    variant = tmp_path / "sub" / "variant.yaml"
+    variant.write_text("base: ../base.yaml\ncontroller:\n  num_envs: 16\n")  # relative to its own folder
+    assert read_config_file(variant) == {"task": "loop", "num_maps": 32, "num_envs": 16}
+    cfg = parse_config(["--config", str(variant), "--num-maps", "64"])
+    assert (cfg.task, cfg.num_maps, cfg.num_envs) == ("loop", 64, 16)
+    (tmp_path / "base.yaml").write_text("base: sub/variant.yaml\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        read_config_file(variant)
+    variant.write_text("base: missing.yaml\n")
+    with pytest.raises(ConfigError, match="its base .*missing.yaml does not exist"):
+        read_config_file(variant)
+    variant.write_text("base: 3\n")
+    with pytest.raises(ConfigError, match="base must name a config file"):
+        read_config_file(variant)

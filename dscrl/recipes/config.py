@@ -320,11 +320,18 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def read_config_file(path) -> dict:
-    """A YAML config file's options, flattened from its groups, with one clear error per problem."""
+def read_config_file(path, _chain: tuple = ()) -> dict:
+    """A YAML config file's options, flattened from its groups, with one clear error per problem.
+
+    A top-level ``base: OTHER.yaml`` (a path relative to this file's folder) reads that file's
+    options first and puts this file's over them, so a variant names only what it changes
+    (``configs/table3/turtlebot3/stl_phi_cover.yaml``); bases may have bases of their own."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist" if not path.exists() else f"{path} is not a file")
+    if path.resolve() in _chain:
+        cycle = " -> ".join(str(p) for p in (*_chain, path.resolve()))
+        raise ConfigError(f"config file {path}: its bases form a cycle ({cycle})")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as bad:
@@ -336,9 +343,17 @@ def read_config_file(path) -> dict:
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must map groups to options, got a {type(data).__name__}")
     options = {}
+    if "base" in data:
+        base = data.pop("base")
+        if not isinstance(base, str) or not base:
+            raise ConfigError(f"config file {path}: base must name a config file, got {base!r}")
+        base_path = path.parent / base
+        if not base_path.exists():
+            raise ConfigError(f"config file {path}: its base {base_path} does not exist")
+        options.update(read_config_file(base_path, (*_chain, path.resolve())))
     for group, entries in data.items():
         if group not in GROUPS:
-            raise ConfigError(f"config file {path}: unknown group {group!r} (groups: {', '.join(GROUPS)})")
+            raise ConfigError(f"config file {path}: unknown group {group!r} (groups: base, {', '.join(GROUPS)})")
         if not isinstance(entries, dict):
             raise ConfigError(f"config file {path}: group {group!r} must map options to values")
         for name, value in entries.items():
