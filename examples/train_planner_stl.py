@@ -22,7 +22,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
@@ -42,71 +42,91 @@ from dscrl.planner.phi_training import PhiPretraining, draw_hard_starts  # noqa:
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
 
 
+GROUPS = {
+    "task": "the task and its maps",
+    "planner": "the planning policy (eq. 6) and its deployed plan",
+    "training": "the training loop: gradient ascent on phi",
+    "loss": "what the loss asks of a plan",
+    "evaluation": "held-out evaluation and kept weights",
+    "run": "threads, output folder, resuming",
+}
+
+
+def option(default, group: str, help: str):
+    """A Config field with its --help text and its argument group."""
+    return field(default=default, metadata={"group": group, "help": help})
+
+
 @dataclass
 class Config:
-    task: str = "sequence"               # one of dscrl.tasks.TASK_NAMES
-    preset: str = "turtlebot3"
-    horizon: int = 0                     # 0: the task's default horizon
-    delta_g: float = 0.2                 # max deviation per coordinate between subgoals (eq. 6)
-    d_model: int = 64
-    dim_feedforward: int = 128
-    num_layers: int = 2
-    max_queries: int = 12                # learned step queries at most (each decodes ceil(T / this) steps)
-    hypotheses: int = 1                  # > 1: K plans per start from one decoder pass, trained winner-takes-all,
-                                         # the one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))
-    others_weight: float = 0.05          # ... with this weight on the mean over all K beside the winner's hinge
-    hypothesis_split: str = "queries"    # ... K rows through the whole decoder ("queries"), or one pass whose
-                                         # last head emits K plans ("heads": the cost of one plan)
-    init_scale: float = 0.1              # initial std of the pre-tanh deviations
-    plan_clearance: float = 0.015        # metres beyond the robot radius every deterministic subgoal keeps
-                                         # (PlanningPolicy's min_clearance; < 0: off) ...
-    plan_segments: int = 3               # ... and this many points inside every segment (1: the midpoint; 0: subgoals only)
-    train_maps: int = 1024
-    val_maps: int = 512                  # picking the kept weights looks at these, never at the test maps
-    test_maps: int = 1000
-    maps_per_batch: int = 32             # each step: this many train maps ...
-    starts_per_map: int = 8              # ... times this many random starts on each
-    hard_fraction: float = 0.0           # > 0: this share of each step's maps are replayed (map, start) pairs whose
-                                         # last sampled plan fell short of the margin (0: all maps and starts at random;
-                                         # 0.25 did worse on Branch, docs/results/planner.md)
-    lr: float = 3e-3
-    lr_end: float = 3e-4                 # learning rate at the end of the budget (geometric decay from lr)
-    max_steps: int = 4000
-    time_budget_s: float = 840.0         # training wall time (the issue allows 15 minutes per task)
-    temperature_start: float = 100.0     # sound-semantics temperature, geometric ramp (a soft-min over
-                                         # n steps sits up to log(n)/T below the exact min: 0.04 m here) ...
-    temperature_end: float = 400.0       # ... up to here (robustness is in metres)
-    margin: float = 0.03                 # train on min(phi - margin, 0): push every plan past a margin
-    avoid_weight: float = 3.0            # per-subgoal obstacle hinge (dscrl.planner.phi_training) ...
-    avoid_margin: float = 0.07           # ... asking this clearance beyond the robot radius (< 0: margin)
-    avoid_segments: int = 0              # ... also at this many points inside every segment (0: subgoals only)
-    avoid_inflation: float = 0.0         # > 0: train on phi with every obstacle grown by this (metres), so plans
-                                         # take routes with that much room for the controller (the deployed
-                                         # projection keeps it too); phi is still reported on the real map
-    init_from: str = ""                  # start from these PlanningPolicy weights (e.g. a planner_best.pt)
-    ema_decay: float = 0.995             # > 0: evaluate and keep an exponential moving average of the weights
-    eval_every: int = 100
-    stop_at: float = 0.0                 # > 0: stop once this fraction of validation plans satisfy phi (0: use
-                                         # the whole budget; Branch stopped at 100% of 256 maps held 97.3% on the test)
-    test_candidates: int = 0             # > 1: also report the best of this many plans by exact phi
-                                         # (BestOfNPlans: sample and verify), beside the deterministic plan
-    test_refine_steps: int = 200         # > 0: also report the deterministic plans refined by this many Adam
-                                         # steps on phi where they fall short of the margin (RefinedPlans)
-    seed: int = 0
-    threads: int = 2
-    out_dir: str = ""                    # default runs/planner_<task>_<preset>
-    pool_cache: str = "runs/map_pools"   # generated map pools are kept here for reruns
-    resume: bool = True
+    task: str = option("sequence", "task", f"the task spec, one of {', '.join(TASK_NAMES)}")
+    preset: str = option("turtlebot3", "task", "the map preset (dscrl.maps.PRESETS): turtlebot3 or doggo")
+    horizon: int = option(0, "task", "subgoals per plan, T (0: the task's default horizon)")
+    train_maps: int = option(1024, "task", "maps the planner trains on")
+    val_maps: int = option(512, "task", "validation maps: picking the kept weights looks at these, never at the test maps")
+    test_maps: int = option(1000, "task", "held-out test maps, each with one start")
+    delta_g: float = option(0.2, "planner", "metres: the largest deviation per coordinate between subgoals (eq. 6)")
+    d_model: int = option(64, "planner", "width of the planner's decoder")
+    dim_feedforward: int = option(128, "planner", "width of the decoder's feed-forward layers")
+    num_layers: int = option(2, "planner", "decoder layers")
+    max_queries: int = option(12, "planner", "learned step queries at most (each decodes ceil(T / this) steps)")
+    hypotheses: int = option(1, "planner", "> 1: K plans per start from one decoder pass, trained winner-takes-all, the "
+                             "one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))")
+    others_weight: float = option(0.05, "planner", "with --hypotheses > 1: weight of the mean over all K beside the "
+                                  "winner's hinge")
+    hypothesis_split: str = option("queries", "planner", "with --hypotheses > 1: K rows through the whole decoder "
+                                   "(queries) or one pass whose last head emits K plans (heads: the cost of one plan)")
+    init_scale: float = option(0.1, "planner", "initial std of the pre-tanh deviations")
+    plan_clearance: float = option(0.015, "planner", "metres beyond the robot radius every deterministic subgoal keeps "
+                                   "(PlanningPolicy's min_clearance; < 0: no projection, the paper's deployment)")
+    plan_segments: int = option(3, "planner", "with the projection: points inside every segment it also keeps clear "
+                                "(1: the midpoint; 0: subgoals only)")
+    maps_per_batch: int = option(32, "training", "train maps per step ...")
+    starts_per_map: int = option(8, "training", "... times this many random starts on each")
+    hard_fraction: float = option(0.0, "training", "> 0: this share of each step's maps are replayed (map, start) "
+                                  "pairs whose last sampled plan fell short of the margin (0: all at random)")
+    lr: float = option(3e-3, "training", "Adam learning rate at the start")
+    lr_end: float = option(3e-4, "training", "learning rate at the end of the budget (geometric decay from --lr)")
+    max_steps: int = option(4000, "training", "gradient steps at most")
+    time_budget_s: float = option(840.0, "training", "seconds of training wall clock at most")
+    temperature_start: float = option(100.0, "training", "sound-semantics temperature at the start, 1/m (a soft-min "
+                                      "over n steps sits up to log(n)/T below the exact min) ...")
+    temperature_end: float = option(400.0, "training", "... ramped geometrically to this at the end")
+    seed: int = option(0, "training", "seed of the maps' split, the starts and the weights")
+    margin: float = option(0.03, "loss", "metres: train on min(phi - margin, 0), pushing every plan past a margin")
+    avoid_weight: float = option(3.0, "loss", "weight of the per-subgoal obstacle hinge (dscrl.planner.phi_training)")
+    avoid_margin: float = option(0.07, "loss", "metres beyond the robot radius the hinge asks (< 0: --margin)")
+    avoid_segments: int = option(0, "loss", "the hinge also at this many points inside every segment (0: subgoals only)")
+    avoid_inflation: float = option(0.0, "loss", "metres: > 0 trains on phi with every obstacle grown by this, so plans "
+                                    "take routes with that much room; phi is still reported on the real map")
+    init_from: str = option("", "training", "start from these PlanningPolicy weights (e.g. a planner_best.pt)")
+    ema_decay: float = option(0.995, "evaluation", "> 0: evaluate and keep an exponential moving average of the weights")
+    eval_every: int = option(100, "evaluation", "steps between two validation evaluations")
+    stop_at: float = option(0.0, "evaluation", "> 0: stop once this fraction of validation plans satisfy phi "
+                            "(0: use the whole budget)")
+    test_candidates: int = option(0, "evaluation", "> 1: also report the best of this many plans by exact phi "
+                                  "(BestOfNPlans: sample and verify) beside the deterministic plan")
+    test_refine_steps: int = option(200, "evaluation", "> 0: also report the deterministic plans refined by this many "
+                                    "Adam steps on phi where they fall short of the margin (RefinedPlans)")
+    threads: int = option(2, "run", "torch threads")
+    out_dir: str = option("", "run", "output folder (default runs/planner_<task>_<preset>)")
+    pool_cache: str = option("runs/map_pools", "run", "folder where generated map pools are kept for reruns")
+    resume: bool = option(True, "run", "resume from the output folder's checkpoint when there is one (true/false)")
 
 
 def parse_config() -> Config:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     types = {"int": int, "float": float, "str": str, "bool": lambda s: s.lower() in ("1", "true", "yes")}
+    sections = {name: parser.add_argument_group(name, text) for name, text in GROUPS.items()}
     for f in dataclasses.fields(Config):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=types[str(f.type)], default=f.default)
+        sections[f.metadata["group"]].add_argument(
+            "--" + f.name.replace("_", "-"), type=types[str(f.type)], default=f.default,
+            help=f"{f.metadata['help']} (default: {f.default!r})")
     cfg = Config(**vars(parser.parse_args()))
     if cfg.task not in TASK_NAMES:
-        raise ValueError(f"--task must be one of {TASK_NAMES}, got {cfg.task!r}")
+        parser.error(f"--task must be one of {', '.join(TASK_NAMES)}, got {cfg.task!r}")
+    if cfg.preset not in PRESETS:
+        parser.error(f"--preset must be one of {', '.join(PRESETS)}, got {cfg.preset!r}")
     cfg.out_dir = cfg.out_dir or f"runs/planner_{cfg.task}_{cfg.preset}"
     return cfg
 
