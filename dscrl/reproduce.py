@@ -205,9 +205,10 @@ def run_steps(steps: list[dict]) -> None:
 
 
 def table1_rows(steps: list[dict], commit: str) -> list[dict]:
+    """A row per finished evaluation step (one not run yet, under ``--report-only``, has none)."""
     rows = []
     for step in steps:
-        if step["kind"] != "eval":
+        if step["kind"] != "eval" or not Path(step["done"]).exists():
             continue
         result = json.loads(Path(step["done"]).read_text())
         rows.append({**step["row"], "sr": result["success_rate"], "ttr_s": result["time_to_reach"],
@@ -620,9 +621,10 @@ def reproduce_main(argv=None):
                         "three and each variant that has a config for the table")
     parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
                         "before it counts as not converged (the paper's 100 x 10^6)")
-    parser.add_argument("--report-only", action="store_true", help="table3: train nothing; write the table and "
-                        "plots from the runs as they are (runs not started are left out, unfinished ones are "
-                        "counted as such), e.g. while another call is training them")
+    parser.add_argument("--report-only", action="store_true", help="table1, ablation, table3: train and evaluate "
+                        "nothing; write the table (and table3's plots) from the steps finished so far (table1 and "
+                        "ablation: a cell not evaluated yet is a dash; table3: runs not started are left out, "
+                        "unfinished ones are counted as such), e.g. while another call is still running them")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
                         "held-out evaluations (0: the config's iterations)")
     parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "
@@ -652,11 +654,13 @@ def reproduce_main(argv=None):
     table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
     if args.table == "table1":
         steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
-        run_steps(steps)
+        if not args.report_only:
+            run_steps(steps)
         rows = table1_rows(steps, git_commit())
     elif args.table == "ablation":
         steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
-        run_steps(steps)
+        if not args.report_only:
+            run_steps(steps)
         rows = table1_rows(steps, git_commit())
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)

@@ -78,6 +78,14 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     monkeypatch.setattr("dscrl.cli._eval", refuse)
     assert reproduce.reproduce_main(argv) == rows
 
+    # --report-only runs nothing: a cell not evaluated yet is left out of the JSON and a dash in the markdown
+    (tmp_path / "sequence" / "eval_aligned_full.json").rename(tmp_path / "aside.json")
+    partial = reproduce.reproduce_main(["--report-only", *argv])  # before --override, which takes the rest
+    assert partial == [r for r in rows if (r["column"], r["deployment"]) != ("aligned", "full")]
+    full_table = (tmp_path / "table1_turtlebot3.md").read_text().split("full deployment")[1]
+    assert "| sequence |" in full_table and "| - |" in full_table
+    (tmp_path / "aside.json").rename(tmp_path / "sequence" / "eval_aligned_full.json")
+
     # the ablation reuses the paper and full evaluations, and adds one per addition
     monkeypatch.undo()
     ablation = reproduce.reproduce_main(["ablation", "--tasks", "sequence", "--table1-dir", str(tmp_path),
