@@ -451,12 +451,14 @@ def table3_markdown(rows: list[dict]) -> str:
             unfinished = row.get("unfinished", 0)
             part = "" if row["converged"] == row["seeds"] else \
                 f" ({row['converged']}/{row['seeds']} seeds" + (f", {unfinished} unfinished)" if unfinished else ")")
-            if not row["converged"]:
-                samples.append("-" + part)
+            if not row["converged"]:  # how far its seeds got: a dash at 2 M is not one at 100 M
+                samples.append(f"-{part[:-1] if part else ' ('}, up to {row['samples_run_max'] / 1e6:.2f})")
                 clocks.append("-")
                 notes.add(row["samples_run_max"])
                 continue
-            samples.append(f"{row['samples_mean'] / 1e6:.2f} +- {row['samples_std'] / 1e6:.2f}{part}")
+            # one converged seed has no spread to show; its count says so
+            spread = f" +- {row['samples_std'] / 1e6:.2f}" if row["converged"] > 1 else ("" if part else " (1 seed)")
+            samples.append(f"{row['samples_mean'] / 1e6:.2f}{spread}{part}")
             clocks.append("-" if row["wall_clock_s_mean"] is None else f"{row['wall_clock_s_mean']:.0f}")
         out.append(f"| {task} | {100 * first['target_sr']:.1f}% | " + " | ".join(samples) + " | "
                    + " | ".join(clocks) + " |")
@@ -465,8 +467,8 @@ def table3_markdown(rows: list[dict]) -> str:
     out += ["", f"Targets: the aligned SR of {', '.join(sources)}. Seeds per cell: "
             + (f"{counts[0]}." if len(counts) == 1 else f"{counts[0]} to {counts[-1]} (each cell's count beside it).")]
     if notes:
-        out.append(f"A dash: no seed converged within the samples run (at most {max(notes) / 1e6:.2f} x 10^6 "
-                   "per seed).")
+        out.append("A dash: no seed converged within the samples run (\"up to\": the most any of its seeds "
+                   "ran, x 10^6).")
     if any(r.get("unfinished") for r in rows):
         out.append("An unfinished seed has neither converged nor spent its samples yet (stopped, or still "
                    "training): the table shows the runs as they are (`--report-only`); the command without it "

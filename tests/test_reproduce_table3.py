@@ -119,8 +119,8 @@ def test_table3_rows_and_markdown():
     assert rm["converged"] == 1 and rm["samples_mean"] == 9e6 and rm["samples_std"] == 0.0
     markdown = reproduce.table3_markdown(json.loads(json.dumps(rows)))  # what the JSON file gives back
     line = next(row for row in markdown.splitlines() if row.startswith("| cover"))
-    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds) | 9.00 +- 0.00 (1/2 seeds) |")
-    assert "A dash: no seed converged within the samples run (at most 2.00 x 10^6" in markdown
+    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds, up to 2.00) | 9.00 (1/2 seeds) |")
+    assert "A dash: no seed converged within the samples run" in markdown
 
 
 def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
@@ -280,5 +280,5 @@ def test_report_only_trains_nothing_and_marks_unfinished_runs(tmp_path, monkeypa
     assert calls == [] and not (seed1 / "table3.json").exists()  # seed 2 never started: not a seed of the report
     assert [(r["seeds"], r["converged"], r["unfinished"]) for r in rows] == [(2, 0, 1)]
     markdown = (tmp_path / "table3_turtlebot3.md").read_text()
-    assert "| - (0/2 seeds, 1 unfinished) |" in markdown and "--report-only" in markdown
+    assert "| - (0/2 seeds, 1 unfinished, up to" in markdown and "--report-only" in markdown
     assert (tmp_path / "table3_turtlebot3_cover.png").exists()
