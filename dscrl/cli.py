@@ -268,8 +268,10 @@ def _eval(argv):
                                                           args.seed, trajectories=traced,
                                                           on_step=render_clip_episode if frames is not None else None)
     print(json.dumps(result.as_dict(), indent=2))
-    if args.json_out:
-        Path(args.json_out).write_text(json.dumps(result.as_dict(), indent=2))
+    if args.json_out:  # with the code's commit: a table built later from this file names where each cell came from
+        from dscrl.provenance import git_commit
+
+        Path(args.json_out).write_text(json.dumps({**result.as_dict(), "commit": git_commit()}, indent=2))
     if args.episodes_out:
         rows = episode_outcomes(records, env.control_period)
         with open(args.episodes_out, "w", newline="") as out:

@@ -205,7 +205,8 @@ def run_steps(steps: list[dict]) -> None:
 
 
 def table1_rows(steps: list[dict], commit: str) -> list[dict]:
-    """A row per finished evaluation step (one not run yet, under ``--report-only``, has none)."""
+    """A row per finished evaluation step (one not run yet, under ``--report-only``, has none), with the
+    commit its evaluation ran at (``commit``, the table's, for an evaluation file that does not say)."""
     rows = []
     for step in steps:
         if step["kind"] != "eval" or not Path(step["done"]).exists():
@@ -213,7 +214,7 @@ def table1_rows(steps: list[dict], commit: str) -> list[dict]:
         result = json.loads(Path(step["done"]).read_text())
         rows.append({**step["row"], "sr": result["success_rate"], "ttr_s": result["time_to_reach"],
                      "collision_rate": result["collision_rate"], "plan_satisfaction": result["plan_satisfaction"],
-                     "commit": commit})
+                     "commit": result.get("commit", commit)})  # the evaluation's own commit where it recorded one
     return rows
 
 

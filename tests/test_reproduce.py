@@ -66,6 +66,8 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     assert {(r["column"], r["deployment"]) for r in rows} == {(c, d) for c in ("unaligned", "aligned")
                                                              for d in ("paper", "full")}
     assert all(r["episodes"] == 4 and 0 <= r["sr"] <= 1 and r["robot"] == "turtlebot3" for r in rows)
+    evaluated = json.loads((tmp_path / "sequence" / "eval_aligned_paper.json").read_text())
+    assert evaluated["commit"] and all(r["commit"] == evaluated["commit"] for r in rows)  # each cell's own commit
     assert json.loads((tmp_path / "table1_turtlebot3.json").read_text()) == rows
     markdown = (tmp_path / "table1_turtlebot3.md").read_text()
     assert "paper's deployment" in markdown and "SR without alignment" in markdown
@@ -85,6 +87,10 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     full_table = (tmp_path / "table1_turtlebot3.md").read_text().split("full deployment")[1]
     assert "| sequence |" in full_table and "| - |" in full_table
     (tmp_path / "aside.json").rename(tmp_path / "sequence" / "eval_aligned_full.json")
+    # a cell evaluated at another commit keeps it in the table
+    (tmp_path / "sequence" / "eval_aligned_full.json").write_text(json.dumps({**evaluated, "commit": "0ldc0de"}))
+    rebuilt = reproduce.reproduce_main(["--report-only", *argv])
+    assert {r["commit"] for r in rebuilt if (r["column"], r["deployment"]) == ("aligned", "full")} == {"0ldc0de"}
 
     # the ablation reuses the paper and full evaluations, and adds one per addition
     monkeypatch.undo()
