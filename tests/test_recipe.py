@@ -56,7 +56,8 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
         for key, value in swapped.items():  # a time to reach with no success is NaN in both
             # float32 sums may round differently from one process to the next (CI saw 2e-8)
             assert value == pytest.approx(unaligned[key], rel=1e-6, abs=1e-6, nan_ok=True), key
-        assert json.loads((tmp_path / "swapped.json").read_text()).keys() == results["swapped"].as_dict().keys()
+        written = json.loads((tmp_path / "swapped.json").read_text())
+        assert written.keys() == results["swapped"].as_dict().keys() | {"commit"} and written["commit"]
         assert (tmp_path / "swapped.png").stat().st_size > 0
         # one CSV row per episode, whose successes and times give the summary's SR and TtR
         import csv
