@@ -453,7 +453,7 @@ def table3_markdown(rows: list[dict]) -> str:
             part = "" if row["converged"] == row["seeds"] else \
                 f" ({row['converged']}/{row['seeds']} seeds" + (f", {unfinished} unfinished)" if unfinished else ")")
             if not row["converged"]:  # how far its seeds got: a dash at 2 M is not one at 100 M
-                samples.append(f"-{part[:-1] if part else ' ('}, up to {row['samples_run_max'] / 1e6:.2f})")
+                samples.append(f"-{part[:-1]}, up to {row['samples_run_max'] / 1e6:.2f})")
                 clocks.append("-")
                 notes.add(row["samples_run_max"])
                 continue
