@@ -439,7 +439,7 @@ def table3_markdown(rows: list[dict]) -> str:
            "| task | target SR | " + " | ".join(LOSS_NAMES[loss] for loss in losses) + " | "
            + " | ".join(f"{LOSS_NAMES[loss]} wall clock (s)" for loss in losses) + " |",
            "|---" * (2 + 2 * len(losses)) + "|"]
-    notes = set()
+    dashes = False  # a cell no seed converged in: the line that explains "up to"
     for task in dict.fromkeys(task for task, _ in cells):
         first = next(cells[(task, loss)] for loss in losses if (task, loss) in cells)
         samples, clocks = [], []
@@ -455,7 +455,7 @@ def table3_markdown(rows: list[dict]) -> str:
             if not row["converged"]:  # how far its seeds got: a dash at 2 M is not one at 100 M
                 samples.append(f"-{part[:-1]}, up to {row['samples_run_max'] / 1e6:.2f})")
                 clocks.append("-")
-                notes.add(row["samples_run_max"])
+                dashes = True
                 continue
             # one converged seed has no spread to show; its count says so
             spread = f" +- {row['samples_std'] / 1e6:.2f}" if row["converged"] > 1 else ("" if part else " (1 seed)")
@@ -467,7 +467,7 @@ def table3_markdown(rows: list[dict]) -> str:
     counts = sorted({r["seeds"] for r in rows})
     out += ["", f"Targets: the aligned SR of {', '.join(sources)}. Seeds per cell: "
             + (f"{counts[0]}." if len(counts) == 1 else f"{counts[0]} to {counts[-1]} (each cell's count beside it).")]
-    if notes:
+    if dashes:
         out.append("A dash: no seed converged within the samples run (\"up to\": the most any of its seeds "
                    "ran, x 10^6).")
     if any(r.get("unfinished") for r in rows):
