@@ -732,16 +732,38 @@ def test_the_folded_stem_is_the_two_channel_convolution(side):
 
 @pytest.mark.parametrize("shape", [{}, {"num_layers": 1, "hypotheses": 4, "hypothesis_split": "heads"},
                                    {"hypotheses": 3, "hypothesis_split": "queries", "d_model": 32, "dim_feedforward": 40},
-                                   {"max_queries": 6, "num_layers": 3}, {"refine": False, "num_layers": 1}])
+                                   {"max_queries": 6, "num_layers": 3}, {"refine": False, "num_layers": 1},
+                                   {"refine_passes": 3, "num_layers": 1}])
 def test_the_architecture_read_from_weights_rebuilds_a_planner_they_load_into(encoder, shape):
     saved = PlanningPolicy(horizon=20, encoder=encoder, **shape).state_dict()
     read = PlanningPolicy.architecture(saved)
-    for key in ("num_layers", "d_model", "hypotheses", "refine"):
+    for key in ("num_layers", "d_model", "hypotheses", "refine", "refine_passes"):
         if key in shape:
             assert read[key] == shape[key]
     rebuilt = PlanningPolicy(horizon=20, encoder=encoder, **read)
     rebuilt.load_state_dict(saved)  # strict: every key and shape matches
     assert rebuilt.num_queries == PlanningPolicy(horizon=20, encoder=encoder, **shape).num_queries
+
+
+def test_each_refinement_pass_probes_the_plan_the_last_one_left(encoder):
+    torch.manual_seed(0)
+    one = PlanningPolicy(horizon=12, encoder=encoder, num_layers=1)
+    for p in one.refine_head.parameters():  # a trained refinement: not the identity of its init
+        torch.nn.init.normal_(p, std=0.3)
+    three = PlanningPolicy(horizon=12, encoder=encoder, num_layers=1, refine_passes=3)
+    three.load_state_dict({**one.state_dict(), "refine_passes_count": torch.tensor(3)})
+    mask = torch.zeros(2, 224, 224, dtype=torch.bool)
+    mask[:, 90:130, 120:160] = True
+    extent, x0 = torch.tensor([[-1.5, -1.5, 1.5, 1.5]]).expand(2, 4), torch.tensor([[-1.0, 0.0], [0.5, -1.0]])
+    loc_one, _ = one.distribution_params(mask, extent, x0)
+    loc_three, _ = three.distribution_params(mask, extent, x0)
+    assert not torch.allclose(loc_one, loc_three, atol=1e-4)
+    # the same weights, three passes: one pass's output, refined twice more from where it stands
+    assert torch.isfinite(loc_three).all() and loc_three.shape == (2, 12, 2)
+    with pytest.raises(ValueError, match="refine_passes"):
+        PlanningPolicy(horizon=12, encoder=encoder, refine=False, refine_passes=2)
+    with pytest.raises(ValueError, match="refine_passes"):
+        PlanningPolicy(horizon=12, encoder=encoder, refine_passes=0)
 
 
 @pytest.mark.parametrize("side", [224, 30])  # whole int64 words of cells, and not

@@ -182,6 +182,11 @@ class PlanningPolicy(TensorDictModuleBase):
             (projected frozen features, the map's clearance and its slope at each subgoal),
             and a second stack of decoder layers corrects the deviations - how the decoder sees
             the obstacles its first guess runs into.
+        refine_passes: how many times the refinement runs (default 1; needs ``refine``). Each pass
+            probes the plan the previous one left and corrects it with the same weights, so a
+            subgoal a correction moved into an obstacle's clearance is seen and moved again. The
+            count is kept in the weights (a ``refine_passes`` buffer when above 1), so
+            :meth:`architecture` reads it back.
         steps_per_query: consecutive steps decoded from one learned query (its head emits their
             ``loc``/``scale``); default ``ceil(T / max_queries)``, so a query per step up to
             ``T = max_queries`` and a fixed number of queries beyond - the cost stays flat in T.
@@ -267,7 +272,7 @@ class PlanningPolicy(TensorDictModuleBase):
                  d_model: int = 64, nhead: int = 2, num_layers: int = 2, dim_feedforward: int = 128,
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
-                 refine: bool = True, probe_channels: int = 8, min_clearance: float | None = None,
+                 refine: bool = True, refine_passes: int = 1, probe_channels: int = 8, min_clearance: float | None = None,
                  clearance_iterations: int = 32, clear_segments: bool | int = False,
                  preferred_clearance: float | None = None, project_samples: bool = False,
                  exploration_scale: float | None = None, hypotheses: int = 1, hypothesis_score=None,
@@ -323,6 +328,14 @@ class PlanningPolicy(TensorDictModuleBase):
         self.head = nn.Linear(d_model, 4 * self.steps_per_query)
         self.refine = bool(refine)
         self.hparams["refine"] = self.refine
+        if int(refine_passes) != refine_passes or refine_passes < 1:
+            raise ValueError(f"refine_passes must be an integer >= 1, got {refine_passes!r}")
+        if refine_passes > 1 and not self.refine:
+            raise ValueError(f"refine_passes={refine_passes} needs refine=True (there is no pass to repeat)")
+        self.refine_passes = int(refine_passes)
+        self.hparams["refine_passes"] = self.refine_passes
+        if self.refine_passes > 1:  # in the weights, so a saved planner says how it was run
+            self.register_buffer("refine_passes_count", torch.tensor(self.refine_passes))
         self.hparams["probe_channels"] = int(probe_channels)
         if min_clearance is not None and not float(min_clearance) > 0:
             raise ValueError(f"min_clearance must be None (off) or > 0 metres, got {min_clearance!r}")
@@ -387,7 +400,8 @@ class PlanningPolicy(TensorDictModuleBase):
     def architecture(state_dict: dict) -> dict:
         """The decoder's shape a saved ``state_dict`` was built with, read from its weights: the
         constructor arguments ``d_model``, ``dim_feedforward``, ``num_layers``, ``refine``, ``hypotheses``,
-        ``hypothesis_split`` and, for a planner with its refinement pass, ``steps_per_query``; pass
+        ``hypothesis_split`` and, for a planner with its refinement pass, ``steps_per_query`` and
+        ``refine_passes``; pass
         them (with the horizon and the deployment options) before ``load_state_dict``. K comes from
         the query offsets of a "queries" split, or from a refinement head K times as wide as the
         first pass's for "heads". ``nhead`` does not show in the weights (the default is assumed);
@@ -398,7 +412,7 @@ class PlanningPolicy(TensorDictModuleBase):
             >>> import warnings; warnings.simplefilter("ignore")
             >>> saved = PlanningPolicy(horizon=8, num_layers=1, hypotheses=4, hypothesis_split="heads").state_dict()
             >>> PlanningPolicy.architecture(saved)
-            {'d_model': 64, 'dim_feedforward': 128, 'num_layers': 1, 'refine': True, 'hypotheses': 4, 'hypothesis_split': 'heads', 'steps_per_query': 1}
+            {'d_model': 64, 'dim_feedforward': 128, 'num_layers': 1, 'refine': True, 'hypotheses': 4, 'hypothesis_split': 'heads', 'steps_per_query': 1, 'refine_passes': 1}
         """
         layers = {int(key.split(".")[1]) for key in state_dict if key.startswith("layers.")}
         needed = ("head.weight", "step_queries", "layers.0.ff.0.weight")
@@ -419,6 +433,7 @@ class PlanningPolicy(TensorDictModuleBase):
         shape.update(hypotheses=int(hypotheses), hypothesis_split=split)
         if "refine_head.weight" in state_dict:
             shape["steps_per_query"] = int(head_rows // 4)
+            shape["refine_passes"] = int(state_dict.get("refine_passes_count", torch.tensor(1)))
         return shape
 
     @staticmethod
@@ -544,10 +559,10 @@ class PlanningPolicy(TensorDictModuleBase):
         b, steps = x.shape[0], self.num_queries * self.steps_per_query
         # [rows, T, sets, 4]: one set of (loc, raw scale) per step, K sets from a "heads" split's last head
         out = self.head(self.norm_out(x)).view(b, steps, -1, 4)[:, : self.horizon]
-        if self.refine:
+        for _ in range(self.refine_passes if self.refine else 0):
             # .contiguous(): elementwise kernels on the strided [..., :2] view run ~10x slower on CPU.
-            first_plan = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
-            probe = self._probe(embedding, field, first_plan[:, 1:], lo_rows, hi_rows)   # [rows, T, P + 3]
+            plan_so_far = self.plan_from_pretanh(x0_rows, out[:, :, 0, :2].contiguous()).detach()
+            probe = self._probe(embedding, field, plan_so_far[:, 1:], lo_rows, hi_rows)  # [rows, T, P + 3]
             probe = F.pad(probe, (0, 0, 0, steps - self.horizon)).reshape(b, self.num_queries, -1)
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
