@@ -71,6 +71,8 @@ class Config:
     num_layers: int = option(2, "planner", "decoder layers")
     refine_passes: int = option(1, "planner", "refinement passes: each probes the map at the plan the last one left "
                                 "and corrects it (PlanningPolicy(refine_passes=N))")
+    refine_local: bool = option(False, "planner", "the refinement's corrections move single subgoals, not the path "
+                                "after them (PlanningPolicy(refine_local=True))")
     max_queries: int = option(12, "planner", "learned step queries at most (each decodes ceil(T / this) steps)")
     hypotheses: int = option(1, "planner", "> 1: K plans per start from one decoder pass, trained winner-takes-all, the "
                              "one with the highest exact phi deployed (PlanningPolicy(hypotheses=K))")
@@ -277,7 +279,7 @@ def main(cfg: Config) -> dict:
     planner = PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=encoder,
                              d_model=cfg.d_model, dim_feedforward=cfg.dim_feedforward, num_layers=cfg.num_layers,
                              max_queries=cfg.max_queries, init_scale=cfg.init_scale,
-                             refine_passes=cfg.refine_passes,
+                             refine_passes=cfg.refine_passes, refine_local=cfg.refine_local,
                              min_clearance=(clearance + cfg.avoid_inflation + cfg.plan_clearance
                                             if cfg.plan_clearance >= 0 else None),
                              clear_segments=cfg.plan_segments, hypotheses=cfg.hypotheses,

@@ -733,11 +733,11 @@ def test_the_folded_stem_is_the_two_channel_convolution(side):
 @pytest.mark.parametrize("shape", [{}, {"num_layers": 1, "hypotheses": 4, "hypothesis_split": "heads"},
                                    {"hypotheses": 3, "hypothesis_split": "queries", "d_model": 32, "dim_feedforward": 40},
                                    {"max_queries": 6, "num_layers": 3}, {"refine": False, "num_layers": 1},
-                                   {"refine_passes": 3, "num_layers": 1}])
+                                   {"refine_passes": 3, "num_layers": 1}, {"refine_local": True, "num_layers": 1}])
 def test_the_architecture_read_from_weights_rebuilds_a_planner_they_load_into(encoder, shape):
     saved = PlanningPolicy(horizon=20, encoder=encoder, **shape).state_dict()
     read = PlanningPolicy.architecture(saved)
-    for key in ("num_layers", "d_model", "hypotheses", "refine", "refine_passes"):
+    for key in ("num_layers", "d_model", "hypotheses", "refine", "refine_passes", "refine_local"):
         if key in shape:
             assert read[key] == shape[key]
     rebuilt = PlanningPolicy(horizon=20, encoder=encoder, **read)
@@ -764,6 +764,25 @@ def test_each_refinement_pass_probes_the_plan_the_last_one_left(encoder):
         PlanningPolicy(horizon=12, encoder=encoder, refine=False, refine_passes=2)
     with pytest.raises(ValueError, match="refine_passes"):
         PlanningPolicy(horizon=12, encoder=encoder, refine_passes=0)
+
+
+def test_a_local_refinement_moves_one_subgoal_and_leaves_the_later_ones(encoder):
+    torch.manual_seed(0)
+    # one query decodes all 12 steps, so its head's bias holds one correction per step
+    planner = PlanningPolicy(horizon=12, encoder=encoder, num_layers=1, refine_local=True, max_queries=1)
+    mask = torch.zeros(1, 224, 224, dtype=torch.bool)
+    extent, x0 = torch.tensor([[-1.5, -1.5, 1.5, 1.5]]), torch.tensor([[-1.0, 0.0]])
+    before = planner.plan(mask, extent, x0)
+    # a correction of 0.01 on subgoal 5's x, through the head's bias (the first pass stays put)
+    with torch.no_grad():
+        planner.refine_head.bias.view(12, 4)[5, 0] = 0.01
+    after = planner.plan(mask, extent, x0)
+    moved = (after - before).abs().amax(dim=-1)[0]         # [T + 1]
+    assert moved[6] > 1e-3                                  # g_6 (after deviation 5) moved ...
+    assert moved[7:].max() < 0.05 * moved[6]                # ... and the later subgoals did not follow
+    assert moved[:6].max() == 0
+    with pytest.raises(ValueError, match="refine_local"):
+        PlanningPolicy(horizon=12, encoder=encoder, refine=False, refine_local=True)
 
 
 @pytest.mark.parametrize("side", [224, 30])  # whole int64 words of cells, and not

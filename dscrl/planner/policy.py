@@ -182,6 +182,13 @@ class PlanningPolicy(TensorDictModuleBase):
             (projected frozen features, the map's clearance and its slope at each subgoal),
             and a second stack of decoder layers corrects the deviations - how the decoder sees
             the obstacles its first guess runs into.
+        refine_local: the refinement's corrections move subgoals, not the path after them (default
+            off): its head's location outputs ``r_t`` enter as ``r_t - r_{t-1}``, so a correction
+            aimed at subgoal ``g_t`` alone shifts ``g_t`` and leaves the later subgoals where they
+            were (exactly while tanh is linear). Why: eq. 6 integrates the deviations, so a
+            correction of ``u_t`` by itself drags every later subgoal along, and fixing one
+            subgoal in an obstacle's clearance moves the rest of the plan. Kept in the weights (a
+            ``refine_local`` buffer), so :meth:`architecture` reads it back.
         refine_passes: how many times the refinement runs (default 1; needs ``refine``). Each pass
             probes the plan the previous one left and corrects it with the same weights, so a
             subgoal a correction moved into an obstacle's clearance is seen and moved again. The
@@ -272,7 +279,7 @@ class PlanningPolicy(TensorDictModuleBase):
                  d_model: int = 64, nhead: int = 2, num_layers: int = 2, dim_feedforward: int = 128,
                  min_scale: float = 1e-3, init_scale: float = 0.5, freeze_encoder: bool = True,
                  same_map: bool | None = None, steps_per_query: int | None = None, max_queries: int = 12,
-                 refine: bool = True, refine_passes: int = 1, probe_channels: int = 8, min_clearance: float | None = None,
+                 refine: bool = True, refine_passes: int = 1, refine_local: bool = False, probe_channels: int = 8, min_clearance: float | None = None,
                  clearance_iterations: int = 32, clear_segments: bool | int = False,
                  preferred_clearance: float | None = None, project_samples: bool = False,
                  exploration_scale: float | None = None, hypotheses: int = 1, hypothesis_score=None,
@@ -336,6 +343,12 @@ class PlanningPolicy(TensorDictModuleBase):
         self.hparams["refine_passes"] = self.refine_passes
         if self.refine_passes > 1:  # in the weights, so a saved planner says how it was run
             self.register_buffer("refine_passes_count", torch.tensor(self.refine_passes))
+        if refine_local and not self.refine:
+            raise ValueError("refine_local=True needs refine=True (there is no refinement to make local)")
+        self.refine_local = bool(refine_local)
+        self.hparams["refine_local"] = self.refine_local
+        if self.refine_local:
+            self.register_buffer("refine_local_flag", torch.tensor(True))
         self.hparams["probe_channels"] = int(probe_channels)
         if min_clearance is not None and not float(min_clearance) > 0:
             raise ValueError(f"min_clearance must be None (off) or > 0 metres, got {min_clearance!r}")
@@ -400,8 +413,8 @@ class PlanningPolicy(TensorDictModuleBase):
     def architecture(state_dict: dict) -> dict:
         """The decoder's shape a saved ``state_dict`` was built with, read from its weights: the
         constructor arguments ``d_model``, ``dim_feedforward``, ``num_layers``, ``refine``, ``hypotheses``,
-        ``hypothesis_split`` and, for a planner with its refinement pass, ``steps_per_query`` and
-        ``refine_passes``; pass
+        ``hypothesis_split`` and, for a planner with its refinement pass, ``steps_per_query``,
+        ``refine_passes`` and ``refine_local``; pass
         them (with the horizon and the deployment options) before ``load_state_dict``. K comes from
         the query offsets of a "queries" split, or from a refinement head K times as wide as the
         first pass's for "heads". ``nhead`` does not show in the weights (the default is assumed);
@@ -412,7 +425,7 @@ class PlanningPolicy(TensorDictModuleBase):
             >>> import warnings; warnings.simplefilter("ignore")
             >>> saved = PlanningPolicy(horizon=8, num_layers=1, hypotheses=4, hypothesis_split="heads").state_dict()
             >>> PlanningPolicy.architecture(saved)
-            {'d_model': 64, 'dim_feedforward': 128, 'num_layers': 1, 'refine': True, 'hypotheses': 4, 'hypothesis_split': 'heads', 'steps_per_query': 1, 'refine_passes': 1}
+            {'d_model': 64, 'dim_feedforward': 128, 'num_layers': 1, 'refine': True, 'hypotheses': 4, 'hypothesis_split': 'heads', 'steps_per_query': 1, 'refine_passes': 1, 'refine_local': False}
         """
         layers = {int(key.split(".")[1]) for key in state_dict if key.startswith("layers.")}
         needed = ("head.weight", "step_queries", "layers.0.ff.0.weight")
@@ -434,6 +447,7 @@ class PlanningPolicy(TensorDictModuleBase):
         if "refine_head.weight" in state_dict:
             shape["steps_per_query"] = int(head_rows // 4)
             shape["refine_passes"] = int(state_dict.get("refine_passes_count", torch.tensor(1)))
+            shape["refine_local"] = bool(state_dict.get("refine_local_flag", torch.tensor(False)))
         return shape
 
     @staticmethod
@@ -567,7 +581,12 @@ class PlanningPolicy(TensorDictModuleBase):
             x = x + self.probe_embed(probe)
             for layer in self.refine_layers:
                 x = layer(x, memory)
-            out = out + self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+            correction = self.refine_head(self.refine_norm(x)).view(b, steps, -1, 4)[:, : self.horizon]
+            if self.refine_local:  # r_t - r_{t-1} on the locations: a move of subgoal t, not of the path after it
+                loc = correction[..., :2]
+                loc = loc - F.pad(loc, (0, 0, 0, 0, 1, 0))[:, :-1]
+                correction = torch.cat([loc, correction[..., 2:]], dim=-1)
+            out = out + correction
         return out
 
     def compile_decoder(self, max_batch: int = 64, **options) -> "PlanningPolicy":
