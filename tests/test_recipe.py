@@ -364,6 +364,28 @@ def test_eval_every_logs_held_out_sr_at_those_iterations_and_the_last_one_equals
     assert logged[-1][1] == report["results"]["aligned"]["success_rate"]
 
 
+def test_align_keep_best_ends_with_the_pair_of_the_best_validation_iteration(tmp_path, capsys):
+    import csv
+
+    from dscrl.checkpoint import load_file
+
+    main(parse_config(TINY + ["--mode", "colearn", "--iterations", "4", "--eval-every", "1", "--align-keep-best",
+                              "--out-dir", str(tmp_path)]))
+    with open(tmp_path / "logs" / "scalars" / "eval" / "validation_success_rate.csv") as rows:
+        scores = [float(row[1]) for row in csv.reader(rows)]
+    assert len(scores) == 4
+    best = load_file(tmp_path / "aligned_best.pt", "best")
+    assert best["iteration"] == 1 + scores.index(max(scores))      # the first iteration with the top score
+    assert best["validation_success_rate"] == max(scores)
+    final = load_file(tmp_path / "checkpoint.pt", "checkpoint")     # what dscrl eval reads as the aligned pair
+    for key in ("planner", "actor"):
+        for name, tensor in best[key].items():
+            assert torch.equal(final[key][name], tensor), f"{key}.{name} is not the kept pair's"
+    with pytest.raises(SystemExit):
+        parse_config(TINY + ["--align-keep-best"])           # nothing evaluated to choose from
+    assert "--align-keep-best picks among the pairs evaluated every --eval-every" in capsys.readouterr().err
+
+
 def test_planner_phi_steps_train_the_planner_without_env_samples(tmp_path):
     import csv
 

@@ -7,7 +7,8 @@
    scratch; ``--mode unaligned``: stop after the pre-training;
 3. align, alternating: the controller with PPO (torchrl ``ClipPPOLoss`` + ``GAE``) on goals from the
    frozen planner, then the planner with the chosen planner loss (``--loss stl|rs|rm``: eq. 4, eq. 5
-   or the reward machine) against the frozen controller;
+   or the reward machine) against the frozen controller; with ``--align-keep-best`` the pair of the
+   iteration with the highest SR on validation maps is kept (early stopping);
 4. evaluate success rate and time to reach on held-out maps; write the table and the plots.
 
 Every pre-training step block, PPO batch and alignment iteration ends with an atomic checkpoint
@@ -44,6 +45,8 @@ from dscrl.recipes.run_folder import RunFolder
 from dscrl.tasks import make_task
 
 PRETRAIN_SAVE_EVERY = 100  # planner pre-training steps between checkpoints
+VALIDATION_SEED = 30_000  # + the run's seed: the maps align_keep_best chooses on (held-out maps: 10,000 + seed)
+BEST_ALIGNED = "aligned_best.pt"  # align_keep_best's pair, with its iteration and validation SR
 
 
 def main(cfg: Config) -> dict:
@@ -115,6 +118,24 @@ def main(cfg: Config) -> dict:
     def held_out(**options):  # the pair as it is on the held-out maps, deployed as cfg says
         return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes, 10_000 + cfg.seed,
                                  pool=eval_pool, **options)
+
+    validation_pool = None
+
+    def validation_success_rate() -> float:  # the pair as it is on maps apart from the held-out ones
+        nonlocal validation_pool
+        if validation_pool is None:  # map i of a pool depends on (seed, i): seed 30,000 + s shares none with 10,000 + s
+            validation_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution,
+                                               seed=VALIDATION_SEED + cfg.seed, progress=False)
+        return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes,
+                                 VALIDATION_SEED + cfg.seed, pool=validation_pool, progress=False)[0].success_rate
+
+    def keep_if_best(iteration: int) -> None:  # early stopping: the best pair on the validation maps so far
+        score = validation_success_rate()
+        logger.log({"eval/validation_success_rate": score}, step=counters["frames"])
+        if score > counters.get("best_validation", -1.0):
+            run.save_weights({"planner": planner.state_dict(), "actor": actor.state_dict(), "critic": critic.state_dict(),
+                              "iteration": iteration, "validation_success_rate": score}, BEST_ALIGNED)
+            counters["best_validation"], counters["best_iteration"] = score, iteration
 
     def evaluate_pair(label: str) -> dict:  # held_out, with episode plots
         result, records, paths, _, _ = held_out(trajectories=cfg.plot_episodes)
@@ -264,9 +285,17 @@ def main(cfg: Config) -> dict:
             if cfg.eval_every and counters["iteration"] % cfg.eval_every == 0:
                 # before the checkpoint: a run resumed from it continues with the random states after this
                 logger.log({"eval/success_rate": held_out(progress=False)[0].success_rate}, step=counters["frames"])
+                if cfg.align_keep_best:
+                    keep_if_best(counters["iteration"])
             checkpoint(in_flight)
         collector.shutdown()
     if counters["stage"] == "align":
+        if cfg.align_keep_best and (run.path / BEST_ALIGNED).exists():
+            best = load_file(run.path / BEST_ALIGNED, BEST_ALIGNED)
+            for module, key in ((planner, "planner"), (actor, "actor"), (critic, "critic")):
+                module.load_state_dict(best[key])
+            print(f"keeping the pair of alignment iteration {best['iteration']} "
+                  f"(validation SR {best['validation_success_rate']:.3f}, the highest)")
         counters["stage"] = "evaluate_aligned"
         checkpoint()
     if counters["stage"] == "evaluate_aligned":

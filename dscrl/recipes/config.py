@@ -171,6 +171,9 @@ class Config:
                                     "(an estimator change, not the paper's)", choices=ESTIMATORS)
     align_projected_samples: bool = option(False, "alignment", "sampled plans are followed as deployment makes them "
                                            "(projected to the plan clearance)")
+    align_keep_best: bool = option(False, "alignment", "keep the pair of the alignment iteration with the highest SR "
+                                   "on validation maps (eval_maps of them, drawn apart from the held-out maps, every "
+                                   "eval_every iterations) instead of the last one: early stopping on a validation set")
     lr_align: float = option(1e-4, "alignment", "Adam step size of the planner during two-stage alignment", low=0.0)
     planner_phi_steps: int = option(0, "alignment", "after each planner phase, this many steps of the pre-training "
                                     "loss (phi's hinge + the obstacle hinge) on --planner-pretrain-batch random starts "
@@ -229,7 +232,7 @@ OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range":
                                "collector": "single", "num_workers": 1, "device": "cpu", "ray_address": "",
                                "doggo_gait": False, "planner_avoid_weight": 0.0, "planner_avoid_segments": 0,
                                "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0,
-                               "eval_every": 0, "planner_phi_steps": 0}
+                               "eval_every": 0, "planner_phi_steps": 0, "align_keep_best": False}
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
 DEPLOYMENT_OPTIONS = [name for name, f in FIELDS.items() if f.metadata["group"] == "deployment"]
@@ -289,6 +292,10 @@ def validate(cfg: Config) -> Config:
                           f"projection, which --plan-clearance {cfg.plan_clearance} (< 0) turns off")
     if cfg.mode != "unaligned" and cfg.iterations == 0 and not cfg.resume:
         raise ConfigError("--iterations 0 aligns nothing: use --mode unaligned to stop after pre-training")
+    if cfg.align_keep_best and (cfg.eval_every == 0 or cfg.mode == "unaligned"):
+        raise ConfigError("--align-keep-best picks among the pairs evaluated every --eval-every iterations of "
+                          f"alignment; it needs --eval-every > 0 and an alignment (got --eval-every {cfg.eval_every}, "
+                          f"--mode {cfg.mode})")
     if cfg.planner_ema >= 1.0:
         raise ConfigError(f"--planner-ema must be below 1 (1 would never move the average), got {cfg.planner_ema}")
     if cfg.doggo_gait and cfg.robot != "doggo":

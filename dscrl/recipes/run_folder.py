@@ -25,8 +25,8 @@ from dscrl.recipes.config import Config, ConfigError, config_yaml, resume_differ
 from dscrl.recipes.resume_state import collection_state, load_collection_state
 
 # What a run writes: a folder holding any of these holds a run.
-RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "planner_phi.pt", "control_random_goals.pt", "results.json",
-             "logs")
+RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "planner_phi.pt", "control_random_goals.pt", "aligned_best.pt",
+             "results.json", "logs")
 
 
 class RunLogger:
