@@ -374,6 +374,10 @@ def main(cfg: Config) -> dict:
     if cfg.hypotheses > 1:
         held, kept, every = hypothesis_satisfaction(planner, task, test_pool, embed["test"])
     worst_clearance = task.avoid_predicate(test_pool.sdf_at(torch.arange(len(test_pool.mask))))(plans).amin(-1)
+    obstacle_misses = worst_clearance[worst_clearance <= 0]
+    # the training maps with their own starts: a planner far better here than on the test maps overfits,
+    # one as good underfits (it needs capacity or optimisation, not more maps)
+    train_rho, _ = satisfaction(planner, task, train_pool, embed["train"])
     result = {"task": cfg.task, "preset": cfg.preset, "horizon": task.horizon, "hypotheses": cfg.hypotheses, "steps": step,
               "train_wall_s": round(train_wall, 1), "test_maps": cfg.test_maps,
               "test_satisfaction": (rho > 0).float().mean().item(), "test_median_robustness": rho.median().item(),
@@ -383,6 +387,10 @@ def main(cfg: Config) -> dict:
               # why a plan fails: a subgoal inside an obstacle's robot-radius band, or the regions' windows
               "test_fail_obstacle": (worst_clearance <= 0).float().mean().item(),
               "test_fail_regions_only": ((rho <= 0) & (worst_clearance > 0)).float().mean().item(),
+              # how deep those subgoals are (metres inside the band, quantiles 10/25/50/75/90%): near misses or crossings
+              "test_fail_obstacle_depth_m": (torch.quantile(-obstacle_misses, torch.tensor([0.1, 0.25, 0.5, 0.75, 0.9]))
+                                             .round(decimals=3).tolist() if len(obstacle_misses) else []),
+              "train_satisfaction": (train_rho > 0).float().mean().item(),
               # each hypothesis on its own, and how often each is the one kept
               **({"test_satisfaction_per_hypothesis": held.float().mean(0).tolist(),
                   "test_satisfaction_any_hypothesis": held.any(1).float().mean().item(),
