@@ -386,6 +386,19 @@ def test_align_keep_best_ends_with_the_pair_of_the_best_validation_iteration(tmp
     assert "--align-keep-best picks among the pairs evaluated every --eval-every" in capsys.readouterr().err
 
 
+def test_a_planner_with_more_refinement_passes_trains_saves_and_restarts_from_its_weights(tmp_path):
+    from dscrl.checkpoint import load_file
+    from dscrl.planner import PlanningPolicy
+
+    main(parse_config(TINY + ["--mode", "unaligned", "--planner-refine-passes", "2", "--out-dir", str(tmp_path / "a")]))
+    saved = load_file(tmp_path / "a" / "planner_phi.pt", "planner")
+    assert PlanningPolicy.architecture(saved)["refine_passes"] == 2
+    # a run started from those weights takes their passes, whatever its own option says
+    main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "1", "--planner-checkpoint",
+                              str(tmp_path / "a" / "planner_phi.pt"), "--out-dir", str(tmp_path / "b")]))
+    assert "planner_refine_passes: 2" in (tmp_path / "b" / "config.yaml").read_text()
+
+
 def test_planner_phi_steps_train_the_planner_without_env_samples(tmp_path):
     import csv
 

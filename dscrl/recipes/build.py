@@ -30,7 +30,8 @@ def make_planner(cfg: Config, task, architecture: dict | None = None) -> Plannin
                  if clearance is not None and cfg.plan_preferred_clearance > cfg.plan_clearance else None)
     decoder = {"num_layers": cfg.planner_layers, "max_queries": cfg.planner_max_queries, "d_model": cfg.planner_d_model,
                "dim_feedforward": cfg.planner_dim_feedforward, "hypotheses": cfg.planner_hypotheses,
-               "hypothesis_split": cfg.planner_hypothesis_split, **(architecture or {})}
+               "hypothesis_split": cfg.planner_hypothesis_split, "refine_passes": cfg.planner_refine_passes,
+               **(architecture or {})}
     if decoder["hypotheses"] > 1:
         decoder["hypothesis_score"] = exact_phi_score(task)
     return PlanningPolicy(horizon=task.horizon, delta_g=cfg.delta_g, encoder=MapEncoder.pretrained(),
@@ -63,7 +64,7 @@ def phi_trained_planner(cfg: Config) -> tuple[Config, dict | None, dict | None]:
     split = decoder["hypothesis_split"] if decoder["hypotheses"] > 1 else cfg.planner_hypothesis_split
     cfg = dataclasses.replace(cfg, planner_layers=decoder["num_layers"], planner_hypotheses=decoder["hypotheses"],
                               planner_d_model=decoder["d_model"], planner_dim_feedforward=decoder["dim_feedforward"],
-                              planner_hypothesis_split=split)
+                              planner_hypothesis_split=split, planner_refine_passes=decoder.get("refine_passes", 1))
     return cfg, weights, decoder
 
 

@@ -90,6 +90,9 @@ class Config:
     planner_max_queries: int = option(12, "planner", "learned step queries at most", low=1)
     planner_d_model: int = option(64, "planner", "decoder width (features)", low=8)
     planner_dim_feedforward: int = option(128, "planner", "decoder feed-forward width (features)", low=8)
+    planner_refine_passes: int = option(1, "planner", "passes of the decoder's refinement, each probing the map at "
+                                        "the plan the last one left (same weights; each pass costs about one more "
+                                        "decoder pass)", low=1)
     planner_hypotheses: int = option(1, "planner", "plans per start; > 1: the one with the highest exact phi is "
                                      "kept", low=1)
     planner_hypothesis_split: str = option("heads", "planner", "where the K plans part: at the decoder's last head "
@@ -232,7 +235,8 @@ OPTIONS_BEFORE_THEY_EXISTED = {"control_lookahead": False, "control_near_range":
                                "collector": "single", "num_workers": 1, "device": "cpu", "ray_address": "",
                                "doggo_gait": False, "planner_avoid_weight": 0.0, "planner_avoid_segments": 0,
                                "planner_lr_end": 0.0, "planner_temperature_end": 0.0, "planner_ema": 0.0,
-                               "eval_every": 0, "planner_phi_steps": 0, "align_keep_best": False}
+                               "eval_every": 0, "planner_phi_steps": 0, "align_keep_best": False,
+                               "planner_refine_passes": 1}
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
 DEPLOYMENT_OPTIONS = [name for name, f in FIELDS.items() if f.metadata["group"] == "deployment"]
