@@ -258,7 +258,8 @@ def test_a_one_layer_multi_hypothesis_planner_aligns_and_any_planner_checkpoint_
     assert report["iteration"] == 1 and report["results"]["aligned"]["episodes"] == 4
     saved = torch.load(run / "checkpoint.pt", weights_only=True)
     expected = {"d_model": 32, "dim_feedforward": 48, "num_layers": 1, "refine": True, "hypotheses": 2,
-                "hypothesis_split": "heads", "steps_per_query": 2}  # 8 steps from at most 4 queries
+                "hypothesis_split": "heads", "steps_per_query": 2,  # 8 steps from at most 4 queries
+                "refine_passes": 1, "refine_local": False}
     assert PlanningPolicy.architecture(saved["planner"]) == expected
     assert PlanningPolicy.architecture(torch.load(run / "planner_phi.pt", weights_only=True)) == expected
     # the run's own pairs ...
