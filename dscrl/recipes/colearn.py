@@ -36,7 +36,7 @@ from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
 from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
 from dscrl.plots import episode_panels, save_episodes
-from dscrl.recipes.build import (evaluate_held_out, load_planner, make_controller, make_env,  # noqa: F401
+from dscrl.recipes.build import (evaluate_held_out, held_out_pool, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
                                  reward_h_scale, set_threads)
 from dscrl.recipes.config import Config, config_from_checkpoint, parse_config, resolve_device, validate  # noqa: F401
@@ -119,23 +119,16 @@ def main(cfg: Config) -> dict:
         return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes, 10_000 + cfg.seed,
                                  pool=eval_pool, **options)
 
-    validation_pool = None
-
-    def validation_success_rate() -> float:  # the pair as it is on maps apart from the held-out ones
-        nonlocal validation_pool
-        if validation_pool is None:  # map i of a pool depends on (seed, i): seed 30,000 + s shares none with 10,000 + s
-            validation_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution,
-                                               seed=VALIDATION_SEED + cfg.seed, progress=False)
-        return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes,
-                                 VALIDATION_SEED + cfg.seed, pool=validation_pool, progress=False)[0].success_rate
-
     def keep_if_best(iteration: int) -> None:  # early stopping: the best pair on the validation maps so far
-        score = validation_success_rate()
+        # map i of a pool depends on (seed, i): seed 30,000 + s shares no map with the held-out 10,000 + s
+        seed = VALIDATION_SEED + cfg.seed
+        score = evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes, seed,
+                                  pool=held_out_pool(cfg, task, cfg.eval_maps, seed), progress=False)[0].success_rate
         logger.log({"eval/validation_success_rate": score}, step=counters["frames"])
         if score > counters.get("best_validation", -1.0):
             run.save_weights({"planner": planner.state_dict(), "actor": actor.state_dict(), "critic": critic.state_dict(),
                               "iteration": iteration, "validation_success_rate": score}, BEST_ALIGNED)
-            counters["best_validation"], counters["best_iteration"] = score, iteration
+            counters["best_validation"] = score
 
     def evaluate_pair(label: str) -> dict:  # held_out, with episode plots
         result, records, paths, _, _ = held_out(trajectories=cfg.plot_episodes)
