@@ -1,6 +1,6 @@
 # dscrl quickstart: a small TurtleBot3 Sequence pair trained end to end (two-stage: the planner on
-# phi, the controller on random goals, then alignment), evaluated on 100 held-out maps. Sized for
-# 8 minutes on a quiet 2-core machine: the planner's transformer is most of a pre-training step's
+# phi, the controller on random goals, then alignment), evaluated on 100 held-out maps. Sized to
+# finish within 8 minutes on a quiet 2-core machine: the planner's transformer is most of a pre-training step's
 # time, so its steps are few and small (the run's deployment projects its plans clear).
 run:
   mode: two-stage

@@ -367,7 +367,7 @@ COMMANDS = {
     "reproduce": (_reproduce, "run every step of a published table from its configs (resumable) and write it"),
     "publish": (_publish, "ship a finished run's pairs inside the package (quantised, checked)"),
     "export": (_export, "export a trained pair to ONNX (or torch.export) for a robot-side runtime"),
-    "quickstart": (_quickstart, "small TurtleBot3 train + evaluate run (about 8 minutes on 2 quiet CPU cores)"),
+    "quickstart": (_quickstart, "small TurtleBot3 train + evaluate run (about 5 minutes on 2 quiet CPU cores)"),
 }
 
 
