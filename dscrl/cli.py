@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from dscrl.memory import keep_freed_memory
+
 QUICKSTART_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml"
 
 
@@ -394,6 +396,7 @@ def main(argv=None):
             raise SystemExit(2)
         return 0
     command, _ = COMMANDS[argv[0]]
+    keep_freed_memory()  # torch's CPU tensors reuse freed memory instead of page-faulting (dscrl.memory)
     _one_line_errors(command, argv[1:], argv[0])
     return 0  # the console script exits with main()'s value
 

@@ -45,6 +45,7 @@ from dscrl.envs.doggo import DoggoEnv
 from dscrl.eval import run_episodes
 from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.memory import keep_freed_memory
 from dscrl.planner.gait import ResidualOverPrior, TrotGait, make_gait_modules
 from dscrl.tasks import TASK_PRESETS
 
@@ -355,6 +356,7 @@ def gait_table(model: dict, seconds: float = 3.0, random_robots: int = 64, rando
 def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(1)
+    keep_freed_memory()  # tensors reuse freed memory instead of page-faulting (dscrl.memory)
     if args.gait_table:
         model = {key: getattr(args, key) for key in MODEL_OPTIONS}
         table = gait_table(model)

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from dscrl.checkpoint import load_checkpoint, load_file, save_atomic  # noqa: E402
 from dscrl.maps import PRESETS, LayoutGenerator, MapPool, pixel_to_world  # noqa: E402
+from dscrl.memory import keep_freed_memory  # noqa: E402
 from dscrl.planner import BestOfNPlans, MapEncoder, PlanningPolicy, RefinedPlans, exact_phi_score, plan_score  # noqa: E402
 from dscrl.planner.phi_training import PhiPretraining, draw_hard_starts  # noqa: E402
 from dscrl.tasks import TASK_NAMES, make_task  # noqa: E402
@@ -246,6 +247,7 @@ def main(cfg: Config) -> dict:
     t_script = time.perf_counter()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    keep_freed_memory()  # tensors reuse freed memory instead of page-faulting (dscrl.memory)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     task = make_task(cfg.task, preset=cfg.preset, **({"horizon": cfg.horizon} if cfg.horizon else {}))
