@@ -68,26 +68,36 @@ def dscrl_steps(paths, names=("exact", "sound", "logsumexp", "agm", "dgmsr", "cu
     return steps
 
 
-def interleaved_rates(steps, rounds, batch, settle=0.0):
-    """Trajectories per second of each step: the best of ``rounds`` rounds, each round calling
+def interleaved_rates(steps, rounds, batch, settle=0.0, block=0.0):
+    """Trajectories per second of each step: the best of ``rounds`` rounds, each round timing
     every step once in turn (after one warm-up call each), so that a slow or fast phase of a
-    shared machine hits all of them alike. Each timed call starts ``settle`` seconds after the
-    previous one ends: the work a call leaves running in the background (JAX frees its buffers on
-    its own threads for about 0.2 s after a stljax step) then does not land in the next one's
-    time. Returns label -> (rate, output of the last call, rate by CPU time): the CPU time is
-    the process's (every thread's) during the call, which leaves out the time the scheduler gave
+    shared machine hits all of them alike. A timed sample is ``n`` back-to-back calls of one
+    step, ``n`` chosen from the warm-up so that a sample lasts about ``block`` seconds (``n = 1``
+    when ``block`` is 0): the throughput a training loop sees, which calls the step again and
+    again; a single call after a pause also pays for caches the pause let go cold, which weighs
+    most on the fastest steps. Each sample starts ``settle`` seconds after the previous one ends:
+    the work a step leaves running in the background (JAX frees its buffers on its own threads
+    for about 0.2 s after a stljax step) then lands in its own samples, not in the next step's.
+    Returns label -> (rate, output of the last call, rate by CPU time, n): the CPU time is the
+    process's (every thread's) during the sample, which leaves out the time the scheduler gave
     to other processes on a shared machine."""
-    outputs = {label: step() for label, step in steps.items()}
+    outputs, calls = {}, {}
+    for label, step in steps.items():
+        start = time.perf_counter()
+        outputs[label] = step()
+        calls[label] = max(1, math.ceil(block / max(time.perf_counter() - start, 1e-9))) if block > 0 else 1
     best = {label: math.inf for label in steps}
     best_cpu = {label: math.inf for label in steps}
     for _ in range(rounds):
         for label, step in steps.items():
             time.sleep(settle)
             start, start_cpu = time.perf_counter(), time.process_time()
-            outputs[label] = step()
-            best[label] = min(best[label], time.perf_counter() - start)
-            best_cpu[label] = min(best_cpu[label], time.process_time() - start_cpu)
-    return {label: (batch / best[label], outputs[label], batch / max(best_cpu[label], 1e-9)) for label in steps}
+            for _ in range(calls[label]):
+                outputs[label] = step()
+            best[label] = min(best[label], (time.perf_counter() - start) / calls[label])
+            best_cpu[label] = min(best_cpu[label], (time.process_time() - start_cpu) / calls[label])
+    return {label: (batch / best[label], outputs[label], batch / max(best_cpu[label], 1e-9), calls[label])
+            for label in steps}
 
 
 def stlcgpp_steps(paths):
@@ -230,7 +240,10 @@ def main():
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=8, help="interleaved timing rounds")
     parser.add_argument("--settle", type=float, default=0.5,
-                        help="seconds of pause before each timed call (see interleaved_rates)")
+                        help="seconds of pause before each timed sample (see interleaved_rates)")
+    parser.add_argument("--block", type=float, default=0.05,
+                        help="seconds of back-to-back calls per timed sample (0: one call after each pause; "
+                             "see interleaved_rates)")
     parser.add_argument("--rtamt-paths", type=int, default=64, help="paths rtamt evaluates (it is slow)")
     parser.add_argument("--threads", type=int, default=None, help="torch (and XLA) threads; default torch's")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (peers run on the CPU only)")
@@ -265,12 +278,13 @@ def main():
                 missing.append(label)
             else:
                 steps.update(peer)
+    sample = f"{args.block} s of back-to-back calls" if args.block > 0 else "one call"
     print(f"timing: best of {args.repeats} interleaved rounds (every implementation once per round, "
-          f"each call {args.settle} s after the previous one)")
-    rates = interleaved_rates(steps, args.repeats, args.batch, args.settle)
+          f"a sample = {sample}, {args.settle} s after the previous sample)")
+    rates = interleaved_rates(steps, args.repeats, args.batch, args.settle, args.block)
     ours = {label.split(" ", 1)[1]: value for label, value in rates.items() if label.startswith("dscrl ")}
-    for label, (rate, _, cpu_rate) in rates.items():
-        print(f"{label:<20} {rate:12.0f} trajectories/s   ({cpu_rate:10.0f} by CPU time)")
+    for label, (rate, _, cpu_rate, calls) in rates.items():
+        print(f"{label:<20} {rate:12.0f} trajectories/s   ({cpu_rate:10.0f} by CPU time; {calls} calls per sample)")
     for label in missing:
         print(f"{label} not installed: no ratio")
     exact = ours["exact"][1].cpu()

@@ -515,3 +515,23 @@ def test_explain_ends_at_a_predicate_or_constant_with_the_robustness_value(phi, 
     assert lines[0].startswith(f"robustness {rho:+.4f}")
     assert lines[-1].rstrip().endswith(("predicate", "constant")) or "max_depth" in lines[-1]
     assert f"= {rho:+.4f}" in lines[-1] or f"= {-rho:+.4f}" in lines[-1]  # through negations
+
+
+@pytest.mark.parametrize("name", ["logsumexp", "sound"])
+@pytest.mark.parametrize("op", ["max", "min"])
+def test_smooth_combine_of_a_few_traces_equals_the_stacked_reduction(name, op):
+    # combine() works on the traces elementwise instead of reducing their stack: same values
+    # and gradients, and the exact answer where an entry is infinite.
+    sem = Semantics(name, temperature=7.0)
+    g = torch.Generator().manual_seed(3)
+    traces = [torch.randn(16, 21, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(3)]
+    fused = sem.combine(traces, op)
+    stacked = sem.reduce(torch.stack(traces, -1), -1, op)
+    torch.testing.assert_close(fused, stacked, rtol=0, atol=1e-12)
+    for mine, theirs in zip(torch.autograd.grad(fused.sum(), traces), torch.autograd.grad(stacked.sum(), traces)):
+        torch.testing.assert_close(mine, theirs, rtol=0, atol=1e-12)
+    big = math.inf if op == "max" else -math.inf
+    left = torch.tensor([1.0, 2.0, -3.0])
+    right = torch.tensor([big, -big, 0.5])
+    out = sem.combine([left, right], op)
+    assert out[0] == big and out[1] == pytest.approx(2.0) and math.isfinite(out[2].item())

@@ -192,6 +192,9 @@ class Semantics:
             for trace in traces[1:]:
                 out = pick(out, trace)
             return out
+        fused = _combine_smooth(self, traces, op)
+        if fused is not None:
+            return fused
         return self.reduce(torch.stack(torch.broadcast_tensors(*traces), -1), -1, op)
 
     # ----- temporal windows.
@@ -344,6 +347,42 @@ def _until_by_gather(length, a, b, out_len) -> bool:
     width = max(b, a) + 1
     w = max(b, a) - min(a, horizon)
     return out_len * width <= length * (math.log2(w + 1) + 2)
+
+
+def _combine_smooth(sem, traces, op):
+    """:meth:`Semantics.combine` of a few finite traces under logsumexp or sound, as elementwise
+    operations on the traces themselves: the same values as ``reduce`` over their stack (up to
+    float rounding), without the stack, whose reduction over a last dim of 2-5 entries costs torch
+    several times the elementwise passes, forward and backward. ``None`` where a trace holds an
+    infinity or NaN (``reduce`` then gives the exact answer there)."""
+    sign = 1.0 if op == "max" else -1.0
+    scale = sign * sem.temperature
+    traces = torch.broadcast_tensors(*traces)
+    if traces[0].numel() == 0:
+        return None
+    z = [trace * scale for trace in traces]
+    with torch.no_grad():  # the shift of a logsumexp: its value does not change the result or gradient
+        top = z[0].detach()
+        for zi in z[1:]:
+            top = torch.maximum(top, zi.detach())
+        extreme = top.abs().amax()
+        if sem.name == "sound" and op == "max":  # its mean multiplies every entry: all must be finite
+            low = z[0].detach()
+            for zi in z[1:]:
+                low = torch.minimum(low, zi.detach())
+            extreme = torch.maximum(extreme, low.abs().amax())
+        if not math.isfinite(extreme.item()):  # an infinity or a NaN (amax propagates NaN)
+            return None
+    weights = [torch.exp(zi - top) for zi in z]
+    total = weights[0]
+    for w in weights[1:]:
+        total = total + w
+    if sem.name == "sound" and op == "max":  # softmax-weighted mean, a convex combination (<= max)
+        mean = weights[0] * traces[0]
+        for w, trace in zip(weights[1:], traces[1:]):
+            mean = mean + w * trace
+        return mean / total
+    return (torch.log(total) + top) / scale
 
 
 def _has_infinity(x: torch.Tensor) -> bool:
