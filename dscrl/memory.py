@@ -5,10 +5,10 @@ own on the CPU. glibc serves a block above its mmap threshold (128 KiB at the st
 ``mmap`` and gives it back to the kernel when freed, and it trims the top of its heap whenever
 more than its trim threshold lies free there; either way the next tensor of that size touches new
 pages, and each first touch is a page fault. This project's batched work is many calls over
-tensors of 0.1-10 MB (``[1024, 101]`` float32 is 400 KB): measured on the STL benchmark's exact
-step (``benchmarks/bench_stl.py``, Loop spec, B = 1,024, one thread), glibc's defaults cost 630-1,330
-minor page faults and 2-4 ms of system time per step of 5-9 ms of user time; with the settings below,
-none. :func:`keep_freed_memory` raises both thresholds (``mallopt``), so freed blocks stay in the
+tensors of 0.1-10 MB (``[1024, 101]`` float32 is 400 KB): counted on the STL benchmark's exact
+step (Loop spec, B = 1,024, one thread; ``tests/test_memory.py``), glibc's defaults cost 160-1,330
+minor page faults per step (up to 2-4 ms of system time on a busy machine); with the settings below,
+under 50. :func:`keep_freed_memory` raises both thresholds (``mallopt``), so freed blocks stay in the
 process and are reused. The cost is memory: the process keeps up to ``trim_threshold`` of freed
 heap instead of returning it, so its resident size stays near its peak.
 
