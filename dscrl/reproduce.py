@@ -70,10 +70,12 @@ COLUMNS = {"unaligned": "SR without alignment", "aligned": "SR with alignment"}
 
 
 
-def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 1000, seed: int = 10_000) -> list[dict]:
+def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 1000, seed: int = 10_000,
+                 controller_seeds: int = 1) -> list[dict]:
     """Table I's steps for ``robot``: the random-goal controller (``configs/table1/<robot>/controller.yaml``),
     one training run per task from it (``configs/table1/<robot>/<task>.yaml``), then evaluations of
-    both pairs under both deployments."""
+    both pairs under both deployments. With ``controller_seeds`` > 1 (TurtleBot3) the controller is
+    trained with seeds 0..N-1 and the tasks start from the one :func:`select_controller` keeps."""
     controller = out / "controller"
     if robot == "doggo":  # the gait controller's own PPO script (docs/doggo_controller.md)
         steps = [{"name": "train the random-goal controller", "kind": "script", "run": controller,
@@ -83,11 +85,16 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
                                 "--no-progress", "--json-out", str(controller / "results.json")]}]
         control = controller / "controller.pt"
     else:
-        steps = [{"name": "train the random-goal controller", "kind": "train", "run": controller,
-                  "done": controller / "results.json",
-                  "argv": ["--config", str(CONFIGS / "table1" / robot / "controller.yaml"), "--out-dir", str(controller),
-                           *overrides]}]
+        runs = [controller] + [out / f"controller_seed{k}" for k in range(1, controller_seeds)]
+        steps = [{"name": "train the random-goal controller" + (f" (seed {k})" if controller_seeds > 1 else ""),
+                  "kind": "train", "run": run, "done": run / "results.json",
+                  "argv": ["--config", str(CONFIGS / "table1" / robot / "controller.yaml"), "--out-dir", str(run),
+                           *(["--seed", str(k)] if k else []), *overrides]} for k, run in enumerate(runs)]
         control = controller / "control_random_goals.pt"
+        if controller_seeds > 1:
+            control = out / SELECTED_CONTROLLER
+            steps.append({"name": "keep the controller that follows random goals best", "kind": "select",
+                          "runs": runs, "done": control.with_suffix(".json"), "out": control})
     for task in tasks:
         config = CONFIGS / "table1" / robot / f"{task}.yaml"
         if not config.exists():
@@ -181,6 +188,46 @@ def _script_main(path: Path):
     return module.main
 
 
+SELECTED_CONTROLLER = "controller_selected.pt"
+FOLLOW_RATE_LOG = Path("logs") / "scalars" / "pretrain" / "control_follow_rate.csv"
+
+
+def follow_rate_score(run: Path, last: int = 20) -> float:
+    """How well a random-goal controller run follows its subgoals at the end of training: the mean of
+    the last ``last`` batches' logged follow rate (``logs/scalars/pretrain/control_follow_rate.csv``,
+    the share of episodes that reach every subgoal). Uses the controller's own training episodes,
+    nothing of the tasks' held-out maps."""
+    path = Path(run) / FOLLOW_RATE_LOG
+    if not path.exists():
+        raise FileNotFoundError(f"{run} has no follow-rate log ({FOLLOW_RATE_LOG}): not a finished controller run")
+    values = []
+    for line in path.read_text().splitlines():
+        try:
+            values.append(float(line.split(",")[-1]))
+        except ValueError:  # a header line
+            continue
+    if not values:
+        raise ValueError(f"{path} is empty")
+    tail = values[-last:]
+    return sum(tail) / len(tail)
+
+
+def select_controller(runs, out: Path) -> dict:
+    """Copies the ``control_random_goals.pt`` of the run in ``runs`` with the highest
+    :func:`follow_rate_score` to ``out`` (atomically) and writes ``out`` with suffix ``.json``:
+    every run's score and the one kept. One training run of the controller differs from another of
+    the same config by up to 44 points of task SR (``docs/results.md``), and its follow rate on random
+    goals ranks them as their task SR does."""
+    from dscrl.pretrained import save_bytes_atomic
+
+    scores = {str(run): follow_rate_score(run) for run in runs}
+    chosen = max(scores, key=scores.get)
+    save_bytes_atomic(Path(out), (Path(chosen) / "control_random_goals.pt").read_bytes())
+    record = {"scores": scores, "chosen": chosen, "score": "mean follow rate, last 20 training batches"}
+    save_bytes_atomic(Path(out).with_suffix(".json"), (json.dumps(record, indent=1) + "\n").encode())
+    return record
+
+
 def run_steps(steps: list[dict]) -> None:
     """Runs the steps not yet done, in order; a train step with a checkpoint resumes."""
     from dscrl.cli import _eval, _train
@@ -193,6 +240,9 @@ def run_steps(steps: list[dict]) -> None:
         resume = ["--resume"] if "run" in step and (Path(step["run"]) / "checkpoint.pt").exists() else []
         if step["kind"] == "train":
             _train(step["argv"] + resume)
+        elif step["kind"] == "select":
+            chosen = select_controller(step["runs"], step["out"])
+            print(f"kept the controller of {chosen['chosen']} (follow rate {chosen['scores'][chosen['chosen']]:.3f})")
         elif step["kind"] == "script":  # train, then evaluate into the step's "done" file
             main = _script_main(step["script"])
             main(step["argv"] + resume)
@@ -483,7 +533,9 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
     ``planner_phi.pt``, the random-goal controller's ``control_random_goals.pt``) aligned by
     ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``, then the aligned
     pair on ``episodes`` held-out maps (``seed``) under ``deployment``, as Table I evaluates it."""
-    control = table1_dir / "controller" / "control_random_goals.pt"
+    control = table1_dir / SELECTED_CONTROLLER  # Table I's tasks started from it where it chose one
+    if not control.exists():
+        control = table1_dir / "controller" / "control_random_goals.pt"
     steps = []
     for task in tasks:
         planner = table1_dir / task / "planner_phi.pt"
@@ -618,6 +670,10 @@ def reproduce_main(argv=None):
     parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
                         help="tasks (rows; default: all five for table1, cover and loop for table3 and fig4)")
     parser.add_argument("--seeds", type=int, default=5, help="table3, fig4: seeds per task and loss (0..N-1)")
+    parser.add_argument("--controller-seeds", type=int, default=1,
+                        help="table1, TurtleBot3: train the random-goal controller with seeds 0..N-1 and start "
+                        "every task from the one with the highest follow rate on its own random goals (last 20 "
+                        "training batches; no held-out map is used). 1: one controller, seed 0")
     parser.add_argument("--losses", nargs="+", choices=ROWS, default=None,
                         help="table3, fig4: the planner losses (columns) to run: stl (eq. 4), rs (eq. 5), rm (the "
                         "reward machine), stl_phi (eq. 4 with sample-free phi steps, an addition); default: the "
@@ -647,6 +703,11 @@ def reproduce_main(argv=None):
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.controller_seeds < 1:
+        parser.error(f"--controller-seeds must be >= 1, got {args.controller_seeds}")
+    if args.controller_seeds > 1 and (args.table != "table1" or args.robot != "turtlebot3"):
+        parser.error("--controller-seeds is for table1 --robot turtlebot3 (the Doggo's controller script has no "
+                     "selection)")
     if not args.max_samples > 0:
         parser.error(f"--max-samples must be > 0, got {args.max_samples}")
     if args.chunk_iterations < 0:
@@ -656,7 +717,8 @@ def reproduce_main(argv=None):
     table1_dir = Path(args.table1_dir or f"runs/table1/{args.robot}")
     table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
     if args.table == "table1":
-        steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed)
+        steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed,
+                             args.controller_seeds)
         if not args.report_only:
             run_steps(steps)
         rows = table1_rows(steps, git_commit())

@@ -147,3 +147,37 @@ def test_a_table_built_task_by_task_keeps_the_rows_of_the_tasks_not_run(tmp_path
     assert rows == [row("sequence", 0.7)] and written == [row("sequence", 0.7), row("loop", 0.5)]
     markdown = (tmp_path / "table1_turtlebot3.md").read_text()
     assert markdown.index("| sequence |") < markdown.index("| loop |")
+
+
+def test_controller_seeds_train_each_seed_and_keep_the_best_follower(tmp_path):
+    steps = reproduce.table1_steps("turtlebot3", ["loop"], tmp_path, episodes=3, controller_seeds=3)
+    controllers = [s for s in steps if s["name"].startswith("train the random-goal controller")]
+    assert [s["run"].name for s in controllers] == ["controller", "controller_seed1", "controller_seed2"]
+    assert "--seed" not in controllers[0]["argv"] and controllers[2]["argv"][-2:] == ["--seed", "2"]
+    select = steps[3]
+    assert select["kind"] == "select" and select["runs"] == [s["run"] for s in controllers]
+    task = next(s for s in steps if s["name"] == "train loop")
+    assert task["argv"][task["argv"].index("--control-checkpoint") + 1] == str(tmp_path / "controller_selected.pt")
+    # one controller: the tasks start from it, as before
+    single = reproduce.table1_steps("turtlebot3", ["loop"], tmp_path, episodes=3)
+    assert [s["kind"] for s in single].count("select") == 0
+    assert str(tmp_path / "controller" / "control_random_goals.pt") in single[1]["argv"]
+
+    for run, rates in zip(select["runs"], ([0.9] * 30 + [0.5] * 20, [0.1] * 30 + [0.7] * 20, [0.6] * 50)):
+        log = run / reproduce.FOLLOW_RATE_LOG
+        log.parent.mkdir(parents=True)
+        log.write_text("".join(f"{16384 * (i + 1)},{r}\n" for i, r in enumerate(rates)))
+        (run / "control_random_goals.pt").write_bytes(run.name.encode())
+    record = reproduce.select_controller(select["runs"], select["out"])
+    assert record["chosen"] == str(select["runs"][1])  # the last 20 batches decide: 0.7 > 0.6 > 0.5
+    assert select["out"].read_bytes() == b"controller_seed1"
+    assert json.loads(select["done"].read_text())["scores"][str(select["runs"][0])] == pytest.approx(0.5)
+    with pytest.raises(FileNotFoundError, match="follow-rate log"):
+        reproduce.follow_rate_score(tmp_path / "nowhere")
+
+
+def test_controller_seeds_are_refused_where_there_is_no_selection():
+    with pytest.raises(SystemExit):
+        reproduce.reproduce_main(["table1", "--robot", "doggo", "--controller-seeds", "2", "--report-only"])
+    with pytest.raises(SystemExit):
+        reproduce.reproduce_main(["table1", "--controller-seeds", "0", "--report-only"])
