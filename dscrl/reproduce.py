@@ -90,9 +90,8 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
                   "kind": "train", "run": run, "done": run / "results.json",
                   "argv": ["--config", str(CONFIGS / "table1" / robot / "controller.yaml"), "--out-dir", str(run),
                            *(["--seed", str(k)] if k else []), *overrides]} for k, run in enumerate(runs)]
-        control = controller / "control_random_goals.pt"
+        control = out / SELECTED_CONTROLLER if controller_seeds > 1 else controller / "control_random_goals.pt"
         if controller_seeds > 1:
-            control = out / SELECTED_CONTROLLER
             steps.append({"name": "keep the controller that follows random goals best", "kind": "select",
                           "runs": runs, "done": control.with_suffix(".json"), "out": control})
     for task in tasks:
@@ -189,7 +188,8 @@ def _script_main(path: Path):
 
 
 SELECTED_CONTROLLER = "controller_selected.pt"
-FOLLOW_RATE_LOG = Path("logs") / "scalars" / "pretrain" / "control_follow_rate.csv"
+FOLLOW_RATE = "pretrain/control_follow_rate"  # the scalar the recipe logs in the controller's pre-training
+FOLLOW_RATE_LOG = Path("logs") / "scalars" / f"{FOLLOW_RATE}.csv"
 
 
 def follow_rate_score(run: Path, last: int = 20) -> float:
@@ -197,33 +197,29 @@ def follow_rate_score(run: Path, last: int = 20) -> float:
     the last ``last`` batches' logged follow rate (``logs/scalars/pretrain/control_follow_rate.csv``,
     the share of episodes that reach every subgoal). Uses the controller's own training episodes,
     nothing of the tasks' held-out maps."""
+    from dscrl.plots import read_scalar
+
     path = Path(run) / FOLLOW_RATE_LOG
     if not path.exists():
         raise FileNotFoundError(f"{run} has no follow-rate log ({FOLLOW_RATE_LOG}): not a finished controller run")
-    values = []
-    for line in path.read_text().splitlines():
-        try:
-            values.append(float(line.split(",")[-1]))
-        except ValueError:  # a header line
-            continue
-    if not values:
+    _, values = read_scalar(Path(run) / "logs", FOLLOW_RATE)
+    if not len(values):
         raise ValueError(f"{path} is empty")
-    tail = values[-last:]
-    return sum(tail) / len(tail)
+    return float(values[-last:].mean())
 
 
-def select_controller(runs, out: Path) -> dict:
+def select_controller(runs, out: Path, last: int = 20) -> dict:
     """Copies the ``control_random_goals.pt`` of the run in ``runs`` with the highest
-    :func:`follow_rate_score` to ``out`` (atomically) and writes ``out`` with suffix ``.json``:
+    :func:`follow_rate_score` (over its last ``last`` batches) to ``out`` (atomically) and writes ``out`` with suffix ``.json``:
     every run's score and the one kept. One training run of the controller differs from another of
     the same config by up to 44 points of task SR (``docs/results.md``), and its follow rate on random
     goals ranks them as their task SR does."""
     from dscrl.pretrained import save_bytes_atomic
 
-    scores = {str(run): follow_rate_score(run) for run in runs}
+    scores = {str(run): follow_rate_score(run, last) for run in runs}
     chosen = max(scores, key=scores.get)
     save_bytes_atomic(Path(out), (Path(chosen) / "control_random_goals.pt").read_bytes())
-    record = {"scores": scores, "chosen": chosen, "score": "mean follow rate, last 20 training batches"}
+    record = {"scores": scores, "chosen": chosen, "score": f"mean follow rate, last {last} training batches"}
     save_bytes_atomic(Path(out).with_suffix(".json"), (json.dumps(record, indent=1) + "\n").encode())
     return record
 
