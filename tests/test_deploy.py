@@ -217,8 +217,12 @@ def _first_clear_level(planner, x0, loc, field, lo, hi):
 
 def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
     """The clearance projection (the widest level, then the narrower ones and the fallback as one
-    batch; segment points, early exits) as the exported modules run it: the planner's plans, bit
-    for bit, whichever level decides."""
+    batch; segment points, early exits) as the exported modules run it: the planner's plans,
+    whichever level decides. To float rounding, not bit for bit: torch's vectorised tanh/atanh
+    round a tensor's tail elements on a scalar path, and how many elements that tail holds
+    depends on the CPU (its vector width, the kernels torch picks for it) and on the batch (the
+    batched levels against the planner's one level at a time): bit for bit on some hosts, up to
+    2e-6 m apart on others (an AVX-512 AMD EPYC)."""
     run = _projected_run(tmp_path / "run")
     cfg, task, _, planner, _ = load_pair(run)
     module = DeterministicPlanner(planner)
@@ -238,7 +242,7 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
                 got = module(*args)
                 lo, hi = args[2][:, :2], args[2][:, 2:]
                 decided_by.add(_first_clear_level(planner, x0, loc, _field_and_slope(args[1], 1, lo, hi), lo, hi))
-            assert torch.equal(got, expected)
+            torch.testing.assert_close(got, expected, rtol=0.0, atol=1e-5)
             projected += int((expected - unprojected).abs().max() > 1e-6)
     assert projected >= 6  # the projection moved plans, so the comparison covers it
     # the widest level, a narrower one and the fallback each decided some plan

@@ -385,8 +385,8 @@ class DeterministicPlanner(nn.Module):
     """A :class:`~dscrl.planner.PlanningPolicy`'s deterministic plan on tensors only (one map):
     ``(mask [B, H, W], sdf [B, H, W], extent [B, 4], x0 [B, 2]) -> plan [B, T+1, 2]`` (eq. 6), with
     the deployed plan's clearance projection: :class:`PlannerMap` then :class:`PlannerFromMap`,
-    the two graphs ``dscrl export`` writes. The same plans as the planner (tested with
-    ``torch.equal``), as graphs whose loops stop where the planner's do."""
+    the two graphs ``dscrl export`` writes. The same plans as the planner to float rounding (tested
+    to 1e-5 m; bit for bit on some CPUs), as graphs whose loops stop where the planner's do."""
 
     def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
         super().__init__()
