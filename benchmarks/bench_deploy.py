@@ -19,7 +19,7 @@ between the onnxruntime and torch plans. Without ``--run`` it builds a run folde
 sizes (``--resolution``, ``--horizon``; the default projection) with fresh weights: the cost does
 not depend on the weights' values, but a projection that converges sooner is cheaper.
 
-    python benchmarks/bench_deploy.py [--run RUN_OR_CHECKPOINT | --resolution 64 --horizon 8]
+    python benchmarks/bench_deploy.py [--run RUN_CHECKPOINT_OR_PAIR | --resolution 64 --horizon 8]
                                       [--deployment default|paper] [--export-dir DIR] [--repeats 50]
 """
 
@@ -73,7 +73,7 @@ def default_run(folder: Path, resolution: int, horizon: int, paper: bool = False
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", default=None, help="run folder or checkpoint (default: fresh weights of the sizes below)")
+    parser.add_argument("--run", default=None, help="run folder, checkpoint or shipped pair (turtlebot3/loop) (default: fresh weights of the sizes below)")
     parser.add_argument("--resolution", type=int, default=224, help="map side of the fresh run (default: the recipe's)")
     parser.add_argument("--horizon", type=int, default=0, help="plan steps T of the fresh run (0: the task's)")
     parser.add_argument("--deployment", choices=("default", "paper"), default="default",

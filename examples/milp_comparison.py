@@ -105,10 +105,10 @@ def inside_square(center, radius: float):
             & LinearPredicate([0, 1], cy - half) & LinearPredicate([0, -1], -cy - half))
 
 
-def loop_formula(task, layout):
+def loop_formula(task, layout, margin: float = 0.0):
     """The stlpy formula of ``task`` (Loop, M loops) on ``layout``: the windows of the task's own
-    template and ``G[1, T]`` outside every obstacle grown by the robot radius (the start, y_0, is
-    the robot's, free by construction)."""
+    template and ``G[1, T]`` outside every obstacle grown by the robot radius plus ``margin``
+    metres (the start, y_0, is the robot's, free by construction)."""
     T = task.horizon
     window = T // (len(task.ordered_regions) // len(task.regions) - 1)  # T // M
     visits = None
@@ -118,7 +118,7 @@ def loop_formula(task, layout):
     spec = visits.always(0, T - window)
     for obstacle in layout.obstacles:
         outside = None
-        for normal, offset in obstacle_sides(obstacle, task.robot_radius):
+        for normal, offset in obstacle_sides(obstacle, task.robot_radius + margin):
             side = LinearPredicate(normal, offset)
             outside = side if outside is None else outside | side
         spec = spec & outside.always(1, T)
@@ -221,10 +221,12 @@ class HighsMICP:
         return path, float(values[self.rho]), status
 
 
-def solve_loop(task, layout, x0, delta_g: float, time_limit: float, threads: int, robustness: bool = True) -> dict:
-    """One MILP of ``task`` on ``layout`` from ``x0``: the path (None if none was found), its rho,
-    HiGHS's status, the number of binaries and the build and solve times."""
-    milp = HighsMICP(loop_formula(task, layout), x0, task.horizon, layout.extent, task.robot_radius, delta_g,
+def solve_loop(task, layout, x0, delta_g: float, time_limit: float, threads: int, robustness: bool = True,
+               margin: float = 0.0) -> dict:
+    """One MILP of ``task`` on ``layout`` from ``x0`` (obstacles grown by the robot radius plus
+    ``margin``): the path (None if none was found), its rho, HiGHS's status, the number of binaries
+    and the build and solve times."""
+    milp = HighsMICP(loop_formula(task, layout, margin), x0, task.horizon, layout.extent, task.robot_radius, delta_g,
                      robustness=robustness, time_limit=time_limit, threads=threads)
     path, rho, status = milp.solve()
     return {"path": path, "rho": rho, "status": status, "binaries": milp.binaries, "build_s": milp.build_s,
@@ -237,9 +239,9 @@ class MILPPlans:
     found in ``pool`` by its mask, and the path solved from the robot's start (a path not found
     stays at the start, and fails phi). ``solved`` keeps every solve's :func:`solve_loop` result."""
 
-    def __init__(self, task, pool: MapPool, delta_g: float, time_limit: float, threads: int):
+    def __init__(self, task, pool: MapPool, delta_g: float, time_limit: float, threads: int, margin: float = 0.0):
         self.task, self.pool, self.horizon = task, pool, task.horizon
-        self.delta_g, self.time_limit, self.threads = delta_g, time_limit, threads
+        self.delta_g, self.time_limit, self.threads, self.margin = delta_g, time_limit, threads, margin
         self.solved: list[dict] = []
         self.score = plan_score(task)
 
@@ -250,7 +252,7 @@ class MILPPlans:
         for mask, start in zip(masks, x0):
             index = int((pool_masks == mask).flatten(1).all(1).nonzero()[0])
             result = solve_loop(self.task, self.pool.layouts[index], start.tolist(), self.delta_g, self.time_limit,
-                                self.threads)
+                                self.threads, margin=self.margin)
             path = result["path"] if result["path"] is not None else np.repeat(start[None].numpy(), self.horizon + 1, 0)
             plans.append(torch.as_tensor(path, dtype=torch.float32))
             if result["path"] is not None:
@@ -299,10 +301,12 @@ def _outcomes(records) -> dict:
             "collided": int(collided.sum()), "stalled": int((~followed & ~collided).sum())}
 
 
-def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit: float, threads: int) -> dict:
-    """SR over ``maps`` held-out episodes of the run's pair (the paper's deployment: the plan as the
-    planner gives it) and of the MILP's paths at ``horizon`` tracked by the run's controller, on the
-    same maps and starts."""
+def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: float, threads: int,
+          margin: float = 0.0) -> dict:
+    """SR over ``maps`` held-out episodes of the aligned pair of ``run`` (a run folder, or a shipped
+    pair ``robot/loop``), under the paper's deployment (the plan as the planner gives it), and of the
+    MILP's paths at ``horizon`` (obstacles grown by ``margin`` more) tracked by the pair's
+    controller, on the same maps and starts."""
     import dataclasses
 
     from dscrl.checkpoint import load_checkpoint
@@ -311,12 +315,22 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
     from dscrl.recipes.build import held_out_pair, run_weights
     from dscrl.recipes.config import config_from_checkpoint
 
-    state = load_checkpoint(run / "checkpoint.pt")
-    cfg = config_from_checkpoint(state)
+    if Path(run).is_dir():
+        state = load_checkpoint(Path(run) / "checkpoint.pt")
+        cfg = config_from_checkpoint(state)
+        weights = run_weights(Path(run), cfg, state)  # the aligned pair
+    else:
+        from dscrl.pretrained import available, load_pair
+
+        if run not in available():
+            raise SystemExit(f"milp_comparison: --run {run} is neither a run folder nor a shipped pair "
+                             f"({', '.join(available())})")
+        pair = load_pair(run)
+        cfg = config_from_checkpoint({"config": pair.config})
+        weights = pair.state_dicts("aligned")
     if cfg.task != "loop":
         raise SystemExit(f"milp_comparison: --run {run} trained task {cfg.task!r}; the comparison is on loop")
     cfg = dataclasses.replace(cfg, **deployment_for("paper", cfg.robot))
-    weights = run_weights(run, cfg, state)  # the aligned pair
     task, env, planner, actor = held_out_pair(cfg, *weights, maps, seed)
     records, _ = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
                               plan_score(task), seed=seed)
@@ -324,11 +338,12 @@ def track(run: Path, maps: int, seed: int, horizon: int, loops: int, time_limit:
             "outcomes": _outcomes(records)}
     milp_task = make_task("loop", cfg.robot, horizon=horizon, M=loops)
     _, env, _, actor = held_out_pair(cfg, *weights, maps, seed)  # the same maps and starts again
-    milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads)
+    milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads, margin)
     records, _ = run_episodes(env, milp, actor, cfg.subgoal_budget, plan_score(milp_task), seed=seed)
     milp_sr = _sr(records)
     return {"planner": ours, "milp": {"sr": milp_sr, "successes": int(round(milp_sr * maps)),
-                                      "horizon": horizon, "solves": _summary(milp.solved),
+                                      "horizon": horizon, "obstacle_margin_m": margin,
+                                      "solves": _summary(milp.solved),
                                       "outcomes": _outcomes(records)}}
 
 
@@ -345,7 +360,8 @@ def _summary(solved: list[dict]) -> dict:
             "phi_satisfied": sum(s.get("phi", -1.0) > 0 for s in found)}
 
 
-def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_limit: float, threads: int) -> dict:
+def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_limit: float, threads: int,
+          margin: float = 0.0) -> dict:
     """The MILP on ``maps`` held-out maps from each map's start at ``horizon``: solve times, and
     the exact phi of each path found (on the map's signed distance field)."""
     task = make_task("loop", "turtlebot3", horizon=horizon, M=loops)
@@ -354,7 +370,7 @@ def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_l
     score = plan_score(task)
     solved = []
     for i, layout in enumerate(pool.layouts):
-        result = solve_loop(task, layout, layout.start, delta_g, time_limit, threads)
+        result = solve_loop(task, layout, layout.start, delta_g, time_limit, threads, margin=margin)
         if result["path"] is not None:
             plan = torch.as_tensor(result["path"], dtype=torch.float32)[None]
             result["phi"] = float(score(plan, pool.sdf[i:i + 1], pool.extent[i:i + 1].float()))
@@ -367,8 +383,9 @@ def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_l
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", default=None, help="a trained Loop run folder: its controller tracks the MILP paths "
-                        "and its planner is compared (without one: solve times and phi of the MILP paths only)")
+    parser.add_argument("--run", default=None, help="a trained Loop run folder or a shipped pair (turtlebot3/loop): "
+                        "its aligned controller tracks the MILP paths and its planner is compared (without one: "
+                        "solve times and phi of the MILP paths only)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 40, 60, 80, 100],
                         help="horizons T of the solve-time sweep")
     parser.add_argument("--sweep-maps", type=int, default=5, help="maps per horizon of the sweep")
@@ -379,6 +396,9 @@ def main(argv=None):
     parser.add_argument("--delta-g", type=float, default=0.2, help="largest step per coordinate (metres)")
     parser.add_argument("--time-limit", type=float, default=60.0, help="HiGHS time limit per MILP (seconds)")
     parser.add_argument("--highs-threads", type=int, default=1, help="HiGHS threads")
+    parser.add_argument("--obstacle-margin", type=float, default=0.0,
+                        help="metres the MILP grows every obstacle by beyond the robot radius: room for the "
+                             "controller's tracking error (0: the robot radius alone)")
     parser.add_argument("--out", default="outputs/milp_comparison.json", help="the figures as JSON")
     args = parser.parse_args(argv)
     for name in ("sweep_maps", "maps", "highs_threads"):
@@ -386,12 +406,15 @@ def main(argv=None):
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if min(args.horizons + [args.horizon]) < 3 or args.time_limit <= 0:
         parser.error("horizons must be >= 3 and --time-limit > 0")
+    if not 0.0 <= args.obstacle_margin < 0.5:
+        parser.error(f"--obstacle-margin must be in [0, 0.5) metres, got {args.obstacle_margin}")
     torch.set_num_threads(1)
     print(f"threads: torch 1, HiGHS {args.highs_threads}; HiGHS {highspy.Highs().version()}; time limit "
-          f"{args.time_limit:g} s per MILP")
+          f"{args.time_limit:g} s per MILP; obstacles grown by the robot radius + {args.obstacle_margin:g} m")
     report = {"threads": {"torch": 1, "highs": args.highs_threads}, "time_limit_s": args.time_limit,
+              "obstacle_margin_m": args.obstacle_margin,
               "sweep": [sweep(T, args.sweep_maps, args.seed, args.loops, args.delta_g, args.time_limit,
-                              args.highs_threads) for T in args.horizons]}
+                              args.highs_threads, args.obstacle_margin) for T in args.horizons]}
     print("\n| T | binaries | MILP solve median (s) | max (s) | optimal | timeouts | paths with phi > 0 | "
           "planner latency (s) | ratio |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -401,8 +424,8 @@ def main(argv=None):
               f"{s['optimal']}/{s['maps']} | {s['timeouts']} | {s['phi_satisfied']}/{s['maps']} | "
               f"{s['planner_latency_s']:.4f} | {ratio:.0f}x |")
     if args.run:
-        report["tracking"] = track(Path(args.run), args.maps, args.seed, args.horizon, args.loops, args.time_limit,
-                                   args.highs_threads)
+        report["tracking"] = track(args.run, args.maps, args.seed, args.horizon, args.loops, args.time_limit,
+                                   args.highs_threads, args.obstacle_margin)
         t = report["tracking"]
         print(f"\nLoop, {args.maps} held-out maps (seed {args.seed}): MILP paths (T = {args.horizon}) tracked by the "
               f"run's controller: {t['milp']['successes']}/{args.maps} succeed (SR {100 * t['milp']['sr']:.1f}%); "

@@ -47,3 +47,40 @@ def test_milp_paths_tracked_by_a_trained_loop_runs_controller(tmp_path):
         outcomes = tracking[name]["outcomes"]
         assert outcomes["completed"] + outcomes["collided"] + outcomes["stalled"] == 2
         assert outcomes["completed"] >= round(tracking[name]["sr"] * 2)
+
+
+def _script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("milp_comparison", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_an_obstacle_margin_keeps_the_milp_path_that_much_further_from_every_obstacle():
+    import torch
+
+    from dscrl.maps import LayoutGenerator, MapPool
+    from dscrl.planner.policy import _sample_at
+    from dscrl.tasks import make_task
+
+    milp = _script()
+    task = make_task("loop", "turtlebot3", horizon=20, M=2)
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3", keep_free=task.keep_free), 1, seed=10_000,
+                            progress=False)
+    layout, margin = pool.layouts[0], 0.05
+    clearance = {}
+    for m in (0.0, margin):
+        result = milp.solve_loop(task, layout, layout.start, 0.2, 60.0, 1, margin=m)
+        assert result["path"] is not None
+        path = torch.as_tensor(result["path"], dtype=torch.float32)[None, 1:]
+        extent = pool.extent[:1].float()
+        clearance[m] = float(_sample_at(pool.sdf[:1, None], path, extent[:, :2], extent[:, 2:]).min())
+    # the encoding is conservative (grown polygons outside the drawn shapes), so every position
+    # keeps at least the radius plus the margin, up to the SDF's bilinear reading of one cell
+    cell = float(pool.extent[0, 2] - pool.extent[0, 0]) / pool.sdf.shape[-1]
+    assert clearance[0.0] >= task.robot_radius - cell
+    assert clearance[margin] >= task.robot_radius + margin - cell
+    with pytest.raises(SystemExit):
+        milp.main(["--obstacle-margin", "0.7", "--horizons", "5"])
