@@ -215,7 +215,7 @@ def _first_clear_level(planner, x0, loc, field, lo, hi):
     return len(planner.clearance_levels)
 
 
-def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
+def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path, monkeypatch):
     """The clearance projection (the widest level, then the narrower ones and the fallback as one
     batch; segment points, early exits) as the exported modules run it: the planner's plans,
     whichever level decides. To float rounding, not bit for bit: torch's vectorised tanh/atanh
@@ -223,6 +223,17 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
     depends on the CPU (its vector width, the kernels torch picks for it) and on the batch (the
     batched levels against the planner's one level at a time): bit for bit on some hosts, up to
     2e-6 m apart on others (an AVX-512 AMD EPYC)."""
+    from dscrl.deploy.export import PlannerFromMap
+
+    moved_alone = []  # the plans the single-row tail of the batch moved (PlannerFromMap._finish_alone)
+    finish_alone = PlannerFromMap._finish_alone
+
+    def spy(self, state, *args):
+        out = finish_alone(self, state, *args)
+        moved_alone.append(bool((out != state[1]).any()))
+        return out
+
+    monkeypatch.setattr(PlannerFromMap, "_finish_alone", spy)
     run = _projected_run(tmp_path / "run")
     cfg, task, _, planner, _ = load_pair(run)
     module = DeterministicPlanner(planner)
@@ -245,6 +256,7 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path):
             torch.testing.assert_close(got, expected, rtol=0.0, atol=1e-5)
             projected += int((expected - unprojected).abs().max() > 1e-6)
     assert projected >= 6  # the projection moved plans, so the comparison covers it
+    assert sum(moved_alone) >= 3  # and the batch's single-row tail finished some of them
     # the widest level, a narrower one and the fallback each decided some plan
     assert 0 in decided_by and len(decided_by - {0, len(planner.clearance_levels)}) >= 1
     assert len(planner.clearance_levels) in decided_by

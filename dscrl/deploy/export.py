@@ -215,7 +215,9 @@ class PlannerFromMap(nn.Module):
     interact), a finished row stops moving, and the loop stops once the plan is decided (the first
     level, widest first, that ends clear has ended and every wider one has ended not clear, or no
     level held and the fallback has ended), so those cost the passes of the slowest deciding row
-    instead of the sum over the levels."""
+    instead of the sum over the levels. Once a single row can still change the plan (an open
+    level wider than the first that ended clear, or the fallback while none has), it goes on
+    alone, at a single row's cost per pass."""
 
     def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
         super().__init__()
@@ -316,27 +318,72 @@ class PlannerFromMap(nn.Module):
         ``fallback`` marks, which keep their subgoals clear and not the segment points (the
         segment points' shortfall is zero there: the subgoals-only projection's moves, and its
         total, summed over the subgoals alone); the loop stops once every start's plan is decided
-        (:class:`PlannerFromMap`)."""
+        (:class:`PlannerFromMap`). Once at most one row of each start can still change which plan
+        it gets, that row goes on alone (:meth:`_finish_alone`): the rows do not interact, so
+        the plans are the same, at a single row's cost per pass."""
         planner = self.planner
-        limit = planner.delta_g * (1.0 - 1e-3)
-        start, t = x0.unsqueeze(1).clone(), loc.shape[1]
-        iterations = planner.clearance_iterations
-        min_clearance = planner.min_clearance
+        t = loc.shape[1]
+        kept = None
         if fallback is not None:  # 1 at the points a row keeps clear, 0 at a fallback row's segment points
             kept = torch.cat([torch.ones_like(fallback, dtype=loc.dtype).view(-1, 1).expand(-1, t),
                               (~fallback).to(loc.dtype).view(-1, 1).expand(-1, t * segments)], dim=1).unsqueeze(-1)
+        step = self._pass(x0, field, lo, hi, clearance, segments, fallback, kept)
+        iterations = planner.clearance_iterations
+        best = torch.full((x0.shape[0],), math.inf, dtype=loc.dtype, device=loc.device)
+        state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone(),
+                 torch.zeros_like(done))
+        if levels is None:
+            return _while(lambda i, loc, best, stalls, done, clear: (i < iterations) & ~done.all(), step, state)[1]
 
-        def keep_going(i, loc, best, stalls, done, clear):
-            if levels is None:
-                return (i < iterations) & ~done.all()
-            ended = done.view(levels + 1, -1)
+        def undecided(done, clear):
+            """Per start: the rows that can still change which plan it gets ``[levels + 1, B]``
+            (open levels wider than the first level that ended clear; the fallback while no level
+            has), and whether its plan is decided ``[B]``."""
+            ended, clear = done.view(levels + 1, -1), clear.view(levels + 1, -1)
             open_ = (~ended[:levels]).to(torch.int32)
             open_before = torch.cumsum(open_, dim=0) - open_        # levels wider than this one still moving
-            decided = (clear.view(levels + 1, -1)[:levels] & ended[:levels] & (open_before == 0)).any(dim=0)
+            ended_clear = clear[:levels] & ended[:levels]
+            decided = (ended_clear & (open_before == 0)).any(dim=0)
             decided = decided | ((open_.sum(dim=0) == 0) & ended[levels])  # no level held: the fallback's plan
-            return (i < iterations) & ~decided.all()
+            wider = torch.cumsum(ended_clear.to(torch.int32), dim=0) == 0   # no level this wide or wider ended clear
+            matters = torch.cat([~ended[:levels] & wider, (~ended[levels] & wider[-1]).unsqueeze(0)])
+            return matters, decided
+
+        def keep_going(i, loc, best, stalls, done, clear):
+            matters, decided = undecided(done, clear)
+            return (i < iterations) & ~decided.all() & (matters.to(torch.int32).sum(dim=0) > 1).any()
+
+        state = _while(keep_going, step, state)
+        return self._finish_alone(state, undecided(state[4], state[5])[0], x0, field, lo, hi, clearance, segments,
+                                  fallback, kept)
+
+    def _finish_alone(self, state, matters, x0, field, lo, hi, clearance, segments, fallback, kept):
+        """The batch's passes go on for each start's one row that ``matters`` (none: nothing moves),
+        on that row alone, from where the batch left it; the other rows keep their plans."""
+        i, loc, best, stalls, done, clear = state
+        b = matters.shape[1]
+        level = matters.to(torch.int32).argmax(dim=0)                       # [B]: the row's group
+        rows = level.to(torch.int64) * b + torch.arange(b, device=loc.device)  # rows are group-major
+        idle = ~matters.any(dim=0)
+
+        def row(t):
+            return t if t.shape[0] == 1 else t.index_select(0, rows)
+
+        iterations = self.planner.clearance_iterations
+        step = self._pass(row(x0), row(field), row(lo), row(hi), row(clearance), segments, row(fallback), row(kept))
+        alone = (i, row(loc), row(best), row(stalls), row(done) | idle, row(clear))
+        moved = _while(lambda i, loc, best, stalls, done, clear: (i < iterations) & ~done.all(), step, alone)[1]
+        return loc.index_copy(0, rows, moved)
+
+    def _pass(self, x0, field, lo, hi, clearance, segments: int, fallback, kept):
+        """One pass of :meth:`PlanningPolicy.project_clear` over the rows, with masks for the rows
+        that have ended: ``(i, loc, best, stalls, done, clear) -> the same, one pass on``."""
+        planner = self.planner
+        limit = planner.delta_g * (1.0 - 1e-3)
+        start, min_clearance = x0.unsqueeze(1).clone(), planner.min_clearance
 
         def step(i, loc, best, stalls, done, clear):
+            t = loc.shape[1]
             full = planner.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
             read = self._read(field, planner._clearance_points(full, segments), lo, hi)
@@ -375,10 +422,7 @@ class PlannerFromMap(nn.Module):
             moved = torch.atanh(deviation / planner.delta_g)
             return i + 1, torch.where(active.view(-1, 1, 1), moved, loc), best, stalls, ~active, clear
 
-        best = torch.full((x0.shape[0],), math.inf, dtype=loc.dtype, device=loc.device)
-        state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone(),
-                 torch.zeros_like(done))
-        return _while(keep_going, step, state)[1]
+        return step
 
 
 class DeterministicPlanner(nn.Module):
