@@ -27,10 +27,15 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from timing import add_malloc_option, apply_malloc  # noqa: E402  (what the benchmarks share)
 
 
 def doggo_figures(num_envs: int, steps: int, threads: int, pool) -> dict:
@@ -169,25 +174,24 @@ def main(argv=None):
     parser.add_argument("--subgoals", type=int, default=80, help="--training: random subgoals per episode")
     parser.add_argument("--subgoal-budget", type=int, default=40,
                         help="--training: control steps allowed per subgoal before the episode ends")
-    parser.add_argument("--malloc", choices=("keep", "default"), default="keep",
-                        help="keep: glibc keeps freed memory for reuse (dscrl.memory.keep_freed_memory, as "
-                             "examples/train_doggo_controller.py runs); default: glibc's own thresholds")
+    add_malloc_option(parser, "examples/train_doggo_controller.py does")
     args = parser.parse_args(argv)
     for name in ("steps", "threads", "maps", "batches"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.steps < 5:
+        parser.error(f"--steps must be >= 5 (the warm-up steps 5 of the timed actions), got {args.steps}")
     if min(args.num_envs) < 1:
         parser.error(f"--num-envs must be >= 1, got {min(args.num_envs)}")
 
     from dscrl.maps import LayoutGenerator, MapPool
-    from dscrl.memory import keep_freed_memory
 
-    kept = args.malloc == "keep" and keep_freed_memory()
+    malloc = apply_malloc(args.malloc)
     torch.set_num_threads(1)
     pool = MapPool.generate(LayoutGenerator.from_preset("doggo"), num_maps=args.maps, resolution=224, seed=0)
     print(f"Doggo env steps/s (one step = one robot, 0.1 s = 10 physics steps), {os.cpu_count()} cores, "
           f"{args.threads} rollout threads, load average {os.getloadavg()[0]:.1f}, "
-          f"malloc: {'freed memory kept (dscrl.memory)' if kept else 'glibc defaults'}")
+          f"malloc: {malloc}")
     print(f"{'num_envs':>8} {'raw':>9} {'env':>9} {'env+resets':>11} {'no map':>9} {'resets':>7} {'ant':>9} {'env/ant':>8}")
     table = []
     for num_envs in args.num_envs:

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from timing import best_time  # noqa: E402  (the benchmarks' shared timer)
+from timing import add_malloc_option, apply_malloc, best_time  # noqa: E402  (what the benchmarks share)
 
 import argparse
 import math
@@ -30,7 +30,6 @@ import time
 
 import torch
 
-from dscrl.memory import keep_freed_memory
 from dscrl.stl import CirclePredicate, parse
 
 REGIONS = {"A": ((-0.5, 0.4), 0.25), "B": ((0.5, 0.4), 0.25), "C": ((0.0, -0.45), 0.25)}
@@ -248,10 +247,7 @@ def main():
     parser.add_argument("--threads", type=int, default=None, help="torch (and XLA) threads; default torch's")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (peers run on the CPU only)")
     parser.add_argument("--no-peers", action="store_true", help="dscrl alone")
-    parser.add_argument("--malloc", choices=("keep", "default"), default="keep",
-                        help="keep: glibc keeps freed memory for reuse (dscrl.memory.keep_freed_memory, as the "
-                             "dscrl commands run; process-wide, so the peers in this run get it too); default: "
-                             "glibc's own thresholds")
+    add_malloc_option(parser, "the dscrl commands do")
     args = parser.parse_args()
     if args.batch < 1 or args.horizon < 100:
         raise SystemExit("--batch must be >= 1 and --horizon >= 100 (the Loop spec reads 101 states)")
@@ -261,12 +257,12 @@ def main():
     if args.threads:
         torch.set_num_threads(args.threads)
     threads = torch.get_num_threads()
-    kept = args.malloc == "keep" and keep_freed_memory()
+    malloc = apply_malloc(args.malloc)
     paths = make_paths(args.batch, args.horizon).to(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {threads} threads"
     print(f"workload: {SPEC}\nB={args.batch}, T={args.horizon}, float32, forward+backward, "
           f"torch {torch.__version__}, {name}, temperature {TEMPERATURE}, "
-          f"malloc: {'freed memory kept (dscrl.memory)' if kept else 'glibc defaults'}")
+          f"malloc: {malloc}")
 
     steps = dscrl_steps(paths)
     missing = []

@@ -1,4 +1,5 @@
-"""The one timer the benchmark scripts share: best wall time of repeated calls after a warm-up."""
+"""What the benchmark scripts share: the timer (best wall time of repeated calls after a warm-up)
+and the ``--malloc`` option (whether glibc keeps freed memory, as the dscrl commands run)."""
 
 import time
 
@@ -12,3 +13,19 @@ def best_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def add_malloc_option(parser, runs_as: str) -> None:
+    """``--malloc keep|default`` on ``parser``; ``runs_as`` says what keeps freed memory the same way
+    ("the dscrl commands do")."""
+    parser.add_argument("--malloc", choices=("keep", "default"), default="keep",
+                        help=f"keep: glibc keeps freed memory for reuse (dscrl.memory.keep_freed_memory), as {runs_as}; "
+                             "process-wide, so peers timed in the same run get it too; default: glibc's own thresholds")
+
+
+def apply_malloc(choice: str) -> str:
+    """Sets the allocator as ``--malloc`` chose; returns the words the benchmark prints for it."""
+    from dscrl.memory import keep_freed_memory
+
+    kept = choice == "keep" and keep_freed_memory()
+    return "freed memory kept (dscrl.memory)" if kept else "glibc defaults"
