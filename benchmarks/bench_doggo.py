@@ -180,7 +180,7 @@ def main(argv=None):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.steps < 5:
-        parser.error(f"--steps must be >= 5 (the warm-up steps 5 of the timed actions), got {args.steps}")
+        parser.error(f"--steps must be >= 5 (the warm-up replays the first 5 of the timed actions), got {args.steps}")
     if min(args.num_envs) < 1:
         parser.error(f"--num-envs must be >= 1, got {min(args.num_envs)}")
 
