@@ -310,24 +310,18 @@ def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: 
     import dataclasses
 
     from dscrl.checkpoint import load_checkpoint
+    from dscrl.deploy.export import checkpoint_state
     from dscrl.eval import run_episodes
     from dscrl.planner.deployment import deployed_planner, deployment_for
     from dscrl.recipes.build import held_out_pair, run_weights
     from dscrl.recipes.config import config_from_checkpoint
 
-    if Path(run).is_dir():
-        state = load_checkpoint(Path(run) / "checkpoint.pt")
-        cfg = config_from_checkpoint(state)
-        weights = run_weights(Path(run), cfg, state)  # the aligned pair
-    else:
-        from dscrl.pretrained import available, load_pair
-
-        if run not in available():
-            raise SystemExit(f"milp_comparison: --run {run} is neither a run folder nor a shipped pair "
-                             f"({', '.join(available())})")
-        pair = load_pair(run)
-        cfg = config_from_checkpoint({"config": pair.config})
-        weights = pair.state_dicts("aligned")
+    try:  # a run folder's checkpoint (with its fallback to the previous copy), or a shipped pair's aligned weights
+        state = load_checkpoint(Path(run) / "checkpoint.pt") if Path(run).is_dir() else checkpoint_state(run)
+    except FileNotFoundError as missing:
+        raise SystemExit(f"milp_comparison: --run: {missing}") from None
+    cfg = config_from_checkpoint(state)
+    weights = run_weights(run, cfg, state)  # the aligned pair
     if cfg.task != "loop":
         raise SystemExit(f"milp_comparison: --run {run} trained task {cfg.task!r}; the comparison is on loop")
     cfg = dataclasses.replace(cfg, **deployment_for("paper", cfg.robot))
