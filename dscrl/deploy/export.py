@@ -333,7 +333,7 @@ class PlannerFromMap(nn.Module):
         state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone(),
                  torch.zeros_like(done))
         if levels is None:
-            return _while(lambda i, loc, best, stalls, done, clear: (i < iterations) & ~done.all(), step, state)[1]
+            return self._until_ended(step, state)
 
         def undecided(done, clear):
             """Per start: the rows that can still change which plan it gets ``[levels + 1, B]``
@@ -369,11 +369,15 @@ class PlannerFromMap(nn.Module):
         def row(t):
             return t if t.shape[0] == 1 else t.index_select(0, rows)
 
-        iterations = self.planner.clearance_iterations
         step = self._pass(row(x0), row(field), row(lo), row(hi), row(clearance), segments, row(fallback), row(kept))
-        alone = (i, row(loc), row(best), row(stalls), row(done) | idle, row(clear))
-        moved = _while(lambda i, loc, best, stalls, done, clear: (i < iterations) & ~done.all(), step, alone)[1]
+        moved = self._until_ended(step, (i, row(loc), row(best), row(stalls), row(done) | idle, row(clear)))
         return loc.index_copy(0, rows, moved)
+
+    def _until_ended(self, step, state):
+        """``loc`` after the passes of ``step`` from ``state``, run until every row has ended or
+        the projection's pass limit is reached."""
+        iterations = self.planner.clearance_iterations
+        return _while(lambda i, loc, best, stalls, done, clear: (i < iterations) & ~done.all(), step, state)[1]
 
     def _pass(self, x0, field, lo, hi, clearance, segments: int, fallback, kept):
         """One pass of :meth:`PlanningPolicy.project_clear` over the rows, with masks for the rows
