@@ -309,7 +309,6 @@ def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: 
     controller, on the same maps and starts."""
     import dataclasses
 
-    from dscrl.checkpoint import load_checkpoint
     from dscrl.deploy.export import checkpoint_state
     from dscrl.eval import run_episodes
     from dscrl.planner.deployment import deployed_planner, deployment_for
@@ -317,8 +316,8 @@ def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: 
     from dscrl.recipes.config import config_from_checkpoint
 
     try:  # a run folder's checkpoint (with its fallback to the previous copy), or a shipped pair's aligned weights
-        state = load_checkpoint(Path(run) / "checkpoint.pt") if Path(run).is_dir() else checkpoint_state(run)
-    except FileNotFoundError as missing:
+        state = checkpoint_state(run)
+    except (FileNotFoundError, ValueError) as missing:
         raise SystemExit(f"milp_comparison: --run: {missing}") from None
     cfg = config_from_checkpoint(state)
     weights = run_weights(run, cfg, state)  # the aligned pair

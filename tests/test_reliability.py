@@ -62,6 +62,29 @@ def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_
         load_checkpoint(tmp_path / "other.pt")
 
 
+def test_export_reads_a_run_folder_as_eval_does_falling_back_and_refusing(tmp_path):
+    from dscrl.deploy.export import checkpoint_state
+
+    run = tmp_path / "run"
+    run.mkdir()
+    path = run / "checkpoint.pt"
+    save_atomic({"step": 1}, path)
+    save_atomic({"step": 2}, path)
+    assert checkpoint_state(run)["step"] == 2
+    path.write_bytes(path.read_bytes()[:20])  # killed mid-save by an unsafe writer
+    with pytest.warns(UserWarning, match="previous checkpoint"):
+        assert checkpoint_state(run)["step"] == 1
+    path.unlink()  # only the previous copy is left
+    with pytest.warns(UserWarning, match="previous checkpoint"):
+        assert checkpoint_state(run)["step"] == 1
+    marker = tmp_path / "pwned"
+    with open(path, "wb") as out:
+        pickle.dump({"config": {}, "actor": Payload(marker)}, out)
+    with pytest.raises(ValueError, match="refusing to load"):  # never bypassed by the fallback
+        checkpoint_state(run)
+    assert not marker.exists()
+
+
 def test_a_failed_save_leaves_the_old_file_and_no_temporary(tmp_path):
     path = tmp_path / "weights.pt"
     save_atomic({"w": torch.ones(3)}, path)

@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dscrl.checkpoint import CheckpointError, load_checkpoint, previous_path
 from dscrl.provenance import git_commit
 
 __all__ = ["shipped_names", "checkpoint_state", "resolve_source", "load_pair", "PlannerMap", "PlannerFromMap", "DeterministicPlanner",
@@ -58,7 +59,7 @@ def resolve_source(source: str | Path) -> Path:
     path = Path(source)
     if path.is_dir():
         path = path / "checkpoint.pt"
-        if not path.exists():
+        if not path.exists() and not previous_path(path).exists():  # load_checkpoint falls back to the previous copy
             raise FileNotFoundError(f"{source} is a folder without a checkpoint.pt: pass a run folder of "
                                     "`dscrl train` or a checkpoint file")
         return path
@@ -71,15 +72,19 @@ def resolve_source(source: str | Path) -> Path:
 
 def checkpoint_state(source: str | Path) -> dict:
     """What :func:`load_pair` reads: a shipped pair's aligned weights and config when ``source``
-    names one (``turtlebot3/loop``), else the checkpoint of :func:`resolve_source` (loaded with
-    ``weights_only=True``)."""
+    names one (``turtlebot3/loop``), else the checkpoint of :func:`resolve_source`, read by
+    :func:`dscrl.checkpoint.load_checkpoint` (``weights_only=True``; a corrupt or missing latest
+    file falls back to its previous copy, as ``dscrl eval`` and ``--resume`` do)."""
     if str(source) in shipped_names():
         from dscrl.pretrained import load_pair as load_shipped
 
         shipped = load_shipped(str(source))
         planner, actor = shipped.state_dicts("aligned")
         return {"config": shipped.config, "planner": planner, "actor": actor}
-    return torch.load(resolve_source(source), map_location="cpu", weights_only=True)
+    try:
+        return load_checkpoint(resolve_source(source))
+    except CheckpointError as problem:  # the CLI's callers report ValueError in one line
+        raise ValueError(str(problem)) from None
 
 
 def load_pair(source: str | Path):
