@@ -217,7 +217,8 @@ def _first_clear_level(planner, x0, loc, field, lo, hi):
 
 def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path, monkeypatch):
     """The clearance projection (the widest level, then the narrower ones and the fallback as one
-    batch; segment points, early exits) as the exported modules run it: the planner's plans,
+    batch, then smaller batches of the rows that still matter; segment points, early exits) as the
+    exported modules run it: the planner's plans,
     whichever level decides. To float rounding, not bit for bit: torch's vectorised tanh/atanh
     round a tensor's tail elements on a scalar path, and how many elements that tail holds
     depends on the CPU (its vector width, the kernels torch picks for it) and on the batch (the
@@ -225,15 +226,15 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path, mon
     2e-6 m apart on others (an AVX-512 AMD EPYC)."""
     from dscrl.deploy.export import PlannerFromMap
 
-    moved_alone = []  # the plans the single-row tail of the batch moved (PlannerFromMap._finish_alone)
-    finish_alone = PlannerFromMap._finish_alone
+    open_rows = []  # (rows per start, rows still open) of each smaller batch (PlannerFromMap._fewer_rows)
+    fewer_rows = PlannerFromMap._fewer_rows
 
-    def spy(self, state, *args):
-        out = finish_alone(self, state, *args)
-        moved_alone.append(bool((out != state[1]).any()))
+    def spy(self, state, group, constants, first_outside, levels, rows):
+        out = fewer_rows(self, state, group, constants, first_outside, levels, rows)
+        open_rows.append((rows, int((~out[0][4]).sum())))  # the rows set aside or held are ended
         return out
 
-    monkeypatch.setattr(PlannerFromMap, "_finish_alone", spy)
+    monkeypatch.setattr(PlannerFromMap, "_fewer_rows", spy)
     run = _projected_run(tmp_path / "run")
     cfg, task, _, planner, _ = load_pair(run)
     module = DeterministicPlanner(planner)
@@ -256,7 +257,10 @@ def test_projected_planner_graph_gives_the_planners_deployed_plans(tmp_path, mon
             torch.testing.assert_close(got, expected, rtol=0.0, atol=1e-5)
             projected += int((expected - unprojected).abs().max() > 1e-6)
     assert projected >= 6  # the projection moved plans, so the comparison covers it
-    assert sum(moved_alone) >= 3  # and the batch's single-row tail finished some of them
+    # and the smaller batches took over open rows: 3, then 2, then the single row
+    assert {rows for rows, _ in open_rows} == {3, 2, 1}
+    assert sum(1 for rows, still in open_rows if rows == 1 and still == 1) >= 3
+    assert any(rows == 2 and still == 2 for rows, still in open_rows)
     # the widest level, a narrower one and the fallback each decided some plan
     assert 0 in decided_by and len(decided_by - {0, len(planner.clearance_levels)}) >= 1
     assert len(planner.clearance_levels) in decided_by

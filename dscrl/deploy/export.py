@@ -220,15 +220,20 @@ class PlannerFromMap(nn.Module):
     interact), a finished row stops moving, and the loop stops once the plan is decided (the first
     level, widest first, that ends clear has ended and every wider one has ended not clear, or no
     level held and the fallback has ended), so those cost the passes of the slowest deciding row
-    instead of the sum over the levels. Once a single row can still change the plan (an open
-    level wider than the first that ended clear, or the fallback while none has), it goes on
-    alone, at a single row's cost per pass."""
+    instead of the sum over the levels. As rows stop mattering to the plan (a row matters while it
+    is an open level wider than the first that ended clear, or the fallback while none has), the
+    ones that still do go on in smaller batches, ``tiers`` rows (default 3, then 2) and at last
+    one: a pass costs about 0.06 ms plus 0.04 ms a row through onnxruntime at T = 60 (224 x 224, 3
+    segment points), and the slowest replans are those where a few rows run on for tens of
+    passes."""
 
-    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
+    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4, tiers: tuple[int, ...] = (3, 2)):
         super().__init__()
         _check_one_hypothesis(planner)
+        if list(tiers) != sorted(set(tiers), reverse=True) or any(rows < 2 for rows in tiers):
+            raise ValueError(f"tiers must be decreasing row counts above 1, got {tiers}")
         self.planner = planner
-        self.patience, self.tracking_passes = int(patience), int(tracking_passes)
+        self.patience, self.tracking_passes, self.tiers = int(patience), int(tracking_passes), tuple(tiers)
         levels = planner.clearance_levels if planner.min_clearance is not None else []
         self.register_buffer("levels", torch.tensor(levels, dtype=torch.float32), persistent=False)
 
@@ -323,60 +328,80 @@ class PlannerFromMap(nn.Module):
         ``fallback`` marks, which keep their subgoals clear and not the segment points (the
         segment points' shortfall is zero there: the subgoals-only projection's moves, and its
         total, summed over the subgoals alone); the loop stops once every start's plan is decided
-        (:class:`PlannerFromMap`). Once at most one row of each start can still change which plan
-        it gets, that row goes on alone (:meth:`_finish_alone`): the rows do not interact, so
-        the plans are the same, at a single row's cost per pass."""
+        (:class:`PlannerFromMap`). Once at most ``tiers[0]`` rows of each start can still change
+        which plan it gets, those go on alone, then ``tiers[1]``, ..., then one
+        (:meth:`_fewer_rows`): the rows do not interact, so the plans are the same, at fewer
+        rows' cost per pass."""
         planner = self.planner
         t = loc.shape[1]
         kept = None
         if fallback is not None:  # 1 at the points a row keeps clear, 0 at a fallback row's segment points
             kept = torch.cat([torch.ones_like(fallback, dtype=loc.dtype).view(-1, 1).expand(-1, t),
                               (~fallback).to(loc.dtype).view(-1, 1).expand(-1, t * segments)], dim=1).unsqueeze(-1)
-        step = self._pass(x0, field, lo, hi, clearance, segments, fallback, kept)
         iterations = planner.clearance_iterations
         best = torch.full((x0.shape[0],), math.inf, dtype=loc.dtype, device=loc.device)
         state = (torch.zeros((), dtype=torch.int64, device=loc.device), loc, best, torch.zeros_like(best), done.clone(),
                  torch.zeros_like(done))
         if levels is None:
-            return self._until_ended(step, state)
+            return self._until_ended(self._pass(x0, field, lo, hi, clearance, segments, fallback, kept), state)
+        groups = levels + 1
+        b = x0.shape[0] // groups
+        # rows are group-major (row k B + j: start j in group k); group `levels` is the fallback
+        group = torch.arange(groups, device=loc.device, dtype=loc.dtype).repeat_interleave(b)
+        constants, first_outside = (x0, field, lo, hi, clearance, fallback, kept), loc.new_full((b,), groups)
+        picked, out = torch.arange(groups * b, device=loc.device), loc
+        tiers = [rows for rows in self.tiers if rows < groups] + [1]
+        for rows, until in zip([groups, *tiers], [*tiers, 0]):
+            if rows < groups:  # the rows that matter, widest first, then rows held still
+                state, group, constants, first_outside, chosen = self._fewer_rows(state, group, constants, first_outside,
+                                                                                  levels, rows)
+                picked = picked.index_select(0, chosen)
+            x0_, field_, lo_, hi_, clearance_, fallback_, kept_ = constants
+            step = self._pass(x0_, field_, lo_, hi_, clearance_, segments, fallback_, kept_)
+            state = _while(self._more_than(until, group, first_outside, levels, iterations), step, state)
+            out = out.index_copy(0, picked, state[1])
+        return out
 
-        def undecided(done, clear):
-            """Per start: the rows that can still change which plan it gets ``[levels + 1, B]``
-            (open levels wider than the first level that ended clear; the fallback while no level
-            has), and whether its plan is decided ``[B]``."""
-            ended, clear = done.view(levels + 1, -1), clear.view(levels + 1, -1)
-            open_ = (~ended[:levels]).to(torch.int32)
-            open_before = torch.cumsum(open_, dim=0) - open_        # levels wider than this one still moving
-            ended_clear = clear[:levels] & ended[:levels]
-            decided = (ended_clear & (open_before == 0)).any(dim=0)
-            decided = decided | ((open_.sum(dim=0) == 0) & ended[levels])  # no level held: the fallback's plan
-            wider = torch.cumsum(ended_clear.to(torch.int32), dim=0) == 0   # no level this wide or wider ended clear
-            matters = torch.cat([~ended[:levels] & wider, (~ended[levels] & wider[-1]).unsqueeze(0)])
-            return matters, decided
+    @staticmethod
+    def _mattering(done, clear, group, first_outside, levels: int):
+        """Which rows can still change their start's plan ``[R / B, B]``: open levels wider than
+        the first level that ended clear, and the fallback while no level has. ``group`` is each
+        row's level (``levels``: the fallback), ``first_outside`` the first level that ended
+        clear among the rows set aside (``levels + 1``: none). A start's plan is decided once none
+        of its rows matters, and a row that does not matter never comes to (ended rows stay
+        ended)."""
+        b = first_outside.shape[0]
+        group, ended, clear = group.view(-1, b), done.view(-1, b), clear.view(-1, b)
+        first = torch.where(ended & clear & (group < levels), group, torch.full_like(group, levels + 1)).amin(dim=0)
+        first = torch.minimum(first, first_outside)
+        return ~ended & (group < first), first
 
+    def _more_than(self, until: int, group, first_outside, levels: int, iterations: int):
+        """The loop's condition: some start has more than ``until`` rows that matter."""
         def keep_going(i, loc, best, stalls, done, clear):
-            matters, decided = undecided(done, clear)
-            return (i < iterations) & ~decided.all() & (matters.to(torch.int32).sum(dim=0) > 1).any()
+            matters, _ = self._mattering(done, clear, group, first_outside, levels)
+            return (i < iterations) & (matters.to(torch.int32).sum(dim=0) > until).any()
+        return keep_going
 
-        state = _while(keep_going, step, state)
-        return self._finish_alone(state, undecided(state[4], state[5])[0], x0, field, lo, hi, clearance, segments,
-                                  fallback, kept)
-
-    def _finish_alone(self, state, matters, x0, field, lo, hi, clearance, segments, fallback, kept):
-        """The batch's passes go on for each start's one row that ``matters`` (none: nothing moves),
-        on that row alone, from where the batch left it; the other rows keep their plans."""
+    def _fewer_rows(self, state, group, constants, first_outside, levels: int, rows: int):
+        """``rows`` of each start's rows in ``state``: those that matter, widest first, then rows
+        held still (ended) where fewer matter; returns the new state, each row's group, the
+        per-row constants, the first level set aside that ended clear, and the rows chosen. The
+        rows do not interact and a row that does not matter never comes to, so the plans are the
+        whole batch's, at ``rows`` rows' cost per pass."""
         i, loc, best, stalls, done, clear = state
-        b = matters.shape[1]
-        level = matters.to(torch.int32).argmax(dim=0)                       # [B]: the row's group
-        rows = level.to(torch.int64) * b + torch.arange(b, device=loc.device)  # rows are group-major
-        idle = ~matters.any(dim=0)
+        matters, first = self._mattering(done, clear, group, first_outside, levels)     # [R / B, B]
+        b = first_outside.shape[0]
+        rank = matters.to(loc.dtype) * (levels + 1) - group.view(-1, b)
+        order = rank.topk(rows, dim=0).indices                                          # [rows, B]
+        held = (~matters.gather(0, order)).reshape(-1)
+        chosen = (order * b + torch.arange(b, device=loc.device)).reshape(-1)
 
         def row(t):
-            return t if t.shape[0] == 1 else t.index_select(0, rows)
+            return t if t is None or t.shape[0] == 1 else t.index_select(0, chosen)
 
-        step = self._pass(row(x0), row(field), row(lo), row(hi), row(clearance), segments, row(fallback), row(kept))
-        moved = self._until_ended(step, (i, row(loc), row(best), row(stalls), row(done) | idle, row(clear)))
-        return loc.index_copy(0, rows, moved)
+        state = (i, row(loc), row(best), row(stalls), row(done) | held, row(clear))
+        return state, row(group), tuple(row(t) for t in constants), first, chosen
 
     def _until_ended(self, step, state):
         """``loc`` after the passes of ``step`` from ``state``, run until every row has ended or
@@ -441,10 +466,10 @@ class DeterministicPlanner(nn.Module):
     the two graphs ``dscrl export`` writes. The same plans as the planner to float rounding (tested
     to 1e-5 m; bit for bit on some CPUs), as graphs whose loops stop where the planner's do."""
 
-    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4):
+    def __init__(self, planner, patience: int = 8, tracking_passes: int = 4, tiers: tuple[int, ...] = (3, 2)):
         super().__init__()
         self.map = PlannerMap(planner)
-        self.from_map = PlannerFromMap(planner, patience, tracking_passes)
+        self.from_map = PlannerFromMap(planner, patience, tracking_passes, tiers)
 
     def forward(self, mask: torch.Tensor, sdf: torch.Tensor, extent: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
         return self.from_map(*self.map(mask, sdf, extent), extent, x0)
