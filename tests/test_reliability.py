@@ -170,10 +170,13 @@ def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one_in_another_pro
             raise KeyboardInterrupt
 
     monkeypatch.setattr(RunFolder, "save", save_then_die)
+    monkeypatch.setattr("dscrl.recipes.colearn.git_commit", lambda: "1111111")
     with pytest.raises(KeyboardInterrupt):
         main(parse_config(args + ["--out-dir", str(tmp_path / "cut")]))
     monkeypatch.setattr(RunFolder, "save", real_save)
+    monkeypatch.setattr("dscrl.recipes.colearn.git_commit", lambda: "2222222")  # resumed after a new commit
     resumed = main(parse_config(args + ["--out-dir", str(tmp_path / "cut"), "--resume"]))
+    assert resumed["trained_at_commits"] == ["1111111", "2222222"]
 
     a = load_file(tmp_path / "whole" / "checkpoint.pt")
     b = load_file(tmp_path / "cut" / "checkpoint.pt")

@@ -36,6 +36,7 @@ from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
 from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
 from dscrl.plots import episode_panels, save_episodes
+from dscrl.provenance import git_commit
 from dscrl.recipes.build import (evaluate_held_out, held_out_pool, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
                                  reward_h_scale, set_threads)
@@ -95,6 +96,9 @@ def main(cfg: Config) -> dict:
         if counters["stage"] == "done" and counters["iteration"] < cfg.iterations and cfg.mode != "unaligned":
             counters["stage"] = "align"  # a finished run resumed with more iterations trains on
         print(f"resumed {run.path} at {counters['stage']}, iteration {counters['iteration']}")
+    commit = git_commit()  # the code this sitting trains with: a run resumed across commits lists each
+    if not counters.get("commits") or counters["commits"][-1] != commit:
+        counters["commits"] = [*counters.get("commits", []), commit]
     run.write_config()
     logger = run.logger()
 
@@ -299,6 +303,7 @@ def main(cfg: Config) -> dict:
 
     # ---- report -----------------------------------------------------------------------------
     return run.write_report(results, {"frames": counters["frames"], "iteration": counters["iteration"],
+                                      "trained_at_commits": counters["commits"],
                                       "resumed": saved is not None, "threads": threads,
                                       "wall_clock_s": time.time() - start_time})
 
