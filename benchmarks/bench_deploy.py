@@ -13,7 +13,7 @@ Times, for the same inputs:
 * ``PolicyRuntime.replan`` on the same map (what a robot's replan call costs), and with phi of the
   plan read after it (``plan_robustness``, computed when read, in torch);
 
-best of ``--repeats`` calls each (median too), with the goals (controller < 1 ms, replan < 10 ms,
+best of ``--repeats`` calls each (median too; a replan's calls round-robin over the starts), with the goals (controller < 1 ms, replan < 10 ms,
 which is the same-map replan) and the 100 ms period of a 10 Hz loop, and the largest difference
 between the onnxruntime and torch plans. Without ``--run`` it builds a run folder of the recipe's
 sizes (``--resolution``, ``--horizon``; the default projection) with fresh weights: the cost does
@@ -131,6 +131,7 @@ def main(argv=None):
     times = {name: [] for name in ("same onnx", "same torch", "new onnx", "new torch", "runtime", "runtime phi")}
     difference = 0.0
     repeats = max(5, args.repeats // 5)
+    jobs = []  # (name, fn) of every start, timed round-robin below
     for _ in range(args.starts):
         x0 = torch.as_tensor(pool.sample_free_points(torch.zeros(1, dtype=torch.int64), task.robot_radius + 0.02,
                                                      generator), dtype=torch.float32)
@@ -141,18 +142,31 @@ def main(argv=None):
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 return planner(td.clone())["plan"]
 
-        def new_map_plan():
+        def new_map_plan(arrays):
             pair.forget_map()
             return pair.plan(*arrays)
 
         arrays = (mask[0].float().numpy(), sdf[0].numpy(), extent[0].numpy(), x0[0].numpy())
         difference = max(difference, float(abs(pair.plan(*arrays) - torch_plan(plan_td)[0].numpy()).max()))
         pose = (*x0[0].tolist(), 0.0)
-        for name, fn in (("same onnx", lambda: pair.plan(*arrays)), ("same torch", lambda: torch_plan(kept_td)),
-                         ("new onnx", new_map_plan), ("new torch", lambda: torch_plan(plan_td)),
-                         ("runtime", lambda: runtime.replan(pose)),
-                         ("runtime phi", lambda: (runtime.replan(pose), runtime.plan_robustness))):
-            times[name].append(_times(fn, repeats))
+        jobs += [("same onnx", lambda arrays=arrays: pair.plan(*arrays)),
+                 ("same torch", lambda td=kept_td: torch_plan(td)),
+                 ("new onnx", lambda arrays=arrays: new_map_plan(arrays)),
+                 ("new torch", lambda td=plan_td: torch_plan(td)),
+                 ("runtime", lambda pose=pose: runtime.replan(pose)),
+                 ("runtime phi", lambda pose=pose: (runtime.replan(pose), runtime.plan_robustness))]
+    # round-robin over the starts and steps, so that a slow spell of a shared host spreads over
+    # all of them instead of spoiling every sample of one start
+    samples = [[] for _ in jobs]
+    for _, fn in jobs:
+        fn()
+    for _ in range(repeats):
+        for sample, (_, fn) in zip(samples, jobs):
+            start = time.perf_counter()
+            fn()
+            sample.append(time.perf_counter() - start)
+    for (name, _), sample in zip(jobs, samples):
+        times[name].append((min(sample) * 1e3, statistics.median(sample) * 1e3))
 
     def over_starts(name):  # each start's best and median, the median over the starts
         return tuple(statistics.median(sample[k] for sample in times[name]) for k in (0, 1))
