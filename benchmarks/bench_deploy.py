@@ -155,18 +155,20 @@ def main(argv=None):
                  ("new torch", lambda td=plan_td: torch_plan(td)),
                  ("runtime", lambda pose=pose: runtime.replan(pose)),
                  ("runtime phi", lambda pose=pose: (runtime.replan(pose), runtime.plan_robustness))]
-    # round-robin over the starts and steps, so that a slow spell of a shared host spreads over
-    # all of them instead of spoiling every sample of one start
-    samples = [[] for _ in jobs]
-    for _, fn in jobs:
-        fn()
-    for _ in range(repeats):
-        for sample, (_, fn) in zip(samples, jobs):
-            start = time.perf_counter()
+    # each step round-robin over the starts, so that a slow spell of a shared host spreads over
+    # all of them instead of spoiling every sample of one start (one step at a time: mixing the
+    # steps, torch's among onnxruntime's, would time every call with cold caches)
+    for name in times:
+        mine = [fn for job, fn in jobs if job == name]
+        samples = [[] for _ in mine]
+        for fn in mine:
             fn()
-            sample.append(time.perf_counter() - start)
-    for (name, _), sample in zip(jobs, samples):
-        times[name].append((min(sample) * 1e3, statistics.median(sample) * 1e3))
+        for _ in range(repeats):
+            for sample, fn in zip(samples, mine):
+                start = time.perf_counter()
+                fn()
+                sample.append(time.perf_counter() - start)
+        times[name] = [(min(sample) * 1e3, statistics.median(sample) * 1e3) for sample in samples]
 
     def over_starts(name):  # each start's best and median, the median over the starts
         return tuple(statistics.median(sample[k] for sample in times[name]) for k in (0, 1))
