@@ -155,20 +155,23 @@ def main(argv=None):
                  ("new torch", lambda td=plan_td: torch_plan(td)),
                  ("runtime", lambda pose=pose: runtime.replan(pose)),
                  ("runtime phi", lambda pose=pose: (runtime.replan(pose), runtime.plan_robustness))]
-    # each step round-robin over the starts, so that a slow spell of a shared host spreads over
-    # all of them instead of spoiling every sample of one start (one step at a time: mixing the
-    # steps, torch's among onnxruntime's, would time every call with cold caches)
+    # each step round-robin over the starts, in blocks of 5 calls a start, the steps' blocks in
+    # turn until every start has its repeats: a slow spell of a shared host (tens of seconds on
+    # ours) then spoils one block of each start instead of every sample of one start or one step.
+    # One step a block, the first call of it untimed: mixing the steps, torch's among
+    # onnxruntime's, would time every call with cold caches.
+    samples = {name: [[] for job, _ in jobs if job == name] for name in times}
+    for block in range(0, repeats, 5):
+        for name in times:
+            mine = [fn for job, fn in jobs if job == name]
+            mine[0]()
+            for _ in range(min(5, repeats - block)):
+                for sample, fn in zip(samples[name], mine):
+                    start = time.perf_counter()
+                    fn()
+                    sample.append(time.perf_counter() - start)
     for name in times:
-        mine = [fn for job, fn in jobs if job == name]
-        samples = [[] for _ in mine]
-        for fn in mine:
-            fn()
-        for _ in range(repeats):
-            for sample, fn in zip(samples, mine):
-                start = time.perf_counter()
-                fn()
-                sample.append(time.perf_counter() - start)
-        times[name] = [(min(sample) * 1e3, statistics.median(sample) * 1e3) for sample in samples]
+        times[name] = [(min(sample) * 1e3, statistics.median(sample) * 1e3) for sample in samples[name]]
 
     def over_starts(name):  # each start's best and median, the median over the starts
         return tuple(statistics.median(sample[k] for sample in times[name]) for k in (0, 1))
