@@ -8,6 +8,8 @@
   unaligned pair is aligned with each planner loss, with Table I's levels as dashed lines.
 * :func:`plot_heldout_runs`: the paper's Table III as curves, held-out SR against env samples of
   runs trained from scratch, one line per seed, each loss in its colour, the target dashed.
+* :func:`plot_solve_times`: the paper's section 5-E, a MILP's solve time against the horizon T
+  beside the planner's latency, on a log scale.
 * :func:`save_episode_clip`: one episode as a top-down clip (MP4 through OpenCV, or GIF), the
   robot walking its plan step by step; :func:`write_clip` writes any frames (e.g. MuJoCo's).
 """
@@ -255,6 +257,33 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
     ax.set_title(title or f"{name} against env samples")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_solve_times(sweeps: dict, path, time_limit: float | None = None, title: str | None = None):
+    """Seconds per plan against the horizon T (paper section 5-E): ``{label: rows}``, each row a
+    sweep row of ``examples/milp_comparison.py`` (``horizon``, ``solve_s`` per map, ``planner_latency_s``);
+    each label's MILP solves as points and their median as a line, the planner's latency (that of
+    the first label) as a second line, the solver's time limit dashed. Log scale in seconds."""
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    planner = None
+    for label, rows in sweeps.items():
+        rows = sorted(rows, key=lambda r: r["horizon"])
+        horizons = [r["horizon"] for r in rows]
+        line, = ax.plot(horizons, [r["solve_s_median"] for r in rows], marker="o", label=f"MILP (HiGHS), {label}: median")
+        for r in rows:
+            ax.scatter([r["horizon"]] * len(r["solve_s"]), r["solve_s"], s=10, color=line.get_color(), alpha=0.4)
+        planner = planner or (horizons, [r["planner_latency_s"] for r in rows])
+    if planner is not None:
+        ax.plot(*planner, marker="s", color="k", label="planning policy (one plan, 1 thread)")
+    if time_limit:
+        ax.axhline(time_limit, ls="--", color="grey", lw=0.9, label=f"solver time limit: {time_limit:g} s")
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon T (steps of the path)")
+    ax.set_ylabel("seconds per plan (log scale)")
+    ax.set_title(title or "Loop: MILP solve time against the planner's latency")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
 
 

@@ -28,6 +28,11 @@ Fig. 4 (paper section 5-C, "Two-Stage Training"): Table I's unaligned pairs of C
 aligned with each loss (``configs/fig4/<robot>/<loss>_<task>.yaml``), ``--seeds`` runs each, and
 their SR against env transitions drawn by :func:`dscrl.plots.plot_alignment_curves`.
 
+The MILP comparison (paper section 5-E): one run of ``examples/milp_comparison.py`` per config of
+``configs/milp/<robot>/`` (stlpy's encoding of the Loop task solved by HiGHS, the ``milp`` extra):
+solve time against T beside the planner's latency, and the MILP's paths tracked by a trained
+pair's controller beside its planner; the script keeps each solve as it ends, so a rerun resumes.
+
 The Table I figure a target or a level comes from is the ``table1_<robot>.json`` of this project's
 run (``--table1-json``, default ``<--table1-dir>/table1_<robot>.json``), its ``aligned`` /
 ``unaligned`` rows of the ``--target-deployment``; without that file, the paper's Table I
@@ -53,6 +58,7 @@ from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DOGGO_CONTROLLER_SCRIPT = CONFIGS.parent / "examples" / "train_doggo_controller.py"
+MILP_SCRIPT = CONFIGS.parent / "examples" / "milp_comparison.py"
 DEPLOYMENTS = ("paper", "full")
 LOSSES = ("stl", "rs", "rm")
 # A variant is a loss run with an addition the paper does not have, in rows of its own beside the
@@ -242,12 +248,43 @@ def run_steps(steps: list[dict]) -> None:
         elif step["kind"] == "script":  # train, then evaluate into the step's "done" file
             main = _script_main(step["script"])
             main(step["argv"] + resume)
-            main(step["eval_argv"])
+            if "eval_argv" in step:
+                main(step["eval_argv"])
         else:
             _eval(step["argv"])
             following = todo[index + 1] if index + 1 < len(todo) else None
             if following is None or following["kind"] != "eval" or following["row"]["task"] != step["row"]["task"]:
                 forget_held_out_pools()  # the task's held-out maps are not evaluated on again
+
+
+def milp_steps(robot: str, out: Path) -> list[dict]:
+    """One run of ``examples/milp_comparison.py`` per config of ``configs/milp/<robot>/`` (the script
+    keeps every solve as it ends, so a rerun picks up where an interrupted one stopped)."""
+    configs = sorted((CONFIGS / "milp" / robot).glob("*.yaml"))
+    if not configs:
+        raise FileNotFoundError(f"no MILP configs for {robot} in {CONFIGS / 'milp' / robot}")
+    return [{"name": f"MILP comparison, {config.stem}", "kind": "script", "script": MILP_SCRIPT,
+             "argv": ["--config", str(config), "--out", str(out / f"milp_{config.stem}.json")],
+             "done": out / f"milp_{config.stem}.json", "config": config} for config in configs]
+
+
+def milp_rows(steps: list[dict]) -> list[dict]:
+    """A row per finished config: its figures (the script's JSON) and its tables (the script's markdown)."""
+    rows = []
+    for step in steps:
+        done = Path(step["done"])
+        if done.exists():
+            report = json.loads(done.read_text())
+            rows.append({"task": "loop", "variant": step["config"].stem, "config": str(step["config"].relative_to(CONFIGS.parent)),
+                         "commit": report.get("commit"), "report": report,
+                         "table_md": done.with_suffix(".md").read_text() if done.with_suffix(".md").exists() else ""})
+    return rows
+
+
+def milp_markdown(rows: list[dict]) -> str:
+    if not rows:
+        return "No MILP configuration has finished yet.\n"
+    return "\n".join(f"`{row['config']}` (commit {row['commit']}):\n\n{row['table_md']}" for row in rows)
 
 
 def table1_rows(steps: list[dict], commit: str) -> list[dict]:
@@ -659,9 +696,10 @@ def reproduce_main(argv=None):
     parser = argparse.ArgumentParser(prog="dscrl reproduce", description="Run every step of a published table "
                                      "from its configs (skipping finished steps, resuming interrupted ones) and "
                                      "write the table as JSON rows and markdown.")
-    parser.add_argument("table", choices=("table1", "ablation", "table3", "fig4"),
+    parser.add_argument("table", choices=("table1", "ablation", "table3", "fig4", "milp"),
                         help="the table or figure to reproduce (ablation: Table I's trained pairs under the paper's "
-                        "deployment with each addition alone)")
+                        "deployment with each addition alone; milp: section 5-E, configs/milp/<robot>/, needs the "
+                        "milp extra)")
     parser.add_argument("--robot", choices=("turtlebot3", "doggo"), default="turtlebot3", help="the robot")
     parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
                         help="tasks (rows; default: all five for table1, cover and loop for table3 and fig4)")
@@ -676,7 +714,7 @@ def reproduce_main(argv=None):
                         "three and each variant that has a config for the table")
     parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
                         "before it counts as not converged (the paper's 100 x 10^6)")
-    parser.add_argument("--report-only", action="store_true", help="table1, ablation, table3: train and evaluate "
+    parser.add_argument("--report-only", action="store_true", help="table1, ablation, table3, milp: train and evaluate "
                         "nothing; write the table (and table3's plots) from the steps finished so far (table1 and "
                         "ablation: a cell not evaluated yet is a dash; table3: runs not started are left out, "
                         "unfinished ones are counted as such), e.g. while another call is still running them")
@@ -708,7 +746,10 @@ def reproduce_main(argv=None):
         parser.error(f"--max-samples must be > 0, got {args.max_samples}")
     if args.chunk_iterations < 0:
         parser.error(f"--chunk-iterations must be >= 0, got {args.chunk_iterations}")
-    args.tasks = args.tasks or list(TASK_NAMES if args.table in ("table1", "ablation") else PAPER_TASKS)
+    if args.table == "milp" and args.tasks not in (None, ["loop"]):
+        parser.error("milp: the comparison is on the Loop task only (--tasks loop)")
+    args.tasks = args.tasks or list(TASK_NAMES if args.table in ("table1", "ablation") else
+                                    ["loop"] if args.table == "milp" else PAPER_TASKS)
     out = Path(args.out_dir or f"runs/{'table1' if args.table == 'ablation' else args.table}/{args.robot}")
     table1_dir = Path(args.table1_dir or f"runs/table1/{args.robot}")
     table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
@@ -725,6 +766,16 @@ def reproduce_main(argv=None):
         rows = table1_rows(steps, git_commit())
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
+    elif args.table == "milp":
+        steps = milp_steps(args.robot, out)
+        if not args.report_only:
+            run_steps(steps)
+        rows = milp_rows(steps)
+        if rows:
+            from dscrl.plots import plot_solve_times
+
+            plot_solve_times({f"obstacles + {row['report']['obstacle_margin_m']:g} m": row["report"]["sweep"]
+                              for row in rows}, out / f"milp_{args.robot}.png", rows[0]["report"]["time_limit_s"])
     else:
         runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override, args.episodes,
                          args.seed, args.target_deployment, args.losses)
@@ -745,7 +796,7 @@ def reproduce_main(argv=None):
         if table_json.exists() else []
     every = sorted(kept + rows, key=lambda r: TASK_NAMES.index(r["task"]) if r.get("task") in TASK_NAMES else 99)
     markdown = {"table1": table1_markdown, "ablation": ablation_markdown, "table3": table3_markdown,
-                "fig4": fig4_markdown}[args.table](every)
+                "fig4": fig4_markdown, "milp": milp_markdown}[args.table](every)
     table_json.write_text(json.dumps(every, indent=1))
     (out / f"{args.table}_{args.robot}.md").write_text(markdown)
     print(markdown)

@@ -56,6 +56,7 @@ except ImportError as missing:  # an optional peer: pip install -e ".[milp]"
     raise SystemExit(f"milp_comparison needs stlpy and highspy (pip install -e \".[milp]\"): {missing}") from None
 
 from tensordict import TensorDict
+from tqdm.auto import tqdm
 
 from dscrl.maps import Circle, LayoutGenerator, MapPool, Polygon, RotatedRectangle
 from dscrl.planner import plan_score
@@ -233,15 +234,52 @@ def solve_loop(task, layout, x0, delta_g: float, time_limit: float, threads: int
             "solve_s": milp.solve_s}
 
 
+class SolveCache:
+    """The solves done so far, one JSON line each (appended and flushed as each ends), so a run
+    cut short picks up where it stopped: a solve whose key (everything it depends on) is in the
+    file is read back, with the times it took when it ran. ``path=None``: no cache."""
+
+    def __init__(self, path: Path | None):
+        self.path, self.done = (Path(path) if path else None), {}
+        if self.path is not None and self.path.exists():
+            for number, line in enumerate(self.path.read_text().splitlines(), 1):
+                try:
+                    entry = json.loads(line)
+                    self.done[entry["key"]] = entry["result"]
+                except (ValueError, KeyError, TypeError):  # a line cut by a kill mid-write: solved again
+                    print(f"{self.path}:{number}: not a complete solve record; that solve runs again")
+
+    @staticmethod
+    def key(**fields) -> str:
+        return json.dumps(fields, sort_keys=True)
+
+    def solve(self, key: str, solve) -> dict:
+        if key in self.done:
+            result = dict(self.done[key])
+            result["path"] = None if result["path"] is None else np.asarray(result["path"], dtype=np.float64)
+            return result
+        result = solve()
+        if self.path is not None:
+            record = {**result, "path": None if result["path"] is None else np.asarray(result["path"]).tolist()}
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a") as out:
+                out.write(json.dumps({"key": key, "result": record}, default=float) + "\n")
+                out.flush()
+            self.done[key] = record
+        return result
+
+
 # ---------------------------------------------------------------------- tracking the MILP's paths
 class MILPPlans:
     """A planner for :func:`dscrl.eval.run_episodes` that plans by the MILP: each robot's map is
     found in ``pool`` by its mask, and the path solved from the robot's start (a path not found
     stays at the start, and fails phi). ``solved`` keeps every solve's :func:`solve_loop` result."""
 
-    def __init__(self, task, pool: MapPool, delta_g: float, time_limit: float, threads: int, margin: float = 0.0):
+    def __init__(self, task, pool: MapPool, delta_g: float, time_limit: float, threads: int, margin: float = 0.0,
+                 cache: SolveCache | None = None, maps_key: dict | None = None):
         self.task, self.pool, self.horizon = task, pool, task.horizon
         self.delta_g, self.time_limit, self.threads, self.margin = delta_g, time_limit, threads, margin
+        self.cache, self.maps_key = cache or SolveCache(None), maps_key or {}
         self.solved: list[dict] = []
         self.score = plan_score(task)
 
@@ -251,8 +289,12 @@ class MILPPlans:
         plans = []
         for mask, start in zip(masks, x0):
             index = int((pool_masks == mask).flatten(1).all(1).nonzero()[0])
-            result = solve_loop(self.task, self.pool.layouts[index], start.tolist(), self.delta_g, self.time_limit,
-                                self.threads, margin=self.margin)
+            key = self.cache.key(kind="track", **self.maps_key, map=index, start=[round(v, 6) for v in start.tolist()],
+                                 horizon=self.horizon, task=self.task.name, delta_g=self.delta_g,
+                                 time_limit=self.time_limit, threads=self.threads, margin=self.margin)
+            result = self.cache.solve(key, lambda: solve_loop(self.task, self.pool.layouts[index], start.tolist(),
+                                                              self.delta_g, self.time_limit, self.threads,
+                                                              margin=self.margin))
             path = result["path"] if result["path"] is not None else np.repeat(start[None].numpy(), self.horizon + 1, 0)
             plans.append(torch.as_tensor(path, dtype=torch.float32))
             if result["path"] is not None:
@@ -302,7 +344,7 @@ def _outcomes(records) -> dict:
 
 
 def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: float, threads: int,
-          margin: float = 0.0) -> dict:
+          margin: float = 0.0, cache: SolveCache | None = None) -> dict:
     """SR over ``maps`` held-out episodes of the aligned pair of ``run`` (a run folder, or a shipped
     pair ``robot/loop``), under the paper's deployment (the plan as the planner gives it), and of the
     MILP's paths at ``horizon`` (obstacles grown by ``margin`` more) tracked by the pair's
@@ -331,7 +373,8 @@ def track(run: str, maps: int, seed: int, horizon: int, loops: int, time_limit: 
             "outcomes": _outcomes(records)}
     milp_task = make_task("loop", cfg.robot, horizon=horizon, M=loops)
     _, env, _, actor = held_out_pair(cfg, *weights, maps, seed)  # the same maps and starts again
-    milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads, margin)
+    milp = MILPPlans(milp_task, env.map_pool, cfg.delta_g, time_limit, threads, margin, cache,
+                     {"robot": cfg.robot, "resolution": cfg.resolution, "seed": seed, "loops": loops})
     records, _ = run_episodes(env, milp, actor, cfg.subgoal_budget, plan_score(milp_task), seed=seed)
     milp_sr = _sr(records)
     return {"planner": ours, "milp": {"sr": milp_sr, "successes": int(round(milp_sr * maps)),
@@ -354,7 +397,7 @@ def _summary(solved: list[dict]) -> dict:
 
 
 def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_limit: float, threads: int,
-          margin: float = 0.0) -> dict:
+          margin: float = 0.0, cache: SolveCache | None = None) -> dict:
     """The MILP on ``maps`` held-out maps from each map's start at ``horizon``: solve times, and
     the exact phi of each path found (on the map's signed distance field)."""
     task = make_task("loop", "turtlebot3", horizon=horizon, M=loops)
@@ -362,8 +405,14 @@ def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_l
                             progress=False)
     score = plan_score(task)
     solved = []
+    cache = cache or SolveCache(None)
     for i, layout in enumerate(pool.layouts):
-        result = solve_loop(task, layout, layout.start, delta_g, time_limit, threads, margin=margin)
+        # map i of a seed is the same map whatever the count (MapPool.generate); its start names it too
+        key = cache.key(kind="sweep", seed=seed, map=i, start=[round(v, 6) for v in layout.start], horizon=horizon,
+                        loops=loops, delta_g=delta_g,
+                        time_limit=time_limit, threads=threads, margin=margin)
+        result = cache.solve(key, lambda: solve_loop(task, layout, layout.start, delta_g, time_limit, threads,
+                                                     margin=margin))
         if result["path"] is not None:
             plan = torch.as_tensor(result["path"], dtype=torch.float32)[None]
             result["phi"] = float(score(plan, pool.sdf[i:i + 1], pool.extent[i:i + 1].float()))
@@ -371,11 +420,48 @@ def sweep(horizon: int, maps: int, seed: int, loops: int, delta_g: float, time_l
         print(f"  T={horizon} map {i}: {result['status']}, solve {result['solve_s']:.2f} s, "
               f"rho {result['rho']:.3f}, phi {result.get('phi', float('nan')):.3f}", flush=True)
     return {"horizon": horizon, **_summary(solved), "phi": [s.get("phi") for s in solved],
-            "planner_latency_s": planner_latency(task)}
+            "solve_s": [s["solve_s"] for s in solved], "planner_latency_s": planner_latency(task)}
 
 
-def main(argv=None):
+def markdown(report: dict) -> str:
+    """The sweep's and the tracking comparison's tables (the layout of ``docs/results.md``)."""
+    limit, margin = report["time_limit_s"], report["obstacle_margin_m"]
+    lines = [f"**Loop: MILP solve time against T, HiGHS {report['highs_version']}, {limit:g} s limit, obstacles "
+             f"grown by the robot radius + {margin:g} m; planner latency beside it (1 thread each)**", "",
+             "| T | binaries | MILP solve, median (s) | max (s) | optimal within the limit | paths with phi > 0 | "
+             "planner (s) | MILP / planner |", "|---|---|---|---|---|---|---|---|"]
+    for r in report["sweep"]:
+        lines.append(f"| {r['horizon']} | {r['binaries']:,} | {r['solve_s_median']:.1f} | {r['solve_s_max']:.1f} | "
+                     f"{r['optimal']}/{r['maps']} | {r['phi_satisfied']}/{r['maps']} | {r['planner_latency_s']:.3f} | "
+                     f"{r['solve_s_median'] / r['planner_latency_s']:,.0f}x |")
+    t = report.get("tracking")
+    if t:
+        maps, milp, ours = report["maps"], t["milp"], t["planner"]
+        solves = milp["solves"]
+        lines += ["", f"**Loop, {maps} held-out maps (seed {report['seed']}): paths tracked by `{report['run']}`'s "
+                  "controller, the planner under the paper's deployment**", "",
+                  "| plans | T | found | plans with phi > 0 | episodes completed / collided / stalled | SR |",
+                  "|---|---|---|---|---|---|",
+                  f"| stlpy MILP, HiGHS, {limit:g} s limit, margin {margin:g} m | {milp['horizon']} | "
+                  f"{solves['paths_found']} / {maps} ({solves['optimal']} proven optimal) | "
+                  f"{milp['outcomes']['phi_satisfied']} / {maps} | {milp['outcomes']['completed']} / "
+                  f"{milp['outcomes']['collided']} / {milp['outcomes']['stalled']} | "
+                  f"**{milp['successes']} / {maps} ({100 * milp['sr']:.0f}%)** |",
+                  f"| the planner | {ours['horizon']} | {maps} / {maps} ({1e3 * ours['latency_s']:.1f} ms) | "
+                  f"{ours['outcomes']['phi_satisfied']} / {maps} | {ours['outcomes']['completed']} / "
+                  f"{ours['outcomes']['collided']} / {ours['outcomes']['stalled']} | "
+                  f"**{round(ours['sr'] * maps)} / {maps} ({100 * ours['sr']:.0f}%)** |"]
+    return "\n".join(lines) + "\n"
+
+
+def parser_with_config(argv):
+    """The options, with ``--config FILE`` (YAML, ``options:`` mapping option names to values, as
+    ``configs/milp/``) as defaults that flags override."""
+    import yaml
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default=None, help="YAML file whose 'options' mapping sets the defaults of the "
+                        "options below (flags override it), e.g. configs/milp/turtlebot3/radius.yaml")
     parser.add_argument("--run", default=None, help="a trained Loop run folder or a shipped pair (turtlebot3/loop): "
                         "its aligned controller tracks the MILP paths and its planner is compared (without one: "
                         "solve times and phi of the MILP paths only)")
@@ -392,7 +478,33 @@ def main(argv=None):
     parser.add_argument("--obstacle-margin", type=float, default=0.0,
                         help="metres the MILP grows every obstacle by beyond the robot radius: room for the "
                              "controller's tracking error (0: the robot radius alone)")
-    parser.add_argument("--out", default="outputs/milp_comparison.json", help="the figures as JSON")
+    parser.add_argument("--out", default="outputs/milp_comparison.json",
+                        help="the figures as JSON; beside it the tables (.md), the plot (.png) and the solves so far "
+                             "(.solves.jsonl, read back by a rerun: an interrupted run resumes)")
+    parser.add_argument("--no-cache", action="store_true", help="solve everything again, ignoring and not writing "
+                        "the .solves.jsonl file")
+    known, _ = parser.parse_known_args(argv)
+    if known.config:
+        path = Path(known.config)
+        if not path.is_file():
+            parser.error(f"--config {path} does not exist")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as bad:
+            parser.error(f"--config {path} is not valid YAML: {bad}")
+        options = data.get("options") if isinstance(data, dict) else None
+        if not isinstance(options, dict):
+            parser.error(f"--config {path}: 'options' must map this script's options to values")
+        dests = {action.dest for action in parser._actions} - {"help", "config"}
+        unknown = sorted(str(k) for k in options if str(k).replace("-", "_") not in dests)
+        if unknown:
+            parser.error(f"--config {path}: unknown options {unknown} (known: {sorted(dests)})")
+        parser.set_defaults(**{str(k).replace("-", "_"): v for k, v in options.items()})
+    return parser
+
+
+def main(argv=None):
+    parser = parser_with_config(argv)
     args = parser.parse_args(argv)
     for name in ("sweep_maps", "maps", "highs_threads"):
         if getattr(args, name) < 1:
@@ -402,33 +514,33 @@ def main(argv=None):
     if not 0.0 <= args.obstacle_margin < 0.5:
         parser.error(f"--obstacle-margin must be in [0, 0.5) metres, got {args.obstacle_margin}")
     torch.set_num_threads(1)
-    print(f"threads: torch 1, HiGHS {args.highs_threads}; HiGHS {highspy.Highs().version()}; time limit "
+    out = Path(args.out)
+    cache = SolveCache(None if args.no_cache else out.with_suffix(".solves.jsonl"))
+    if cache.done:
+        print(f"{len(cache.done)} solves read back from {cache.path}")
+    version = highspy.Highs().version()
+    print(f"threads: torch 1, HiGHS {args.highs_threads}; HiGHS {version}; time limit "
           f"{args.time_limit:g} s per MILP; obstacles grown by the robot radius + {args.obstacle_margin:g} m")
-    report = {"threads": {"torch": 1, "highs": args.highs_threads}, "time_limit_s": args.time_limit,
-              "obstacle_margin_m": args.obstacle_margin,
+    report = {"threads": {"torch": 1, "highs": args.highs_threads}, "highs_version": version,
+              "time_limit_s": args.time_limit, "obstacle_margin_m": args.obstacle_margin, "seed": args.seed,
+              "maps": args.maps, "run": args.run, "config": args.config,
               "sweep": [sweep(T, args.sweep_maps, args.seed, args.loops, args.delta_g, args.time_limit,
-                              args.highs_threads, args.obstacle_margin) for T in args.horizons]}
-    print("\n| T | binaries | MILP solve median (s) | max (s) | optimal | timeouts | paths with phi > 0 | "
-          "planner latency (s) | ratio |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for s in report["sweep"]:
-        ratio = s["solve_s_median"] / s["planner_latency_s"]
-        print(f"| {s['horizon']} | {s['binaries']} | {s['solve_s_median']:.3f} | {s['solve_s_max']:.3f} | "
-              f"{s['optimal']}/{s['maps']} | {s['timeouts']} | {s['phi_satisfied']}/{s['maps']} | "
-              f"{s['planner_latency_s']:.4f} | {ratio:.0f}x |")
+                              args.highs_threads, args.obstacle_margin, cache)
+                        for T in tqdm(args.horizons, desc="MILP sweep", unit="T")]}
     if args.run:
         report["tracking"] = track(args.run, args.maps, args.seed, args.horizon, args.loops, args.time_limit,
-                                   args.highs_threads, args.obstacle_margin)
-        t = report["tracking"]
-        print(f"\nLoop, {args.maps} held-out maps (seed {args.seed}): MILP paths (T = {args.horizon}) tracked by the "
-              f"run's controller: {t['milp']['successes']}/{args.maps} succeed (SR {100 * t['milp']['sr']:.1f}%); "
-              f"the run's planner (T = {t['planner']['horizon']}): SR {100 * t['planner']['sr']:.1f}%")
-        for name in ("milp", "planner"):
-            print(f"  {name} episodes: " + ", ".join(f"{k} {v}" for k, v in t[name]["outcomes"].items()))
-    out = Path(args.out)
+                                   args.highs_threads, args.obstacle_margin, cache)
+    from dscrl.plots import plot_solve_times
+    from dscrl.provenance import git_commit
+
+    report["commit"] = git_commit()
+    table = markdown(report)
+    print("\n" + table)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
-    print(f"wrote {out}")
+    out.with_suffix(".md").write_text(table)
+    plot_solve_times({f"margin {args.obstacle_margin:g} m": report["sweep"]}, out.with_suffix(".png"), args.time_limit)
+    print(f"wrote {out}, {out.with_suffix('.md')} and {out.with_suffix('.png')}")
     return report
 
 

@@ -84,3 +84,34 @@ def test_an_obstacle_margin_keeps_the_milp_path_that_much_further_from_every_obs
     assert clearance[margin] >= task.robot_radius + margin - cell
     with pytest.raises(SystemExit):
         milp.main(["--obstacle-margin", "0.7", "--horizons", "5"])
+
+
+def test_a_config_run_resumes_from_its_solves_and_writes_its_table_and_plot(tmp_path, capsys):
+    milp = _script()
+    config = tmp_path / "tiny.yaml"
+    config.write_text("options:\n  horizons: [12]\n  sweep_maps: 1\n  time_limit: 30\n  obstacle_margin: 0.0\n")
+    out = tmp_path / "milp.json"
+    first = milp.main(["--config", str(config), "--out", str(out)])
+    assert first["sweep"][0]["horizon"] == 12 and first["sweep"][0]["maps"] == 1  # the config's options
+    solves = out.with_suffix(".solves.jsonl")
+    assert len(solves.read_text().splitlines()) == 1
+    assert "| 12 |" in out.with_suffix(".md").read_text() and out.with_suffix(".png").stat().st_size > 0
+    with open(solves, "a") as cut:  # a kill mid-write leaves half a line: that solve runs again
+        cut.write('{"key": "x", "res')
+    again = milp.main(["--config", str(config), "--out", str(out), "--sweep-maps", "2"])  # a flag overrides
+    printed = capsys.readouterr().out
+    assert "1 solves read back" in printed and "not a complete solve record" in printed
+    assert again["sweep"][0]["maps"] == 2
+    assert again["sweep"][0]["solve_s"][0] == first["sweep"][0]["solve_s"][0]  # read back, not solved again
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("options:\n  horizonz: [12]\n")
+    with pytest.raises(SystemExit):
+        milp.main(["--config", str(bad), "--out", str(out)])
+    assert "unknown options ['horizonz']" in capsys.readouterr().err
+
+
+def test_the_published_configs_are_the_scripts_options():
+    milp = _script()
+    for config in sorted((SCRIPT.parents[1] / "configs" / "milp").rglob("*.yaml")):
+        args = milp.parser_with_config(["--config", str(config)]).parse_args(["--config", str(config)])
+        assert args.run == "turtlebot3/loop" and args.horizon == 100 and args.maps == 20, config

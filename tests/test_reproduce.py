@@ -1,6 +1,7 @@
 """dscrl reproduce: every step of Table I from its configs, skipped once done, written as JSON and markdown."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -13,7 +14,9 @@ TINY = ("--horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 -
         "--control-pretrain-frames 128 --plot-episodes 0 --iterations 1 --threads 1").split()
 
 
-SCRIPT_CONFIGS = {reproduce.CONFIGS / "table1" / "doggo" / "controller.yaml"}  # options of a script, not of dscrl train
+# options of a script, not of dscrl train
+SCRIPT_CONFIGS = {reproduce.CONFIGS / "table1" / "doggo" / "controller.yaml",
+                  *(reproduce.CONFIGS / "milp").rglob("*.yaml")}
 
 
 @pytest.mark.parametrize("config", sorted(set(reproduce.CONFIGS.rglob("*.yaml")) - SCRIPT_CONFIGS),
@@ -181,3 +184,33 @@ def test_controller_seeds_are_refused_where_there_is_no_selection():
         reproduce.reproduce_main(["table1", "--robot", "doggo", "--controller-seeds", "2", "--report-only"])
     with pytest.raises(SystemExit):
         reproduce.reproduce_main(["table1", "--controller-seeds", "0", "--report-only"])
+
+
+def test_milp_runs_each_config_once_and_writes_their_tables_and_one_plot(tmp_path, monkeypatch):
+    steps = reproduce.milp_steps("turtlebot3", tmp_path)
+    assert {step["config"].stem for step in steps} == {"radius", "margin_5cm"}
+    for step in steps:  # the script's parser reads them (tests/test_milp_comparison.py, with stlpy)
+        assert step["argv"][:2] == ["--config", str(step["config"])]
+    calls = []
+
+    def fake_main(argv):
+        calls.append(argv)
+        out = Path(argv[argv.index("--out") + 1])
+        margin = 0.05 if "margin" in out.stem else 0.0
+        sweep = [{"horizon": t, "solve_s": [t / 10], "solve_s_median": t / 10, "planner_latency_s": 0.01}
+                 for t in (10, 20)]
+        out.write_text(json.dumps({"commit": "abc1234", "obstacle_margin_m": margin, "time_limit_s": 60.0,
+                                   "sweep": sweep}))
+        out.with_suffix(".md").write_text(f"| table of margin {margin} |\n")
+
+    monkeypatch.setattr(reproduce, "_script_main", lambda path: fake_main)
+    rows = reproduce.reproduce_main(["milp", "--out-dir", str(tmp_path)])
+    assert len(calls) == 2 and all("--resume" not in argv for argv in calls)  # the script resumes by itself
+    assert [row["variant"] for row in rows] == ["margin_5cm", "radius"]
+    markdown = (tmp_path / "milp_turtlebot3.md").read_text()
+    assert "table of margin 0.05" in markdown and "table of margin 0.0" in markdown and "abc1234" in markdown
+    assert (tmp_path / "milp_turtlebot3.png").stat().st_size > 0
+    reproduce.reproduce_main(["milp", "--out-dir", str(tmp_path)])  # done: not again
+    assert len(calls) == 2
+    with pytest.raises(SystemExit):
+        reproduce.reproduce_main(["milp", "--tasks", "cover", "--out-dir", str(tmp_path)])
