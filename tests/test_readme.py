@@ -40,7 +40,7 @@ def test_published_markdown_tables_are_generated_from_their_json_rows():
     from dscrl import reproduce
 
     build = {"table1": reproduce.table1_markdown, "ablation": reproduce.ablation_markdown,
-             "table3": reproduce.table3_markdown, "fig4": reproduce.fig4_markdown}
+             "table3": reproduce.table3_markdown, "fig4": reproduce.fig4_markdown, "milp": reproduce.milp_markdown}
     published = sorted((Path(__file__).parents[1] / "docs" / "results").glob("*_*.json"))
     checked = 0
     for rows_file in published:
