@@ -388,6 +388,7 @@ def _summary(solved: list[dict]) -> dict:
     times = [s["solve_s"] for s in solved]
     return {"maps": len(solved), "paths_found": len(found),
             "optimal": sum(s["status"] == "Optimal" for s in solved),
+            "infeasible": sum(s["status"] == "Infeasible" for s in solved),
             "timeouts": sum(s["status"] == "Time limit reached" for s in solved),
             "solve_s_median": statistics.median(times) if times else math.nan,
             "solve_s_max": max(times) if times else math.nan,
@@ -428,12 +429,13 @@ def markdown(report: dict) -> str:
     limit, margin = report["time_limit_s"], report["obstacle_margin_m"]
     lines = [f"**Loop: MILP solve time against T, HiGHS {report['highs_version']}, {limit:g} s limit, obstacles "
              f"grown by the robot radius + {margin:g} m; planner latency beside it (1 thread each)**", "",
-             "| T | binaries | MILP solve, median (s) | max (s) | optimal within the limit | paths with phi > 0 | "
-             "planner (s) | MILP / planner |", "|---|---|---|---|---|---|---|---|"]
+             "| T | binaries | MILP solve, median (s) | max (s) | optimal within the limit | proven infeasible | "
+             "paths with phi > 0 | planner (s) | MILP / planner |", "|---|---|---|---|---|---|---|---|---|"]
     for r in report["sweep"]:
+        ratio = f"{r['solve_s_median'] / r['planner_latency_s']:,.0f}x" if r["paths_found"] else "- (no path)"
         lines.append(f"| {r['horizon']} | {r['binaries']:,} | {r['solve_s_median']:.1f} | {r['solve_s_max']:.1f} | "
-                     f"{r['optimal']}/{r['maps']} | {r['phi_satisfied']}/{r['maps']} | {r['planner_latency_s']:.3f} | "
-                     f"{r['solve_s_median'] / r['planner_latency_s']:,.0f}x |")
+                     f"{r['optimal']}/{r['maps']} | {r.get('infeasible', 0)}/{r['maps']} | "
+                     f"{r['phi_satisfied']}/{r['maps']} | {r['planner_latency_s']:.3f} | {ratio} |")
     t = report.get("tracking")
     if t:
         maps, milp, ours = report["maps"], t["milp"], t["planner"]
