@@ -456,6 +456,16 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _repository_path(path):
+    """``path`` relative to the repository when it is inside it (so published JSON names no machine)."""
+    if path is None:
+        return None
+    try:
+        return str(Path(path).resolve().relative_to(Path(__file__).resolve().parents[1]))
+    except ValueError:
+        return str(path)
+
+
 def parser_with_config(argv):
     """The options, with ``--config FILE`` (YAML, ``options:`` mapping option names to values, as
     ``configs/milp/``) as defaults that flags override."""
@@ -525,7 +535,7 @@ def main(argv=None):
           f"{args.time_limit:g} s per MILP; obstacles grown by the robot radius + {args.obstacle_margin:g} m")
     report = {"threads": {"torch": 1, "highs": args.highs_threads}, "highs_version": version,
               "time_limit_s": args.time_limit, "obstacle_margin_m": args.obstacle_margin, "seed": args.seed,
-              "maps": args.maps, "run": args.run, "config": args.config,
+              "maps": args.maps, "run": args.run, "config": _repository_path(args.config),
               "sweep": [sweep(T, args.sweep_maps, args.seed, args.loops, args.delta_g, args.time_limit,
                               args.highs_threads, args.obstacle_margin, cache)
                         for T in tqdm(args.horizons, desc="MILP sweep", unit="T")]}
