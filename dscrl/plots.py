@@ -263,17 +263,21 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
 def plot_solve_times(sweeps: dict, path, time_limit: float | None = None, title: str | None = None):
     """Seconds per plan against the horizon T (paper section 5-E): ``{label: rows}``, each row a
     sweep row of ``examples/milp_comparison.py`` (``horizon``, ``solve_s`` per map, ``planner_latency_s``);
-    each label's MILP solves as points and their median as a line, the planner's latency (that of
-    the first label) as a second line, the solver's time limit dashed. Log scale in seconds."""
+    each label's MILP solves as points and their median as a line (a horizon where no path was found,
+    e.g. proven infeasible, is left out and named in the legend), the planner's latency (that of the
+    first label) as a second line, the solver's time limit dashed. Log scale in seconds."""
     fig, ax = plt.subplots(figsize=(6, 3.8))
     planner = None
     for label, rows in sweeps.items():
         rows = sorted(rows, key=lambda r: r["horizon"])
-        horizons = [r["horizon"] for r in rows]
-        line, = ax.plot(horizons, [r["solve_s_median"] for r in rows], marker="o", label=f"MILP (HiGHS), {label}: median")
+        planner = planner or ([r["horizon"] for r in rows], [r["planner_latency_s"] for r in rows])
+        unsolved = [r["horizon"] for r in rows if not r.get("paths_found", 1)]  # infeasible: no solve time to show
+        rows = [r for r in rows if r.get("paths_found", 1)]
+        note = f" (no path at T = {', '.join(map(str, unsolved))})" if unsolved else ""
+        line, = ax.plot([r["horizon"] for r in rows], [r["solve_s_median"] for r in rows], marker="o",
+                        label=f"MILP (HiGHS), {label}: median{note}")
         for r in rows:
             ax.scatter([r["horizon"]] * len(r["solve_s"]), r["solve_s"], s=10, color=line.get_color(), alpha=0.4)
-        planner = planner or (horizons, [r["planner_latency_s"] for r in rows])
     if planner is not None:
         ax.plot(*planner, marker="s", color="k", label="planning policy (one plan, 1 thread)")
     if time_limit:
