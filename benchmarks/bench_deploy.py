@@ -13,8 +13,8 @@ Times, for the same inputs:
 * ``PolicyRuntime.replan`` on the same map (what a robot's replan call costs), and with phi of the
   plan read after it (``plan_robustness``, computed when read, in torch);
 
-best of ``--repeats`` calls each (median too; a replan's calls round-robin over the starts), with the goals (controller < 1 ms, replan < 10 ms,
-which is the same-map replan) and the 100 ms period of a 10 Hz loop, and the largest difference
+best of ``--repeats`` calls each (median too; a replan's calls round-robin over the starts), with
+the goals (controller < 1 ms, replan < 10 ms, which is the same-map replan) and the 100 ms period of a 10 Hz loop, and the largest difference
 between the onnxruntime and torch plans. Without ``--run`` it builds a run folder of the recipe's
 sizes (``--resolution``, ``--horizon``; the default projection) with fresh weights: the cost does
 not depend on the weights' values, but a projection that converges sooner is cheaper.
@@ -131,7 +131,7 @@ def main(argv=None):
     times = {name: [] for name in ("same onnx", "same torch", "new onnx", "new torch", "runtime", "runtime phi")}
     difference = 0.0
     repeats = max(5, args.repeats // 5)
-    jobs = []  # (name, fn) of every start, timed round-robin below
+    jobs = {name: [] for name in times}  # each step's calls, one per start, timed round-robin below
     for _ in range(args.starts):
         x0 = torch.as_tensor(pool.sample_free_points(torch.zeros(1, dtype=torch.int64), task.robot_radius + 0.02,
                                                      generator), dtype=torch.float32)
@@ -149,24 +149,24 @@ def main(argv=None):
         arrays = (mask[0].float().numpy(), sdf[0].numpy(), extent[0].numpy(), x0[0].numpy())
         difference = max(difference, float(abs(pair.plan(*arrays) - torch_plan(plan_td)[0].numpy()).max()))
         pose = (*x0[0].tolist(), 0.0)
-        jobs += [("same onnx", lambda arrays=arrays: pair.plan(*arrays)),
-                 ("same torch", lambda td=kept_td: torch_plan(td)),
-                 ("new onnx", lambda arrays=arrays: new_map_plan(arrays)),
-                 ("new torch", lambda td=plan_td: torch_plan(td)),
-                 ("runtime", lambda pose=pose: runtime.replan(pose)),
-                 ("runtime phi", lambda pose=pose: (runtime.replan(pose), runtime.plan_robustness))]
+        for name, fn in (("same onnx", lambda arrays=arrays: pair.plan(*arrays)),
+                         ("same torch", lambda td=kept_td: torch_plan(td)),
+                         ("new onnx", lambda arrays=arrays: new_map_plan(arrays)),
+                         ("new torch", lambda td=plan_td: torch_plan(td)),
+                         ("runtime", lambda pose=pose: runtime.replan(pose)),
+                         ("runtime phi", lambda pose=pose: (runtime.replan(pose), runtime.plan_robustness))):
+            jobs[name].append(fn)
     # each step round-robin over the starts, in blocks of 5 calls a start, the steps' blocks in
     # turn until every start has its repeats: a slow spell of a shared host (tens of seconds on
     # ours) then spoils one block of each start instead of every sample of one start or one step.
     # One step a block, the first call of it untimed: mixing the steps, torch's among
     # onnxruntime's, would time every call with cold caches.
-    samples = {name: [[] for job, _ in jobs if job == name] for name in times}
+    samples = {name: [[] for _ in fns] for name, fns in jobs.items()}
     for block in range(0, repeats, 5):
-        for name in times:
-            mine = [fn for job, fn in jobs if job == name]
-            mine[0]()
+        for name, fns in jobs.items():
+            fns[0]()
             for _ in range(min(5, repeats - block)):
-                for sample, fn in zip(samples[name], mine):
+                for sample, fn in zip(samples[name], fns):
                     start = time.perf_counter()
                     fn()
                     sample.append(time.perf_counter() - start)

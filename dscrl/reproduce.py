@@ -169,14 +169,26 @@ def _cell(row, key, percent):
     return f"{100 * row[key]:.1f}%" if percent else f"{row[key]:.2f}"
 
 
-def script_options(path: Path) -> list[str]:
-    """A script's config file (``options:``, a mapping of the script's options) as its argv."""
-    data = yaml.safe_load(Path(path).read_text()) or {}
-    options = data.get("options", {}) if isinstance(data, dict) else None
+def script_option_values(path: Path, required: bool = False) -> dict:
+    """A script's config file: its ``options:`` mapping of the script's options to values
+    (``required``: a file without one is refused, not read as no options). Problems are a
+    ValueError naming the file."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except OSError as unreadable:
+        raise ValueError(f"{path}: cannot be read ({unreadable.strerror or unreadable})") from None
+    except yaml.YAMLError as bad:
+        raise ValueError(f"{path}: not valid YAML ({bad})") from None
+    options = data.get("options", None if required else {}) if isinstance(data, dict) else None
     if not isinstance(options, dict):
         raise ValueError(f"{path}: 'options' must map the script's options to values")
+    return options
+
+
+def script_options(path: Path) -> list[str]:
+    """A script's config file (``options:``, a mapping of the script's options) as its argv."""
     argv = []
-    for name, value in options.items():
+    for name, value in script_option_values(path).items():
         flag = "--" + str(name).replace("_", "-")
         if value is True:
             argv.append(flag)

@@ -469,7 +469,7 @@ def _repository_path(path):
 def parser_with_config(argv):
     """The options, with ``--config FILE`` (YAML, ``options:`` mapping option names to values, as
     ``configs/milp/``) as defaults that flags override."""
-    import yaml
+    from dscrl.reproduce import script_option_values
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=None, help="YAML file whose 'options' mapping sets the defaults of the "
@@ -501,12 +501,9 @@ def parser_with_config(argv):
         if not path.is_file():
             parser.error(f"--config {path} does not exist")
         try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as bad:
-            parser.error(f"--config {path} is not valid YAML: {bad}")
-        options = data.get("options") if isinstance(data, dict) else None
-        if not isinstance(options, dict):
-            parser.error(f"--config {path}: 'options' must map this script's options to values")
+            options = script_option_values(path, required=True)
+        except ValueError as problem:
+            parser.error(f"--config {problem}")
         dests = {action.dest for action in parser._actions} - {"help", "config"}
         unknown = sorted(str(k) for k in options if str(k).replace("-", "_") not in dests)
         if unknown:
