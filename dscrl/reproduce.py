@@ -178,7 +178,9 @@ def script_option_values(path: Path, required: bool = False) -> dict:
     except OSError as unreadable:
         raise ValueError(f"{path}: cannot be read ({unreadable.strerror or unreadable})") from None
     except yaml.YAMLError as bad:
-        raise ValueError(f"{path}: not valid YAML ({bad})") from None
+        where = getattr(bad, "problem_mark", None)
+        at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
+        raise ValueError(f"{path}: not valid YAML{at}: {getattr(bad, 'problem', None) or bad}") from None
     options = data.get("options", None if required else {}) if isinstance(data, dict) else None
     if not isinstance(options, dict):
         raise ValueError(f"{path}: 'options' must map the script's options to values")
