@@ -8,12 +8,18 @@
 - Every checkpoint records how many rows each CSV log held when it was written; a resume cuts the
   logs back to those rows, so a kill between a log row and the next checkpoint duplicates nothing.
 - The resolved config is written as ``config.yaml`` (``dscrl train --config`` reads it back).
+- One process at a time: a run holds an exclusive lock on ``<out_dir>/.lock`` from the moment it
+  opens the folder until its report is written; a second process that opens the folder meanwhile
+  (a resume started twice, two seeds sent to one folder) is refused before it changes anything.
+  The operating system drops the lock when the holder dies, so a killed run leaves none behind.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -27,6 +33,36 @@ from dscrl.recipes.resume_state import collection_state, load_collection_state
 # What a run writes: a folder holding any of these holds a run.
 RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "planner_phi.pt", "control_random_goals.pt", "aligned_best.pt",
              "results.json", "logs")
+LOCK_NAME = ".lock"
+_HELD: dict[Path, int] = {}  # folders this process holds the lock of -> the lock file's descriptor
+
+
+def lock_folder(path: Path) -> None:
+    """Takes the exclusive lock of the run folder ``path`` (created if missing) for this process, or
+    raises :class:`ConfigError` naming the process that holds it. Taking it again in the same process
+    is allowed (a recipe that trains a run in chunks opens its folder once per chunk)."""
+    key = path.resolve()
+    if key in _HELD:
+        return
+    path.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise ConfigError(f"--out-dir {path} is in use by another training process (pid {holder}): wait for it "
+                          "to end, or choose another --out-dir") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, str(os.getpid()).encode(), 0)
+    _HELD[key] = fd
+
+
+def unlock_folder(path: Path) -> None:
+    """Releases this process's lock of ``path`` (nothing when it holds none)."""
+    fd = _HELD.pop(path.resolve(), None)
+    if fd is not None:
+        os.close(fd)  # closing the descriptor drops the flock
 
 
 class RunLogger:
@@ -66,17 +102,17 @@ class RunFolder:
             if not (self.checkpoint_path.exists() or previous_path(self.checkpoint_path).exists()):
                 raise ConfigError(f"--resume: {self.path} holds no checkpoint.pt to resume from"
                                   + (f" (it holds {', '.join(held)})" if held else ""))
-        elif held:
-            if not cfg.overwrite:
-                raise ConfigError(f"--out-dir {self.path} already holds a run ({', '.join(held)}): pass --resume to "
-                                  "continue it, --overwrite to replace it, or choose another --out-dir")
+        elif held and not cfg.overwrite:
+            raise ConfigError(f"--out-dir {self.path} already holds a run ({', '.join(held)}): pass --resume to "
+                              "continue it, --overwrite to replace it, or choose another --out-dir")
+        lock_folder(self.path)  # before anything is cleared or written: one process per run folder
+        if held and not cfg.resume:  # --overwrite
             for name in held + ["checkpoint.pt.tmp", "config.yaml", "table.md", "tensorboard"]:
                 target = self.path / name
                 if target.is_dir():
                     shutil.rmtree(target)
                 elif target.exists():
                     target.unlink()
-        self.path.mkdir(parents=True, exist_ok=True)
 
     # ------------------------------------------------------------------ checkpoints
     def load(self) -> dict:
@@ -149,6 +185,7 @@ class RunFolder:
         (self.path / "table.md").write_text(table + "\n")
         print(table)
         print(f"frames: {report.get('frames', 0):,}  wall clock: {report.get('wall_clock_s', 0):.0f} s  outputs: {self.path}")
+        unlock_folder(self.path)  # the run is over: another process may resume it
         return report
 
     # ------------------------------------------------------------------ logs
