@@ -54,6 +54,7 @@ from tqdm.auto import tqdm
 
 from dscrl.eval import ROBOT_NAMES
 from dscrl.provenance import git_commit
+from dscrl.recipes.config import yaml_problem
 from dscrl.tasks import TASK_NAMES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -178,9 +179,7 @@ def script_option_values(path: Path, required: bool = False) -> dict:
     except OSError as unreadable:
         raise ValueError(f"{path}: cannot be read ({unreadable.strerror or unreadable})") from None
     except yaml.YAMLError as bad:
-        where = getattr(bad, "problem_mark", None)
-        at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
-        raise ValueError(f"{path}: not valid YAML{at}: {getattr(bad, 'problem', None) or bad}") from None
+        raise ValueError(f"{path}: not valid YAML{yaml_problem(bad)}") from None
     options = data.get("options", None if required else {}) if isinstance(data, dict) else None
     if not isinstance(options, dict):
         raise ValueError(f"{path}: 'options' must map the script's options to values")
@@ -288,10 +287,10 @@ def milp_rows(steps: list[dict]) -> list[dict]:
     for step in steps:
         done = Path(step["done"])
         if done.exists():
-            report = json.loads(done.read_text())
+            report, table = json.loads(done.read_text()), done.with_suffix(".md")
             rows.append({"task": "loop", "variant": step["config"].stem, "config": str(step["config"].relative_to(CONFIGS.parent)),
                          "commit": report.get("commit"), "report": report,
-                         "table_md": done.with_suffix(".md").read_text() if done.with_suffix(".md").exists() else ""})
+                         "table_md": table.read_text() if table.exists() else ""})
     return rows
 
 

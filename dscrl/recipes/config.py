@@ -331,6 +331,14 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def yaml_problem(bad: yaml.YAMLError) -> str:
+    """Where and what a YAML parse error is, for a one-line message: `` (line L, column C): problem``
+    (the position only where the parser gives one)."""
+    where = getattr(bad, "problem_mark", None)
+    at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
+    return f"{at}: {getattr(bad, 'problem', None) or bad}"
+
+
 def read_config_file(path, _chain: tuple = ()) -> dict:
     """A YAML config file's options, flattened from its groups, with one clear error per problem.
 
@@ -346,9 +354,7 @@ def read_config_file(path, _chain: tuple = ()) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as bad:
-        where = getattr(bad, "problem_mark", None)
-        at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
-        raise ConfigError(f"config file {path} is not valid YAML{at}: {getattr(bad, 'problem', None) or bad}") from None
+        raise ConfigError(f"config file {path} is not valid YAML{yaml_problem(bad)}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
