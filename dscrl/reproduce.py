@@ -573,22 +573,49 @@ def table3_markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
-def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overrides=(), episodes: int = 1000,
-              seed: int = 10_000, deployment: str = "paper", losses=None) -> list[dict]:
-    """Fig. 4's steps: per task, loss and seed, Table I's unaligned pair of the task (its run's
-    ``planner_phi.pt``, the random-goal controller's ``control_random_goals.pt``) aligned by
-    ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``, then the aligned
-    pair on ``episodes`` held-out maps (``seed``) under ``deployment``, as Table I evaluates it."""
+def table1_unaligned(robot: str, task: str, table1_dir: Path) -> tuple[Path, Path]:
+    """``(planner, controller)`` files of Table I's unaligned ``task`` pair in ``table1_dir``: the
+    task run's ``planner_phi.pt`` and the random-goal controller its tasks started from."""
     control = table1_dir / SELECTED_CONTROLLER  # Table I's tasks started from it where it chose one
     if not control.exists():
         control = table1_dir / "controller" / "control_random_goals.pt"
+    planner = table1_dir / task / "planner_phi.pt"
+    for needed in (planner, control):
+        if not needed.exists():
+            raise FileNotFoundError(f"Fig. 4 aligns Table I's unaligned {task} pair: {needed} is missing (run "
+                                    f"dscrl reproduce table1 --robot {robot} first, pass --table1-dir, or "
+                                    "align the shipped pairs with --from-pretrained)")
+    return planner, control
+
+
+def shipped_unaligned(robot: str, task: str, out: Path) -> tuple[Path, Path]:
+    """``(planner, controller)`` files of the shipped pair ``robot/task``'s unaligned column
+    (:func:`dscrl.pretrained.load_pair`), written once to ``out/pretrained/<task>/`` as
+    ``planner_phi.pt`` and ``control_random_goals.pt``. A shipped pair has no critic: the
+    alignment's PPO starts its critic afresh."""
+    from dscrl.checkpoint import save_atomic
+    from dscrl.pretrained import load_pair
+
+    folder = out / "pretrained" / task
+    planner, control = folder / "planner_phi.pt", folder / "control_random_goals.pt"
+    if not (planner.exists() and control.exists()):
+        weights, actor = load_pair(f"{robot}/{task}").state_dicts("unaligned")
+        folder.mkdir(parents=True, exist_ok=True)
+        save_atomic(weights, planner, keep_previous=False)
+        save_atomic({"actor": actor}, control, keep_previous=False)
+    return planner, control
+
+
+def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path | None, overrides=(), episodes: int = 1000,
+              seed: int = 10_000, deployment: str = "paper", losses=None) -> list[dict]:
+    """Fig. 4's steps: per task, loss and seed, the task's unaligned pair (Table I's in ``table1_dir``,
+    :func:`table1_unaligned`; with ``table1_dir=None`` the shipped one, :func:`shipped_unaligned`)
+    aligned by ``configs/fig4/<robot>/<loss>_<task>.yaml`` in ``out/<task>/<loss>/seed<k>``, then the
+    aligned pair on ``episodes`` held-out maps (``seed``) under ``deployment``, as Table I evaluates it."""
     steps = []
     for task in tasks:
-        planner = table1_dir / task / "planner_phi.pt"
-        for needed in (planner, control):
-            if not needed.exists():
-                raise FileNotFoundError(f"Fig. 4 aligns Table I's unaligned {task} pair: {needed} is missing (run "
-                                        f"dscrl reproduce table1 --robot {robot} first, or pass --table1-dir)")
+        planner, control = (shipped_unaligned(robot, task, out) if table1_dir is None
+                            else table1_unaligned(robot, task, table1_dir))
         extra = ["--planner-checkpoint", str(planner), "--control-checkpoint", str(control), *overrides]
         for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra, losses):
             run = spec["run"]
@@ -606,13 +633,16 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path, overri
 
 
 def fig4_rows(steps: list[dict], commit: str) -> list[dict]:
-    """One JSON row per aligned run: its held-out SR and TtR after alignment (as Table I's rows) and
-    the env samples and wall clock its alignment took."""
-    runs = [step["run_dir"] for step in steps if step["kind"] == "eval"]
+    """One JSON row per aligned and evaluated run: its held-out SR and TtR after alignment (as Table
+    I's rows) and the env samples and wall clock its alignment took."""
     rows = []
-    for row, run in zip(table1_rows(steps, commit), runs):
-        report = json.loads((Path(run) / "results.json").read_text())
-        rows.append({**row, "run": str(run), "samples": report["frames"], "wall_clock_s": report["wall_clock_s"]})
+    for step in steps:
+        if step["kind"] != "eval" or not Path(step["done"]).exists():
+            continue
+        row = table1_rows([step], commit)[0]
+        report = json.loads((Path(step["run_dir"]) / "results.json").read_text())
+        rows.append({**row, "run": str(step["run_dir"]), "samples": report["frames"],
+                     "wall_clock_s": report["wall_clock_s"]})
     return rows
 
 
@@ -621,7 +651,7 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
     from dscrl.plots import plot_alignment_curves
 
     paths = []
-    runs = [r for r in runs if r["kind"] == "train"]
+    runs = [r for r in runs if r["kind"] == "train" and (r["run"] / "logs").exists()]  # started runs
     for task in dict.fromkeys(r["task"] for r in runs):
         by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
                    for loss in ROWS}  # plot_alignment_curves leaves out the losses without runs
@@ -727,7 +757,7 @@ def reproduce_main(argv=None):
                         "three and each variant that has a config for the table")
     parser.add_argument("--max-samples", type=float, default=1e8, help="table3: env transitions a run may spend "
                         "before it counts as not converged (the paper's 100 x 10^6)")
-    parser.add_argument("--report-only", action="store_true", help="table1, ablation, table3, milp: train and evaluate "
+    parser.add_argument("--report-only", action="store_true", help="table1, ablation, table3, fig4, milp: train and evaluate "
                         "nothing; write the table (and table3's plots) from the steps finished so far (table1 and "
                         "ablation: a cell not evaluated yet is a dash; table3: runs not started are left out, "
                         "unfinished ones are counted as such), e.g. while another call is still running them")
@@ -735,6 +765,9 @@ def reproduce_main(argv=None):
                         "held-out evaluations (0: the config's iterations)")
     parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "
                         "runs/table1/<robot>); fig4 aligns its unaligned pairs")
+    parser.add_argument("--from-pretrained", action="store_true", help="fig4: align the unaligned pairs shipped "
+                        "in the package (dscrl pretrained) instead of a Table I run folder's; they ship without "
+                        "their critics, so the alignment's PPO starts its critic afresh")
     parser.add_argument("--table1-json", default=None, help="table3, fig4: Table I's JSON rows the targets and "
                         "levels come from (default: <table1-dir>/table1_<robot>.json; absent: the paper's Table I)")
     parser.add_argument("--target-deployment", choices=DEPLOYMENTS, default="paper",
@@ -759,6 +792,8 @@ def reproduce_main(argv=None):
         parser.error(f"--max-samples must be > 0, got {args.max_samples}")
     if args.chunk_iterations < 0:
         parser.error(f"--chunk-iterations must be >= 0, got {args.chunk_iterations}")
+    if args.from_pretrained and (args.table != "fig4" or args.table1_dir):
+        parser.error("--from-pretrained is for fig4, in place of --table1-dir")
     if args.table == "milp" and args.tasks not in (None, ["loop"]):
         parser.error("milp: the comparison is on the Loop task only (--tasks loop)")
     args.tasks = args.tasks or list(TASK_NAMES if args.table in ("table1", "ablation") else
@@ -790,9 +825,10 @@ def reproduce_main(argv=None):
             plot_solve_times({f"obstacles + {row['report']['obstacle_margin_m']:g} m": row["report"]["sweep"]
                               for row in rows}, out / f"milp_{args.robot}.png", rows[0]["report"]["time_limit_s"])
     else:
-        runs = fig4_runs(args.robot, args.tasks, args.seeds, out, table1_dir, args.override, args.episodes,
-                         args.seed, args.target_deployment, args.losses)
-        run_steps(runs)
+        runs = fig4_runs(args.robot, args.tasks, args.seeds, out, None if args.from_pretrained else table1_dir,
+                         args.override, args.episodes, args.seed, args.target_deployment, args.losses)
+        if not args.report_only:
+            run_steps(runs)
         levels = {}
         for task in args.tasks:
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)

@@ -365,6 +365,21 @@ def test_eval_every_logs_held_out_sr_at_those_iterations_and_the_last_one_equals
     assert logged[-1][1] == report["results"]["aligned"]["success_rate"]
 
 
+def test_two_stage_eval_every_starts_the_curve_at_the_unaligned_pair(tmp_path):
+    import csv
+
+    report = main(parse_config(TINY + ["--mode", "two-stage", "--iterations", "2", "--eval-every", "2",
+                                       "--out-dir", str(tmp_path)]))
+    with open(tmp_path / "logs" / "scalars" / "eval" / "success_rate.csv") as rows:
+        logged = [tuple(map(float, row)) for row in csv.reader(rows)]
+    with open(tmp_path / "logs" / "scalars" / "train" / "success_rate.csv") as rows:
+        train_steps = [float(row[0]) for row in csv.reader(rows)]
+    # Fig. 4's first point: the unaligned pair on the same maps, before the alignment's first sample
+    assert len(logged) == 2 and logged[0][0] < train_steps[0] and logged[1][0] == train_steps[1]
+    assert logged[0][1] == report["results"]["unaligned"]["success_rate"]
+    assert logged[1][1] == report["results"]["aligned"]["success_rate"]
+
+
 def test_align_keep_best_ends_with_the_pair_of_the_best_validation_iteration(tmp_path, capsys):
     import csv
 

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
 
 from dscrl import reproduce
 from dscrl.plots import plot_alignment_curves
@@ -210,6 +211,55 @@ def test_fig4_plot_from_synthetic_logs(tmp_path, monkeypatch):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     markdown = (out / "fig4_turtlebot3.md").read_text()
     assert "fig4_turtlebot3_cover.png" in markdown and "| cover | Ours" in markdown and "60.0 +- 8.2%" in markdown
+
+
+def test_fig4_from_pretrained_aligns_the_shipped_unaligned_pair(tmp_path, monkeypatch):
+    from dscrl.checkpoint import load_file, state_dict_from
+    from dscrl.pretrained import load_pair
+
+    started = []
+
+    def train(argv):  # records the weights the alignment would start from; no run
+        started.append(argv)
+
+    monkeypatch.setattr("dscrl.cli._train", train)
+    monkeypatch.setattr("dscrl.cli._eval", lambda argv: None)
+    out = tmp_path / "fig4"
+    rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "1", "--losses", "rs",
+                                     "--out-dir", str(out), "--from-pretrained"])
+    assert rows == [] and len(started) == 1  # nothing finished: no row, no plot
+    argv = started[0]
+    planner = Path(argv[argv.index("--planner-checkpoint") + 1])
+    control = Path(argv[argv.index("--control-checkpoint") + 1])
+    assert planner == out / "pretrained" / "cover" / "planner_phi.pt"
+    shipped_planner, shipped_actor = load_pair("turtlebot3/cover").state_dicts("unaligned")
+    written = state_dict_from(planner, "planner")
+    assert written.keys() == shipped_planner.keys()
+    assert all(torch.equal(written[k], shipped_planner[k]) for k in written)
+    actor = load_file(control)["actor"]
+    assert all(torch.equal(actor[k], shipped_actor[k]) for k in shipped_actor)
+    with pytest.raises(SystemExit):
+        reproduce.reproduce_main(["table3", "--from-pretrained"])
+
+
+def test_fig4_report_only_tables_the_finished_runs_and_plots_the_started_ones(tmp_path, monkeypatch):
+    table1 = tmp_path / "table1"
+    for needed in (table1 / "cover" / "planner_phi.pt", table1 / "controller" / "control_random_goals.pt"):
+        needed.parent.mkdir(parents=True, exist_ok=True)
+        needed.write_text("")
+    monkeypatch.setattr("dscrl.cli._train", lambda argv: pytest.fail("--report-only trained a run"))
+    monkeypatch.setattr("dscrl.cli._eval", lambda argv: pytest.fail("--report-only evaluated a run"))
+    out = tmp_path / "fig4"
+    for seed in (0, 1):  # seed 0 aligned and evaluated, seed 1 still aligning, seed 2 not started
+        run = out / "cover" / "stl" / f"seed{seed}"
+        _write_scalar(run / "logs", "eval/success_rate", [(k * 1000, 0.5 + 0.05 * k) for k in range(3 + seed)])
+    (out / "cover" / "stl" / "seed0" / "results.json").write_text(json.dumps({"frames": 2000, "wall_clock_s": 9.0}))
+    (out / "cover" / "stl" / "seed0" / "eval_aligned_paper.json").write_text(json.dumps(
+        {"success_rate": 0.6, "time_to_reach": 20.0, "plan_satisfaction": 0.9, "collision_rate": 0.1}))
+    rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "3", "--losses", "stl",
+                                     "--out-dir", str(out), "--table1-dir", str(table1), "--report-only"])
+    assert [(r["seed"], r["sr"], r["samples"]) for r in rows] == [(0, 0.6, 2000)]
+    assert (out / "fig4_turtlebot3_cover.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_plot_alignment_curves_levels_and_legend(tmp_path):

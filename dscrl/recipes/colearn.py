@@ -205,6 +205,8 @@ def main(cfg: Config) -> dict:
     if counters["stage"] == "evaluate_unaligned":
         print("evaluating the unaligned pair on held-out maps")
         results["unaligned"] = evaluate_pair("unaligned")
+        if cfg.eval_every:  # the same maps as the alignment's evaluations: the curve starts at the unaligned pair
+            logger.log({"eval/success_rate": results["unaligned"]["success_rate"]}, step=counters["frames"])
         counters["stage"] = "align" if cfg.mode != "unaligned" else "done"
         checkpoint()
 

@@ -1,7 +1,7 @@
 # Fig. 4, TurtleBot3, loop, loss rm: reward machine over the task's region order (its progress reward in the policy gradient).
 # Aligns Table I's unaligned loop pair (dscrl reproduce fig4 passes its planner_phi.pt as
 # --planner-checkpoint and the random-goal controller as --control-checkpoint), seeds 0..4; the
-# figure plots the held-out SR every 5 iterations (eval/success_rate; the SR of the sampled plans
+# figure plots the held-out SR before alignment and every 4 iterations (eval/success_rate; the SR of the sampled plans
 # followed in training, train/success_rate, for runs without it) against env transitions, with Table I's unaligned and aligned SR as dashed lines.
 # Same settings for the three losses (stl, rs, rm); only `loss` differs. Tuned per loss, with the
 # same grid for each: lr_planner in {1e-3, 3e-3} and pid_kp in {0.5, 1.0} (lambda's gain, which
@@ -21,7 +21,7 @@ controller:
   collision_penalty: 2.0
   stuck_penalty: 2.0
 alignment:
-  iterations: 40
+  iterations: 20       # about 1.8 M env samples (Table I aligns for 12); 1 core runs one in about 10 min
   control_batches: 2
   planner_updates: 2
   planner_batch: 128
@@ -39,5 +39,5 @@ deployment:            # the paper's (the plan as the planner gives it), as Tabl
   collision_monitor_steer: false
 evaluation:
   eval_episodes: 200
-  eval_every: 5       # held-out SR every 5 iterations: the figure's curve when every run logs it
+  eval_every: 4       # held-out SR every 4 iterations: the figure's curve when every run logs it
   plot_episodes: 0
