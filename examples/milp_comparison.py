@@ -548,7 +548,7 @@ def main(argv=None):
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
     out.with_suffix(".md").write_text(table)
-    plot_solve_times({f"margin {args.obstacle_margin:g} m": report["sweep"]}, out.with_suffix(".png"), args.time_limit)
+    plot_solve_times({f"obstacles + {args.obstacle_margin:g} m": report["sweep"]}, out.with_suffix(".png"), args.time_limit)
     print(f"wrote {out}, {out.with_suffix('.md')} and {out.with_suffix('.png')}")
     return report
 

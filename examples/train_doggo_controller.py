@@ -47,6 +47,8 @@ from dscrl.losses.ppo import ppo_update
 from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.memory import keep_freed_memory
 from dscrl.planner.gait import ResidualOverPrior, TrotGait, make_gait_modules
+from dscrl.recipes.config import ConfigError
+from dscrl.recipes.run_folder import lock_folder
 from dscrl.tasks import TASK_PRESETS
 
 CHECKPOINT = "checkpoint.pt"
@@ -229,7 +231,13 @@ def load_actor(path) -> tuple:
 def train(args) -> dict:
     torch.set_num_threads(1)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if not args.resume and ((out / CHECKPOINT).exists() or previous_path(out / CHECKPOINT).exists()):
+        raise SystemExit(f"--out {out} holds a training run's checkpoint: add --resume to continue it, or choose "
+                         "another --out (a new run would overwrite it)")
+    try:  # one process per run folder, as the recipe's runs (dscrl.recipes.run_folder)
+        lock_folder(out)
+    except ConfigError as busy:
+        raise SystemExit(str(busy)) from None
     model = {key: getattr(args, key) for key in MODEL_OPTIONS}
     state = load_run_checkpoint(out) if args.resume else None
     if state is not None:

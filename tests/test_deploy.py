@@ -15,7 +15,7 @@ from dscrl.deploy import DeployedMap, ExportedPair, PolicyRuntime, scan_to_beams
 from dscrl.deploy.cli import export_main
 from dscrl.deploy.export import load_pair, resolve_source
 from dscrl.planner.policy import _field_and_slope, _sample_at
-from test_deploy_projection import _pool, _projected_run, _run_folder  # shared run folders and maps
+from deploy_runs import _pool, _projected_run, _run_folder
 
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")

@@ -175,6 +175,33 @@ def test_a_tiny_training_run_checkpoints_and_resumes_exactly(script, tmp_path):
     assert (split / "controller.pt").stat().st_size < 5_000_000
 
 
+def test_a_run_folder_with_a_checkpoint_or_in_use_is_refused_before_anything_changes(script, tmp_path):
+    import subprocess
+    import sys
+
+    common = ["--num-envs", "4", "--steps", "16", "--num-maps", "2", "--resolution", "48", "--minibatch", "32",
+              "--ppo-epochs", "1", "--num-cells", "32", "32", "--scaler-steps", "5", "--horizon", "5", "--no-progress"]
+    run = tmp_path / "run"
+    script.main(["--out", str(run), "--frames", "64"] + common)
+    saved = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(SystemExit, match="holds a training run's checkpoint: add --resume"):
+        script.main(["--out", str(run), "--frames", "128"] + common)  # a new run would overwrite it
+    assert (run / "checkpoint.pt").read_bytes() == saved
+    other = tmp_path / "other"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from dscrl.recipes.run_folder import lock_folder; lock_folder(Path(sys.argv[1])); "
+                               "print('locked', flush=True); time.sleep(120)", str(other)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(SystemExit, match=f"in use by another training process \\(pid {holder.pid}\\)"):
+            script.main(["--out", str(other), "--frames", "64"] + common)
+        assert sorted(p.name for p in other.iterdir()) == [".lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 def test_summary_counts_falls_and_collisions_as_failures(script):
     records = TensorDict({
         "subgoals_reached": torch.tensor([10, 6, 3, 0]),
