@@ -253,6 +253,9 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
         ax.axhline(value * scale, ls=style, color="k", lw=0.9, label=f"{label}: {value * scale:.1f}" + ("%" if rate else ""))
     name = SCALAR_NAMES.get(scalar, scalar)
     ax.set_ylabel(f"{name} (%)" if rate else name)
+    if ax.get_xlim()[1] >= 1e6:  # millions on the ticks, said in the label (not a "1e6" in the corner)
+        ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda value, _: f"{value / 1e6:g}"))
+        xlabel = f"{xlabel}, millions"
     ax.set_xlabel(xlabel)
     ax.set_title(title or f"{name} against env samples")
     ax.legend(fontsize=7)

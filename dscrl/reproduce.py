@@ -656,7 +656,7 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
         by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
                    for loss in ROWS}  # plot_alignment_curves leaves out the losses without runs
         paths.append(plot_alignment_curves(by_loss, out / f"fig4_{robot}_{task}.png", levels=levels[task],
-                                           title=f"{robot}, {task}: aligning the unaligned pair"))
+                                           title=f"{ROBOT_NAMES.get(robot, robot)}, {task}: aligning the unaligned pair"))
     return paths
 
 
