@@ -628,7 +628,7 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path | None,
                                    deployment, "--json-out", str(result)],
                           "row": {"table": "fig4", "robot": robot, "task": task, "loss": spec["loss"],
                                   "seed": spec["seed"], "deployment": deployment, "episodes": episodes,
-                                  "eval_seed": seed}})
+                                  "eval_seed": seed, "start": "shipped" if table1_dir is None else "table1"}})
     return steps
 
 
@@ -667,7 +667,11 @@ def fig4_markdown(rows: list[dict]) -> str:
         return ""
     plots = [f"`fig4_{r['robot']}_{r['task']}.png`" for r in {(r["robot"], r["task"]): r for r in rows}.values()]
     first = rows[0]
-    out = [f"**{ROBOT_NAMES.get(first['robot'], first['robot'])}: the unaligned pair aligned with each loss, "
+    starts = {r.get("start", "table1") for r in rows}  # rows written before "start" are Table I's
+    start = {"shipped": "the shipped unaligned pair (`--from-pretrained`; its critic trained afresh)",
+             "table1": "Table I's unaligned pair"}
+    pairs = " or ".join(start[s] for s in sorted(starts)) + (" (each row's start in the JSON)" if len(starts) > 1 else "")
+    out = [f"**{ROBOT_NAMES.get(first['robot'], first['robot'])}: {pairs} aligned with each loss, "
             f"then {first['episodes']:,} held-out maps (seed {first['eval_seed']}), {first['deployment']} deployment**",
             "", "| task | loss | seeds | SR after alignment | TtR (s) | plans with phi > 0 | collisions | "
             "env samples (x 10^6) |", "|---|---|---|---|---|---|---|---|"]

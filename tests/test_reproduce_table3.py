@@ -258,7 +258,8 @@ def test_fig4_report_only_tables_the_finished_runs_and_plots_the_started_ones(tm
         {"success_rate": 0.6, "time_to_reach": 20.0, "plan_satisfaction": 0.9, "collision_rate": 0.1}))
     rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "3", "--losses", "stl",
                                      "--out-dir", str(out), "--table1-dir", str(table1), "--report-only"])
-    assert [(r["seed"], r["sr"], r["samples"]) for r in rows] == [(0, 0.6, 2000)]
+    assert [(r["seed"], r["sr"], r["samples"], r["start"]) for r in rows] == [(0, 0.6, 2000, "table1")]
+    assert "Table I's unaligned pair aligned with each loss" in (out / "fig4_turtlebot3.md").read_text()
     assert (out / "fig4_turtlebot3_cover.png").read_bytes()[:4] == b"\x89PNG"
 
 
