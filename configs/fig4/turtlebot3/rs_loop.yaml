@@ -4,9 +4,12 @@
 # figure plots the held-out SR before alignment and every 4 iterations (eval/success_rate; the SR of the sampled plans
 # followed in training, train/success_rate, for runs without it) against env transitions, with Table I's unaligned and aligned SR as dashed lines.
 # Same settings for the three losses (stl, rs, rm); only `loss` differs. Tuned per loss, with the
-# same grid for each: lr_planner in {1e-3, 3e-3} and pid_kp in {0.5, 1.0} (lambda's gain, which
-# scales how strongly phi or the shaped reward enters), by `--override --lr-planner X --pid-kp Y`
-# over 5 seeds. The values below are the recipe's defaults; no grid result has chosen them yet.
+# same grid for each: lr_align in {1e-4, 1e-3} (the planner's step size in alignment; lr_planner is
+# its pre-training's, which a two-stage run's alignment does not use) and pid_kp in {0.5, 1.0}
+# (lambda's gain, which scales how strongly phi or the shaped reward enters), by `--override
+# --lr-align X --pid-kp Y`. At lr_align 1e-4 alignment moves the planner's weights by 0.3-0.4%
+# and the controller's by 9-12% (Cover, seeds 0-1): the losses differ by their planner step, so
+# lr_align 1e-3 runs too (docs/results.md, Fig. 4). The values below are the recipe's defaults.
 run:
   mode: two-stage
   loss: rs
