@@ -616,6 +616,13 @@ def fig4_runs(robot: str, tasks, seeds: int, out: Path, table1_dir: Path | None,
     for task in tasks:
         planner, control = (shipped_unaligned(robot, task, out) if table1_dir is None
                             else table1_unaligned(robot, task, table1_dir))
+        if table1_dir is None:  # the start's own level, on the maps the aligned pairs are evaluated on
+            result = planner.parent / f"eval_unaligned_{deployment}.json"
+            steps.append({"name": f"eval {task}: the shipped unaligned pair, {deployment}", "kind": "eval",
+                          "level": True, "done": result,
+                          "argv": ["--pretrained", f"{robot}/{task}", "--unaligned", "--episodes", str(episodes),
+                                   "--seed", str(seed), "--deployment", deployment, "--json-out", str(result)],
+                          "row": {"task": task}})
         extra = ["--planner-checkpoint", str(planner), "--control-checkpoint", str(control), *overrides]
         for spec in _seed_runs("fig4", "Fig. 4", robot, task, seeds, out, extra, losses):
             run = spec["run"]
@@ -637,7 +644,7 @@ def fig4_rows(steps: list[dict], commit: str) -> list[dict]:
     I's rows) and the env samples and wall clock its alignment took."""
     rows = []
     for step in steps:
-        if step["kind"] != "eval" or not Path(step["done"]).exists():
+        if step["kind"] != "eval" or step.get("level") or not Path(step["done"]).exists():
             continue
         row = table1_rows([step], commit)[0]
         report = json.loads((Path(step["run_dir"]) / "results.json").read_text())
@@ -838,6 +845,10 @@ def reproduce_main(argv=None):
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)
             levels[task] = {f"{column} pair, held-out SR, Table I ({found['source']})": found[column]
                             for column in ("unaligned", "aligned") if column in found}
+            shipped = [Path(r["done"]) for r in runs if r.get("level") and r["row"]["task"] == task]
+            if shipped and shipped[0].exists():  # the start: the shipped (int8) unaligned pair, same maps
+                levels[task] = {f"shipped unaligned pair, {args.episodes:,} held-out maps":
+                                json.loads(shipped[0].read_text())["success_rate"], **levels[task]}
         fig4_plots(args.robot, runs, out, levels)
         rows = fig4_rows(runs, git_commit())
     out.mkdir(parents=True, exist_ok=True)

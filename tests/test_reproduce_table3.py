@@ -222,12 +222,17 @@ def test_fig4_from_pretrained_aligns_the_shipped_unaligned_pair(tmp_path, monkey
     def train(argv):  # records the weights the alignment would start from; no run
         started.append(argv)
 
+    evaluated = []
     monkeypatch.setattr("dscrl.cli._train", train)
-    monkeypatch.setattr("dscrl.cli._eval", lambda argv: None)
+    monkeypatch.setattr("dscrl.cli._eval", evaluated.append)
     out = tmp_path / "fig4"
     rows = reproduce.reproduce_main(["fig4", "--tasks", "cover", "--seeds", "1", "--losses", "rs",
-                                     "--out-dir", str(out), "--from-pretrained"])
+                                     "--out-dir", str(out), "--from-pretrained", "--episodes", "30"])
     assert rows == [] and len(started) == 1  # nothing finished: no row, no plot
+    # the start's own level first: the shipped unaligned pair on the maps the aligned pairs get
+    assert evaluated[0][:3] == ["--pretrained", "turtlebot3/cover", "--unaligned"]
+    assert evaluated[0][evaluated[0].index("--episodes") + 1] == "30"
+    assert Path(evaluated[0][evaluated[0].index("--json-out") + 1]).parent == out / "pretrained" / "cover"
     argv = started[0]
     planner = Path(argv[argv.index("--planner-checkpoint") + 1])
     control = Path(argv[argv.index("--control-checkpoint") + 1])
