@@ -287,3 +287,19 @@ def test_a_config_file_inherits_its_base_and_a_cycle_or_missing_base_is_named(tm
     variant.write_text("base: 3\n")
     with pytest.raises(ConfigError, match="base must name a config file"):
         read_config_file(variant)
+
+
+def test_the_commit_is_read_once_per_process(monkeypatch):
+    from dscrl import provenance
+
+    provenance.git_commit.cache_clear()
+    first = provenance.git_commit()
+
+    def moved(*args, **kwargs):  # the checkout moved on while the process runs the code it imported
+        raise AssertionError("git asked again")
+
+    monkeypatch.setattr(provenance.subprocess, "run", moved)
+    assert provenance.git_commit() == first
+    provenance.git_commit.cache_clear()
+    monkeypatch.undo()
+    assert provenance.git_commit() == first
