@@ -38,7 +38,7 @@ def _save(fig, path) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # a legend placed outside the axes is kept
     plt.close(fig)
     return path
 
@@ -238,7 +238,7 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
     lines."""
     rate = _is_rate(scalar)
     scale = 100.0 if rate else 1.0
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig, ax = plt.subplots(figsize=(6, 3.8 + 0.18 * (len(runs) + len(levels or {}))))  # room for the legend below
     for label, log_dirs in runs.items():
         log_dirs = [log_dirs] if isinstance(log_dirs, (str, Path)) else list(log_dirs)
         curves = [read_scalar(d, scalar) for d in log_dirs]
@@ -258,7 +258,7 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
         xlabel = f"{xlabel}, millions"
     ax.set_xlabel(xlabel)
     ax.set_title(title or f"{name} against env samples")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # below the axes: no curve hidden
     ax.grid(alpha=0.3)
     return _save(fig, path)
 

@@ -662,8 +662,12 @@ def fig4_plots(robot: str, runs: list[dict], out: Path, levels: dict) -> list[Pa
     for task in dict.fromkeys(r["task"] for r in runs):
         by_loss = {LOSS_NAMES[loss]: [r["run"] / "logs" for r in runs if r["task"] == task and r["loss"] == loss]
                    for loss in ROWS}  # plot_alignment_curves leaves out the losses without runs
+        config = next(r["run"] for r in runs if r["task"] == task) / "config.yaml"  # the run's resolved options
+        maps = yaml.safe_load(config.read_text()).get("evaluation", {}).get("eval_episodes") if config.exists() else None
+        curves = f"\n(curves: held-out SR, {maps} maps of each seed's own)" if maps else ""
         paths.append(plot_alignment_curves(by_loss, out / f"fig4_{robot}_{task}.png", levels=levels[task],
-                                           title=f"{ROBOT_NAMES.get(robot, robot)}, {task}: aligning the unaligned pair"))
+                                           title=f"{ROBOT_NAMES.get(robot, robot)}, {task}: aligning the unaligned "
+                                           f"pair{curves}"))
     return paths
 
 
