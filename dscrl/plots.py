@@ -229,6 +229,15 @@ def _is_rate(scalar: str) -> bool:
     return scalar.endswith(("_rate", "satisfaction"))
 
 
+def _samples_axis(ax, xlabel: str) -> None:
+    """The x axis of a curve against env samples: in millions on the ticks where they reach a million,
+    said in the label (not a "1e6" in the corner)."""
+    if ax.get_xlim()[1] >= 1e6:
+        ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda value, _: f"{value / 1e6:g}"))
+        xlabel = f"{xlabel}, millions"
+    ax.set_xlabel(xlabel)
+
+
 def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = None, title: str | None = None,
                          xlabel: str = "env samples (transitions)"):
     """Plots ``scalar`` against env samples into ``path`` for several runs, ``{label: log_dir}``, or
@@ -253,10 +262,7 @@ def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = No
         ax.axhline(value * scale, ls=style, color="k", lw=0.9, label=f"{label}: {value * scale:.1f}" + ("%" if rate else ""))
     name = SCALAR_NAMES.get(scalar, scalar)
     ax.set_ylabel(f"{name} (%)" if rate else name)
-    if ax.get_xlim()[1] >= 1e6:  # millions on the ticks, said in the label (not a "1e6" in the corner)
-        ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda value, _: f"{value / 1e6:g}"))
-        xlabel = f"{xlabel}, millions"
-    ax.set_xlabel(xlabel)
+    _samples_axis(ax, xlabel)
     ax.set_title(title or f"{name} against env samples")
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # below the axes: no curve hidden
     ax.grid(alpha=0.3)
@@ -318,7 +324,7 @@ def plot_heldout_runs(runs: dict, path, levels: dict | None = None, title: str |
                     ax.plot([at], [100.0 * float(np.interp(at, samples, sr))], "x", color=color, ms=7, mew=1.5)
     for (label, value), style in zip((levels or {}).items(), ("--", ":", "-.")):
         ax.axhline(100.0 * value, ls=style, color="k", lw=0.9, label=f"{label}: {100.0 * value:.1f}%")
-    ax.set_xlabel("env samples (transitions)")
+    _samples_axis(ax, "env samples (transitions)")
     ax.set_ylabel("held-out success rate (%)")
     ax.set_title(title or "trained from scratch: held-out SR against env samples")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside: seeds start at 0 together
