@@ -235,7 +235,7 @@ def train(args) -> dict:
         raise SystemExit(f"--out {out} holds a training run's checkpoint: add --resume to continue it, or choose "
                          "another --out (a new run would overwrite it)")
     try:  # one process per run folder, as the recipe's runs (dscrl.recipes.run_folder)
-        lock_folder(out)
+        lock_folder(out, "--out")
     except ConfigError as busy:
         raise SystemExit(str(busy)) from None
     model = {key: getattr(args, key) for key in MODEL_OPTIONS}

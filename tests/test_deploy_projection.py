@@ -2,7 +2,6 @@
 planner's own deployed plans, whichever clearance level decides. No onnxruntime needed; the
 exported graphs through onnxruntime are tests/test_deploy.py's."""
 
-
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type

@@ -155,15 +155,17 @@ def test_zero_residual_leaves_the_prior_command_alone():
     assert (trained - alone).abs().max() > 0.05
 
 
+TINY_RUN = ["--num-envs", "4", "--steps", "16", "--num-maps", "2", "--resolution", "48", "--minibatch", "32",
+            "--ppo-epochs", "1", "--num-cells", "32", "32", "--scaler-steps", "5", "--horizon", "5", "--no-progress"]
+
+
 def test_a_tiny_training_run_checkpoints_and_resumes_exactly(script, tmp_path):
-    common = ["--num-envs", "4", "--steps", "16", "--num-maps", "2", "--resolution", "48", "--minibatch", "32",
-              "--ppo-epochs", "1", "--num-cells", "32", "32", "--scaler-steps", "5", "--horizon", "5", "--no-progress"]
     straight, split = tmp_path / "straight", tmp_path / "split"
-    script.main(["--out", str(straight), "--frames", "192"] + common)  # 3 iterations of 64 frames
-    script.main(["--out", str(split), "--frames", "128"] + common)  # 2 iterations, then interrupted
+    script.main(["--out", str(straight), "--frames", "192"] + TINY_RUN)  # 3 iterations of 64 frames
+    script.main(["--out", str(split), "--frames", "128"] + TINY_RUN)  # 2 iterations, then interrupted
     assert (split / "checkpoint.pt").exists() and (split / "checkpoint.prev.pt").exists()
     assert torch.load(split / "checkpoint.prev.pt", weights_only=True)["counters"]["iteration"] == 1
-    report = script.main(["--out", str(split), "--frames", "192", "--resume"] + common)
+    report = script.main(["--out", str(split), "--frames", "192", "--resume"] + TINY_RUN)
     assert report["counters"]["iteration"] == 3 and report["counters"]["frames"] == 192
     a = torch.load(straight / "checkpoint.pt", weights_only=False)
     b = torch.load(split / "checkpoint.pt", weights_only=False)
@@ -176,30 +178,19 @@ def test_a_tiny_training_run_checkpoints_and_resumes_exactly(script, tmp_path):
 
 
 def test_a_run_folder_with_a_checkpoint_or_in_use_is_refused_before_anything_changes(script, tmp_path):
-    import subprocess
-    import sys
+    from run_locks import locked_by_another_process
 
-    common = ["--num-envs", "4", "--steps", "16", "--num-maps", "2", "--resolution", "48", "--minibatch", "32",
-              "--ppo-epochs", "1", "--num-cells", "32", "32", "--scaler-steps", "5", "--horizon", "5", "--no-progress"]
     run = tmp_path / "run"
-    script.main(["--out", str(run), "--frames", "64"] + common)
+    script.main(["--out", str(run), "--frames", "64"] + TINY_RUN)
     saved = (run / "checkpoint.pt").read_bytes()
     with pytest.raises(SystemExit, match="holds a training run's checkpoint: add --resume"):
-        script.main(["--out", str(run), "--frames", "128"] + common)  # a new run would overwrite it
+        script.main(["--out", str(run), "--frames", "128"] + TINY_RUN)  # a new run would overwrite it
     assert (run / "checkpoint.pt").read_bytes() == saved
     other = tmp_path / "other"
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
-                               "from dscrl.recipes.run_folder import lock_folder; lock_folder(Path(sys.argv[1])); "
-                               "print('locked', flush=True); time.sleep(120)", str(other)],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(SystemExit, match=f"in use by another training process \\(pid {holder.pid}\\)"):
-            script.main(["--out", str(other), "--frames", "64"] + common)
+    with locked_by_another_process(other) as holder:
+        with pytest.raises(SystemExit, match=f"--out {other} is in use by another training process \\(pid {holder}\\)"):
+            script.main(["--out", str(other), "--frames", "64"] + TINY_RUN)
         assert sorted(p.name for p in other.iterdir()) == [".lock"]
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 def test_summary_counts_falls_and_collisions_as_failures(script):

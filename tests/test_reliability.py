@@ -17,6 +17,7 @@ from dscrl.checkpoint import CheckpointError, load_checkpoint, load_file, previo
 from dscrl.cli import main as cli
 from dscrl.recipes.colearn import main, parse_config
 from dscrl.recipes.config import ConfigError
+from run_locks import locked_by_another_process
 
 TINY = ("--task sequence --horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 "
         "--resolution 64 --frames-per-batch 128 --minibatch-size 64 --ppo-epochs 1 --control-batches 1 "
@@ -189,32 +190,17 @@ def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one_in_another_pro
     assert _rows(tmp_path / "whole", "train/success_rate") == _rows(tmp_path / "cut", "train/success_rate")
 
 
-HOLD_LOCK = """
-import sys, time
-from pathlib import Path
-from dscrl.recipes.run_folder import lock_folder
-lock_folder(Path(sys.argv[1]))
-print("locked", flush=True)
-time.sleep(120)
-"""
-
-
 def test_a_run_folder_in_use_by_another_process_is_refused_before_anything_changes(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     save_atomic({"config": {}}, run / "checkpoint.pt")
     before = sorted(p.name for p in run.iterdir())
-    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(run)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "locked"
+    with locked_by_another_process(run) as holder:
         for extra in (["--resume"], ["--overwrite"]):
-            with pytest.raises(ConfigError, match=f"in use by another training process \\(pid {holder.pid}\\)"):
+            with pytest.raises(ConfigError, match=f"in use by another training process \\(pid {holder}\\)"):
                 main(parse_config(TINY + ["--out-dir", str(run), *extra]))
         assert sorted(p.name for p in run.iterdir()) == sorted(before + [".lock"])
         assert load_file(run / "checkpoint.pt") == {"config": {}}  # --overwrite cleared nothing
-    finally:
-        holder.kill()
-        holder.wait()
     # the holder is gone, and the operating system dropped its lock with it
     from dscrl.recipes.run_folder import lock_folder, unlock_folder
 

@@ -37,10 +37,11 @@ LOCK_NAME = ".lock"
 _HELD: dict[Path, int] = {}  # folders this process holds the lock of -> the lock file's descriptor
 
 
-def lock_folder(path: Path) -> None:
+def lock_folder(path: Path, option: str = "--out-dir") -> None:
     """Takes the exclusive lock of the run folder ``path`` (created if missing) for this process, or
-    raises :class:`ConfigError` naming the process that holds it. Taking it again in the same process
-    is allowed (a recipe that trains a run in chunks opens its folder once per chunk)."""
+    raises :class:`ConfigError` naming the process that holds it (and ``option``, the command-line
+    option that chose the folder). Taking it again in the same process is allowed (a recipe that
+    trains a run in chunks opens its folder once per chunk)."""
     key = path.resolve()
     if key in _HELD:
         return
@@ -51,8 +52,8 @@ def lock_folder(path: Path) -> None:
     except BlockingIOError:
         holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
         os.close(fd)
-        raise ConfigError(f"--out-dir {path} is in use by another training process (pid {holder}): wait for it "
-                          "to end, or choose another --out-dir") from None
+        raise ConfigError(f"{option} {path} is in use by another training process (pid {holder}): wait for it "
+                          f"to end, or choose another {option}") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, str(os.getpid()).encode(), 0)
     _HELD[key] = fd
