@@ -24,7 +24,7 @@ controller:
   collision_penalty: 2.0
   stuck_penalty: 2.0
 alignment:
-  iterations: 20       # about 1.8 M env samples (Table I aligns for 12); 1 core runs one in about 10 min
+  iterations: 20       # 2.1-2.7 M env samples (Table I aligns for 12); 5-10 min of a shared core per run
   control_batches: 2
   planner_updates: 2
   planner_batch: 128
