@@ -163,6 +163,9 @@ def _eval_parser() -> argparse.ArgumentParser:
                         "for several): clearance (projection of subgoals away from obstacles), candidates (best of 8 "
                         "plans), refine (200 steps on phi), replan (round tight passages), monitor (steering LiDAR "
                         "collision monitor, TurtleBot3 only)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (default 0: the cores free now, 1 or 2, as dscrl train chooses; "
+                        "more threads than free cores slow an evaluation many times over)")
     parser.add_argument("--json-out", default=None, help="also write the metrics to this JSON file")
     parser.add_argument("--episodes-out", default=None, help="also write one CSV row per episode (success, "
                         "collision, robustness, steps, seconds), for comparing two evaluations episode by episode")
@@ -185,7 +188,7 @@ def _eval(argv):
     from dscrl.checkpoint import load_checkpoint, state_dict_from
     from dscrl.eval import ROBOT_NAMES, EvalResult, episode_outcomes, format_table
     from dscrl.planner.deployment import ADDITIONS, WHEELED_ONLY, deployment_for
-    from dscrl.recipes.build import evaluate_held_out, run_weights
+    from dscrl.recipes.build import evaluate_held_out, run_weights, set_threads
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, ConfigError, check_option, config_from_checkpoint
 
     if args.list_pretrained:
@@ -200,6 +203,8 @@ def _eval(argv):
         return None
     if args.episodes < 1:
         raise SystemExit(f"dscrl eval: --episodes must be >= 1, got {args.episodes}")
+    if args.threads < 0:
+        raise SystemExit(f"dscrl eval: --threads must be >= 0 (0: the cores free now), got {args.threads}")
     if args.clip_out and not 0 <= args.clip_episode < args.episodes:
         raise SystemExit(f"dscrl eval: --clip-episode must be in 0..{args.episodes - 1}, got {args.clip_episode}")
     if args.clip_out:
@@ -266,6 +271,7 @@ def _eval(argv):
             print(f"MuJoCo cannot render here ({unavailable}); the clip is top-down")
             frames = None
 
+    set_threads(args.threads)
     result, records, paths, task, env = evaluate_held_out(cfg, planner_weights, actor_weights, args.episodes,
                                                           args.seed, trajectories=traced,
                                                           on_step=render_clip_episode if frames is not None else None)

@@ -243,8 +243,22 @@ def select_controller(runs, out: Path, last: int = 20) -> dict:
     return record
 
 
-def run_steps(steps: list[dict]) -> None:
-    """Runs the steps not yet done, in order; a train step with a checkpoint resumes."""
+def threads_option(overrides) -> list[str]:
+    """``["--threads", N]`` where the train options ``overrides`` set torch's threads (``--threads N``
+    or ``--threads=N``), else ``[]``: what :func:`run_steps` gives the evaluations, so that they run
+    on the threads the training runs were given."""
+    overrides = list(overrides)
+    for index, option in enumerate(overrides):
+        if option.startswith("--threads="):
+            return ["--threads", option.split("=", 1)[1]]
+        if option == "--threads" and index + 1 < len(overrides):
+            return ["--threads", overrides[index + 1]]
+    return []
+
+
+def run_steps(steps: list[dict], eval_options=()) -> None:
+    """Runs the steps not yet done, in order; a train step with a checkpoint resumes; each
+    evaluation gets ``eval_options`` after its own (:func:`threads_option`)."""
     from dscrl.cli import _eval, _train
 
     from dscrl.recipes.build import forget_held_out_pools
@@ -264,7 +278,7 @@ def run_steps(steps: list[dict]) -> None:
             if "eval_argv" in step:
                 main(step["eval_argv"])
         else:
-            _eval(step["argv"])
+            _eval(step["argv"] + list(eval_options))
             following = todo[index + 1] if index + 1 < len(todo) else None
             if following is None or following["kind"] != "eval" or following["row"]["task"] != step["row"]["task"]:
                 forget_held_out_pools()  # the task's held-out maps are not evaluated on again
@@ -820,19 +834,19 @@ def reproduce_main(argv=None):
         steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed,
                              args.controller_seeds)
         if not args.report_only:
-            run_steps(steps)
+            run_steps(steps, threads_option(args.override))
         rows = table1_rows(steps, git_commit())
     elif args.table == "ablation":
         steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
         if not args.report_only:
-            run_steps(steps)
+            run_steps(steps, threads_option(args.override))
         rows = table1_rows(steps, git_commit())
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
     elif args.table == "milp":
         steps = milp_steps(args.robot, out)
         if not args.report_only:
-            run_steps(steps)
+            run_steps(steps, threads_option(args.override))
         rows = milp_rows(steps)
         if rows:
             from dscrl.plots import plot_solve_times
@@ -843,7 +857,7 @@ def reproduce_main(argv=None):
         runs = fig4_runs(args.robot, args.tasks, args.seeds, out, None if args.from_pretrained else table1_dir,
                          args.override, args.episodes, args.seed, args.target_deployment, args.losses)
         if not args.report_only:
-            run_steps(runs)
+            run_steps(runs, threads_option(args.override))
         levels = {}
         for task in args.tasks:
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)

@@ -52,6 +52,26 @@ def test_the_doggo_controller_step_runs_the_gait_script_with_its_config(tmp_path
     assert len(calls) == 2
 
 
+def test_evaluations_run_on_the_threads_the_training_runs_were_given(tmp_path, monkeypatch):
+    assert reproduce.threads_option(["--num-envs", "4", "--threads", "1"]) == ["--threads", "1"]
+    assert reproduce.threads_option(["--threads=2"]) == ["--threads", "2"]
+    assert reproduce.threads_option(["--num-envs", "4"]) == []
+    calls = []
+    monkeypatch.setattr("dscrl.cli._eval", calls.append)
+    monkeypatch.setattr("dscrl.recipes.build.forget_held_out_pools", lambda: None)
+    step = {"name": "eval", "kind": "eval", "done": tmp_path / "eval.json", "argv": ["RUN", "--episodes", "3"],
+            "row": {"task": "loop"}}
+    reproduce.run_steps([step], ["--threads", "1"])
+    assert calls == [["RUN", "--episodes", "3", "--threads", "1"]]
+
+
+def test_eval_refuses_a_negative_thread_count_before_loading_anything(tmp_path):
+    from dscrl.cli import main
+
+    with pytest.raises(SystemExit, match="--threads must be >= 0"):
+        main(["eval", str(tmp_path / "no_such_run"), "--threads", "-1"])
+
+
 def test_a_script_config_must_map_options(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("options: [1, 2]\n")
@@ -142,7 +162,7 @@ def test_a_table_built_task_by_task_keeps_the_rows_of_the_tasks_not_run(tmp_path
 
     (tmp_path / "table1_turtlebot3.json").write_text(json.dumps([row("loop", 0.5), row("sequence", 0.1)]))
     monkeypatch.setattr(reproduce, "table1_steps", lambda *a, **k: [])
-    monkeypatch.setattr(reproduce, "run_steps", lambda steps: None)
+    monkeypatch.setattr(reproduce, "run_steps", lambda steps, eval_options=(): None)
     monkeypatch.setattr(reproduce, "table1_rows", lambda steps, commit: [row("sequence", 0.7)])
     rows = reproduce.reproduce_main(["table1", "--tasks", "sequence", "--out-dir", str(tmp_path)])
     written = json.loads((tmp_path / "table1_turtlebot3.json").read_text())
