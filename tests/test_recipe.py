@@ -418,7 +418,10 @@ def test_a_planner_with_more_refinement_passes_trains_saves_and_restarts_from_it
 def test_planner_phi_steps_train_the_planner_without_env_samples(tmp_path):
     import csv
 
-    args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-batches", "0", "--planner-updates", "0"]
+    # one thread: runs repeat bit for bit at a fixed thread count, and --threads 0 would take the
+    # cores free at each run's start, which other processes change between the two runs compared
+    args = TINY + ["--mode", "colearn", "--iterations", "1", "--control-batches", "0", "--planner-updates", "0",
+                   "--threads", "1"]
     plain = main(parse_config(args + ["--planner-phi-steps", "0", "--control-batches", "1",
                                       "--out-dir", str(tmp_path / "plain")]))
     phi = main(parse_config(args + ["--planner-phi-steps", "3", "--out-dir", str(tmp_path / "phi")]))
