@@ -244,16 +244,13 @@ def select_controller(runs, out: Path, last: int = 20) -> dict:
 
 
 def threads_option(overrides) -> list[str]:
-    """``["--threads", N]`` where the train options ``overrides`` set torch's threads (``--threads N``
-    or ``--threads=N``), else ``[]``: what :func:`run_steps` gives the evaluations, so that they run
-    on the threads the training runs were given."""
-    overrides = list(overrides)
-    for index, option in enumerate(overrides):
-        if option.startswith("--threads="):
-            return ["--threads", option.split("=", 1)[1]]
-        if option == "--threads" and index + 1 < len(overrides):
-            return ["--threads", overrides[index + 1]]
-    return []
+    """``["--threads", N]`` where the train options ``overrides`` set torch's threads, else ``[]``:
+    what :func:`run_steps` gives the evaluations, so that they run on the threads the training
+    runs were given."""
+    probe = argparse.ArgumentParser(add_help=False)
+    probe.add_argument("--threads", default=None)
+    known, _ = probe.parse_known_args(list(overrides))
+    return [] if known.threads is None else ["--threads", known.threads]
 
 
 def run_steps(steps: list[dict], eval_options=()) -> None:
@@ -830,23 +827,24 @@ def reproduce_main(argv=None):
     out = Path(args.out_dir or f"runs/{'table1' if args.table == 'ablation' else args.table}/{args.robot}")
     table1_dir = Path(args.table1_dir or f"runs/table1/{args.robot}")
     table1_json = Path(args.table1_json) if args.table1_json else table1_dir / f"table1_{args.robot}.json"
+    eval_options = threads_option(args.override)  # the evaluations' threads, those of the training runs
     if args.table == "table1":
         steps = table1_steps(args.robot, args.tasks, out, args.override, args.episodes, args.seed,
                              args.controller_seeds)
         if not args.report_only:
-            run_steps(steps, threads_option(args.override))
+            run_steps(steps, eval_options)
         rows = table1_rows(steps, git_commit())
     elif args.table == "ablation":
         steps = ablation_steps(args.robot, args.tasks, table1_dir, args.episodes, args.seed)
         if not args.report_only:
-            run_steps(steps, threads_option(args.override))
+            run_steps(steps, eval_options)
         rows = table1_rows(steps, git_commit())
     elif args.table == "table3":
         rows = _table3(args, out, table1_json)
     elif args.table == "milp":
         steps = milp_steps(args.robot, out)
         if not args.report_only:
-            run_steps(steps, threads_option(args.override))
+            run_steps(steps, eval_options)
         rows = milp_rows(steps)
         if rows:
             from dscrl.plots import plot_solve_times
@@ -857,7 +855,7 @@ def reproduce_main(argv=None):
         runs = fig4_runs(args.robot, args.tasks, args.seeds, out, None if args.from_pretrained else table1_dir,
                          args.override, args.episodes, args.seed, args.target_deployment, args.losses)
         if not args.report_only:
-            run_steps(runs, threads_option(args.override))
+            run_steps(runs, eval_options)
         levels = {}
         for task in args.tasks:
             found = table1_levels(args.robot, task, table1_json, args.target_deployment)

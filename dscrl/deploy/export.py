@@ -415,27 +415,18 @@ class PlannerFromMap(nn.Module):
         planner = self.planner
         limit = planner.delta_g * (1.0 - 1e-3)
         start, min_clearance = x0.unsqueeze(1).clone(), planner.min_clearance
-        # onnxruntime runs every node of a Loop body on every pass, so the grid_sample coordinates'
-        # per-row numbers, which depend on the map only, are read here once (_sample_at's slices
-        # and differences, 6 nodes a pass); the arithmetic is _sample_at's, so the plans are the
-        # same floats. They stay [B, 1]: a [B, N] tensor against one number a row takes
-        # onnxruntime's fast broadcast, where [B, N, 2] against [B, 1, 2] takes its slow general one.
-        left, top = lo[:, None, 0].clone(), hi[:, None, 1].clone()
-        width, height = (hi - lo)[:, None, 0].clone(), (hi - lo)[:, None, 1].clone()
-        maps = field.shape[0]
+        # onnxruntime runs every node of a Loop body on every pass, so the map's grid_sample frame
+        # (_sample_at's slices and differences, 6 nodes a pass) is read here once; the samples are
+        # _sample_at's floats. Copies: a loop body's inputs may not alias each other.
+        from dscrl.planner.policy import _grid_frame, _sample_in_frame
 
-        def read_field(points):  # _sample_at(field, points, lo, hi)
-            u = 2.0 * (points[..., 0] - left) / width - 1.0
-            v = 2.0 * (top - points[..., 1]) / height - 1.0
-            grid = torch.stack([u, v], dim=-1).reshape(maps, -1, 1, 2)
-            sampled = F.grid_sample(field, grid, align_corners=False, padding_mode="border")
-            return sampled.squeeze(-1).transpose(1, 2).reshape(points.shape[0], points.shape[1], -1)
+        frame = tuple(number.clone() for number in _grid_frame(lo, hi))
 
         def step(i, loc, best, stalls, done, clear):
             t = loc.shape[1]
             full = planner.plan_from_pretanh(x0, loc)
             plan = full[:, 1:]
-            read = read_field(planner._clearance_points(full, segments))
+            read = _sample_in_frame(field, planner._clearance_points(full, segments), frame)
             shortfall = torch.relu(clearance - read[..., :1])
             if fallback is None:
                 total = shortfall.flatten(1).sum(dim=1)

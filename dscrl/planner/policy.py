@@ -80,16 +80,30 @@ def _field_and_slope(sdf: torch.Tensor, batch: int, lo: torch.Tensor, hi: torch.
     return torch.cat([sdf.unsqueeze(1), slope_x, slope_y], dim=1)
 
 
-def _sample_at(image: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Bilinear reads of ``image [M, K, H, W]`` (row 0 at ``ymax``) at world ``points [B, T, 2]``,
-    rows grouped map-major (B a multiple of M) -> ``[B, T, K]``."""
+def _grid_frame(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The per-row numbers ``[B, 1]`` that turn world points into ``grid_sample`` coordinates: the
+    map's left and top edges, its width and its height (metres). :func:`_sample_at` reads them for
+    each call; a loop that samples one map many times reads them once (``dscrl.deploy.export``)."""
+    size = hi - lo
+    return lo[:, None, 0], hi[:, None, 1], size[:, None, 0], size[:, None, 1]
+
+
+def _sample_in_frame(image: torch.Tensor, points: torch.Tensor, frame: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """:func:`_sample_at` with the map's :func:`_grid_frame` given."""
+    left, top, width, height = frame
     m, b, t = image.shape[0], points.shape[0], points.shape[1]
     # grid_sample coordinates: x left -> right, y top (ymax) -> bottom, cell edges at +-1.
-    u = 2.0 * (points[..., 0] - lo[:, None, 0]) / (hi - lo)[:, None, 0] - 1.0
-    v = 2.0 * (hi[:, None, 1] - points[..., 1]) / (hi - lo)[:, None, 1] - 1.0
+    u = 2.0 * (points[..., 0] - left) / width - 1.0
+    v = 2.0 * (top - points[..., 1]) / height - 1.0
     grid = torch.stack([u, v], dim=-1).reshape(m, (b // m) * t, 1, 2)
     return (F.grid_sample(image, grid, align_corners=False, padding_mode="border")  # [M, K, BT/M, 1]
             .squeeze(-1).transpose(1, 2).reshape(b, t, -1))
+
+
+def _sample_at(image: torch.Tensor, points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Bilinear reads of ``image [M, K, H, W]`` (row 0 at ``ymax``) at world ``points [B, T, 2]``,
+    rows grouped map-major (B a multiple of M) -> ``[B, T, K]``."""
+    return _sample_in_frame(image, points, _grid_frame(lo, hi))
 
 
 _SDF_WORKER = None
