@@ -110,6 +110,20 @@ def success_flags(records: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torc
     return satisfied, followed, satisfied & followed
 
 
+def read_episode_outcomes(path) -> list[dict]:
+    """The rows ``dscrl eval --episodes-out`` wrote (:func:`episode_outcomes`), with ``success`` a bool
+    and ``time_s`` a float, as :func:`paired_time_to_reach` takes them."""
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    missing = {"success", "time_s"} - set(rows[0] if rows else {})
+    if not rows or missing:
+        raise ValueError(f"{path} is not a `dscrl eval --episodes-out` file: "
+                         + ("it has no episodes" if not rows else f"no column {', '.join(sorted(missing))}"))
+    return [{**row, "success": row["success"] == "True", "time_s": float(row["time_s"])} for row in rows]
+
+
 def paired_time_to_reach(first: list[dict], second: list[dict]) -> tuple[float, float, int]:
     """TtR of two evaluations over the episodes *both* succeed on: ``(ttr_first, ttr_second, n)``.
 

@@ -112,10 +112,12 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
         for deployment in DEPLOYMENTS:  # the paper's first: a run cut short has its rows
             for column in COLUMNS:
                 result = run / f"eval_{column}_{deployment}.json"
+                episodes_csv = result.with_suffix(".csv")  # per episode: TtR on the two columns' common successes
                 argv = [str(run), "--episodes", str(episodes), "--seed", str(seed), "--deployment", deployment,
-                        "--json-out", str(result)] + (["--unaligned"] if column == "unaligned" else [])
+                        "--json-out", str(result), "--episodes-out", str(episodes_csv)] + \
+                    (["--unaligned"] if column == "unaligned" else [])
                 steps.append({"name": f"eval {task} {column} {deployment}", "kind": "eval", "done": result,
-                              "argv": argv, "row": {"table": "table1", "robot": robot, "deployment": deployment,
+                              "episodes_out": episodes_csv, "argv": argv, "row": {"table": "table1", "robot": robot, "deployment": deployment,
                                                     "task": task, "column": column, "episodes": episodes,
                                                     "seed": seed}})
     return steps
@@ -313,8 +315,13 @@ def milp_markdown(rows: list[dict]) -> str:
 
 def table1_rows(steps: list[dict], commit: str) -> list[dict]:
     """A row per finished evaluation step (one not run yet, under ``--report-only``, has none), with the
-    commit its evaluation ran at (``commit``, the table's, for an evaluation file that does not say)."""
-    rows = []
+    commit its evaluation ran at (``commit``, the table's, for an evaluation file that does not say).
+    Where both columns of a task and deployment kept their episodes (``episodes_out``), each of the two
+    rows also has ``ttr_common_s``, its TtR on the ``common_successes`` episodes both pairs succeed on
+    (:func:`dscrl.eval.paired_time_to_reach`)."""
+    from dscrl.eval import paired_time_to_reach, read_episode_outcomes
+
+    rows, outcomes = [], {}
     for step in steps:
         if step["kind"] != "eval" or not Path(step["done"]).exists():
             continue
@@ -322,6 +329,17 @@ def table1_rows(steps: list[dict], commit: str) -> list[dict]:
         rows.append({**step["row"], "sr": result["success_rate"], "ttr_s": result["time_to_reach"],
                      "collision_rate": result["collision_rate"], "plan_satisfaction": result["plan_satisfaction"],
                      "commit": result.get("commit", commit)})  # the evaluation's own commit where it recorded one
+        if step.get("episodes_out") and Path(step["episodes_out"]).exists():
+            outcomes[id(rows[-1])] = read_episode_outcomes(step["episodes_out"])
+    pairs = {}
+    for row in rows:
+        if id(row) in outcomes and row.get("column") in COLUMNS:
+            pairs.setdefault((row["task"], row["deployment"]), {})[row["column"]] = row
+    for pair in pairs.values():
+        if len(pair) == len(COLUMNS):
+            u, a = pair["unaligned"], pair["aligned"]
+            u["ttr_common_s"], a["ttr_common_s"], n = paired_time_to_reach(outcomes[id(u)], outcomes[id(a)])
+            u["common_successes"] = a["common_successes"] = n
     return rows
 
 
@@ -336,16 +354,20 @@ def table1_markdown(rows: list[dict]) -> str:
         title = ("the paper's deployment (the plan as the planner gives it)" if deployment == "paper" else
                  "the full deployment (clearance projection, best of 8 plans, refinement, replanning round tight "
                  "passages" + (", steering collision monitor)" if rows[0]["robot"] == "turtlebot3" else ")"))
+        common = any("ttr_common_s" in row for row in cells.values())  # the column where episodes were kept
         out += [f"**{robot}, {title}**", "",
                 "| task | SR without alignment | SR with alignment | TtR without (s) | TtR with (s) | "
-                "plans with phi > 0, without / with | collisions, without / with | episodes |",
-                "|---|---|---|---|---|---|---|---|"]
+                + ("TtR on the episodes both succeed on, without / with (s) | " if common else "")
+                + "plans with phi > 0, without / with | collisions, without / with | episodes |",
+                "|---|---|---|---|---|---|---|---|" + ("---|" if common else "")]
         for task in dict.fromkeys(task for task, _ in cells):
             u, a = cells.get((task, "unaligned")), cells.get((task, "aligned"))
 
             episodes = (a or u)["episodes"]
+            paired = (f"{_cell(u, 'ttr_common_s', False)} / {_cell(a, 'ttr_common_s', False)} "
+                      f"({(a or u).get('common_successes', '-')} episodes) | " if common else "")
             out.append(f"| {task} | {_cell(u, 'sr', True)} | {_cell(a, 'sr', True)} | {_cell(u, 'ttr_s', False)} | "
-                       f"{_cell(a, 'ttr_s', False)} | {_cell(u, 'plan_satisfaction', True)} / "
+                       f"{_cell(a, 'ttr_s', False)} | {paired}{_cell(u, 'plan_satisfaction', True)} / "
                        f"{_cell(a, 'plan_satisfaction', True)} | {_cell(u, 'collision_rate', True)} / "
                        f"{_cell(a, 'collision_rate', True)} | {episodes} |")
         out.append("")

@@ -10,22 +10,15 @@ maps (same --seed and --episodes), this prints both columns' TtR on their common
 """
 
 import argparse
-import csv
 
-from dscrl.eval import paired_time_to_reach
+from dscrl.eval import paired_time_to_reach, read_episode_outcomes
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("first", help="per-episode CSV of the first evaluation (dscrl eval --episodes-out)")
 parser.add_argument("second", help="per-episode CSV of the second evaluation, same maps")
 args = parser.parse_args()
 
-
-def read(path):
-    with open(path, newline="") as f:
-        return [{"success": row["success"] == "True", "time_s": float(row["time_s"])} for row in csv.DictReader(f)]
-
-
-first, second = read(args.first), read(args.second)
+first, second = read_episode_outcomes(args.first), read_episode_outcomes(args.second)
 ttr_first, ttr_second, n = paired_time_to_reach(first, second)
 print(f"common successes: {n} of {len(first)} episodes")
 print(f"TtR {args.first}: {ttr_first:.3f} s   {args.second}: {ttr_second:.3f} s   difference: {ttr_second - ttr_first:+.3f} s")

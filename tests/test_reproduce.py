@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from dscrl import reproduce
+from dscrl.eval import read_episode_outcomes
 from dscrl.recipes.config import read_config_file
 
 TINY = ("--horizon 8 --num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 --resolution 64 "
@@ -91,10 +92,20 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     assert all(r["episodes"] == 4 and 0 <= r["sr"] <= 1 and r["robot"] == "turtlebot3" for r in rows)
     evaluated = json.loads((tmp_path / "sequence" / "eval_aligned_paper.json").read_text())
     assert evaluated["commit"] and all(r["commit"] == evaluated["commit"] for r in rows)  # each cell's own commit
-    assert json.loads((tmp_path / "table1_turtlebot3.json").read_text()) == rows
+    assert json.loads((tmp_path / "table1_turtlebot3.json").read_text()) == json.loads(json.dumps(rows))  # NaN: one object
     markdown = (tmp_path / "table1_turtlebot3.md").read_text()
     assert "paper's deployment" in markdown and "SR without alignment" in markdown
     assert markdown.index("paper's deployment") < markdown.index("full deployment")
+    # each pair's TtR on the episodes both columns succeed on, from the evaluations' per-episode files
+    unaligned, aligned = (read_episode_outcomes(tmp_path / "sequence" / f"eval_{c}_paper.csv")
+                          for c in ("unaligned", "aligned"))
+    assert len(unaligned) == len(aligned) == 4
+    both = [k for k in range(4) if unaligned[k]["success"] and aligned[k]["success"]]
+    paper = {r["column"]: r for r in rows if r["deployment"] == "paper"}
+    assert paper["aligned"]["common_successes"] == paper["unaligned"]["common_successes"] == len(both)
+    if both:
+        assert paper["aligned"]["ttr_common_s"] == pytest.approx(sum(aligned[k]["time_s"] for k in both) / len(both))
+    assert "TtR on the episodes both succeed on" in markdown and f"({len(both)} episodes)" in markdown
 
     def refuse(argv):
         raise AssertionError(f"a finished step ran again: {argv}")
@@ -106,7 +117,9 @@ def test_table1_runs_every_step_once_and_writes_json_and_markdown(tmp_path, monk
     # --report-only runs nothing: a cell not evaluated yet is left out of the JSON and a dash in the markdown
     (tmp_path / "sequence" / "eval_aligned_full.json").rename(tmp_path / "aside.json")
     partial = reproduce.reproduce_main(["--report-only", *argv])  # before --override, which takes the rest
-    assert partial == [r for r in rows if (r["column"], r["deployment"]) != ("aligned", "full")]
+    unpaired = {"ttr_common_s", "common_successes"}  # the unaligned full cell has no aligned one to pair with now
+    assert partial == [{k: v for k, v in r.items() if r["deployment"] == "paper" or k not in unpaired}
+                       for r in rows if (r["column"], r["deployment"]) != ("aligned", "full")]
     full_table = (tmp_path / "table1_turtlebot3.md").read_text().split("full deployment")[1]
     assert "| sequence |" in full_table and "| - |" in full_table
     (tmp_path / "aside.json").rename(tmp_path / "sequence" / "eval_aligned_full.json")
