@@ -275,6 +275,25 @@ def test_a_config_file_inherits_its_base_and_a_cycle_or_missing_base_is_named(tm
         read_config_file(variant)
 
 
+def test_the_commit_says_when_the_package_code_differs_from_it(monkeypatch):
+    import subprocess
+
+    from dscrl import provenance
+
+    def git(status):
+        def run(argv, **kwargs):
+            out = "abc1234\n" if "rev-parse" in argv else status
+            return subprocess.CompletedProcess(argv, 0, stdout=out, stderr="")
+        return run
+
+    for status, expected in (("", "abc1234"), (" M dscrl/eval.py\n", "abc1234-dirty")):
+        provenance.git_commit.cache_clear()
+        monkeypatch.setattr(provenance.subprocess, "run", git(status))
+        assert provenance.git_commit() == expected
+    provenance.git_commit.cache_clear()
+    monkeypatch.undo()
+
+
 def test_the_commit_is_read_once_per_process(monkeypatch):
     from dscrl import provenance
 
