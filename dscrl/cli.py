@@ -11,7 +11,6 @@ Bad input ends the command with one line naming the problem (exit status 2), nev
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -186,7 +185,7 @@ def _eval(argv):
     import dataclasses
 
     from dscrl.checkpoint import load_checkpoint, state_dict_from
-    from dscrl.eval import ROBOT_NAMES, EvalResult, episode_outcomes, format_table
+    from dscrl.eval import ROBOT_NAMES, EvalResult, episode_outcomes, format_table, write_episode_outcomes
     from dscrl.planner.deployment import ADDITIONS, WHEELED_ONLY, deployment_for
     from dscrl.recipes.build import evaluate_held_out, run_weights, set_threads
     from dscrl.recipes.config import DEPLOYMENT_OPTIONS, FIELDS, ConfigError, check_option, config_from_checkpoint
@@ -281,11 +280,7 @@ def _eval(argv):
 
         Path(args.json_out).write_text(json.dumps({**result.as_dict(), "commit": git_commit()}, indent=2))
     if args.episodes_out:
-        rows = episode_outcomes(records, env.control_period)
-        with open(args.episodes_out, "w", newline="") as out:
-            writer = csv.DictWriter(out, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        write_episode_outcomes(args.episodes_out, episode_outcomes(records, env.control_period))
     if args.plot_out:
         from dscrl.plots import episode_panels, save_episodes
 

@@ -110,9 +110,19 @@ def success_flags(records: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torc
     return satisfied, followed, satisfied & followed
 
 
+def write_episode_outcomes(path, rows: list[dict]) -> None:
+    """:func:`episode_outcomes` rows as a CSV file, one line per episode (``dscrl eval --episodes-out``)."""
+    import csv
+
+    with open(path, "w", newline="") as out:
+        writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def read_episode_outcomes(path) -> list[dict]:
-    """The rows ``dscrl eval --episodes-out`` wrote (:func:`episode_outcomes`), with ``success`` a bool
-    and ``time_s`` a float, as :func:`paired_time_to_reach` takes them."""
+    """The rows :func:`write_episode_outcomes` wrote, with ``success`` a bool and ``time_s`` a float,
+    as :func:`paired_time_to_reach` takes them."""
     import csv
 
     with open(path, newline="") as f:

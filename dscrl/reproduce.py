@@ -117,9 +117,9 @@ def table1_steps(robot: str, tasks, out: Path, overrides=(), episodes: int = 100
                         "--json-out", str(result), "--episodes-out", str(episodes_csv)] + \
                     (["--unaligned"] if column == "unaligned" else [])
                 steps.append({"name": f"eval {task} {column} {deployment}", "kind": "eval", "done": result,
-                              "episodes_out": episodes_csv, "argv": argv, "row": {"table": "table1", "robot": robot, "deployment": deployment,
-                                                    "task": task, "column": column, "episodes": episodes,
-                                                    "seed": seed}})
+                              "episodes_out": episodes_csv, "argv": argv,
+                              "row": {"table": "table1", "robot": robot, "deployment": deployment, "task": task,
+                                      "column": column, "episodes": episodes, "seed": seed}})
     return steps
 
 
@@ -321,24 +321,22 @@ def table1_rows(steps: list[dict], commit: str) -> list[dict]:
     (:func:`dscrl.eval.paired_time_to_reach`)."""
     from dscrl.eval import paired_time_to_reach, read_episode_outcomes
 
-    rows, outcomes = [], {}
+    rows, kept = [], {}  # kept: (task, deployment) -> {column: (row, its episodes)}
     for step in steps:
         if step["kind"] != "eval" or not Path(step["done"]).exists():
             continue
         result = json.loads(Path(step["done"]).read_text())
-        rows.append({**step["row"], "sr": result["success_rate"], "ttr_s": result["time_to_reach"],
-                     "collision_rate": result["collision_rate"], "plan_satisfaction": result["plan_satisfaction"],
-                     "commit": result.get("commit", commit)})  # the evaluation's own commit where it recorded one
+        row = {**step["row"], "sr": result["success_rate"], "ttr_s": result["time_to_reach"],
+               "collision_rate": result["collision_rate"], "plan_satisfaction": result["plan_satisfaction"],
+               "commit": result.get("commit", commit)}  # the evaluation's own commit where it recorded one
+        rows.append(row)
         if step.get("episodes_out") and Path(step["episodes_out"]).exists():
-            outcomes[id(rows[-1])] = read_episode_outcomes(step["episodes_out"])
-    pairs = {}
-    for row in rows:
-        if id(row) in outcomes and row.get("column") in COLUMNS:
-            pairs.setdefault((row["task"], row["deployment"]), {})[row["column"]] = row
-    for pair in pairs.values():
-        if len(pair) == len(COLUMNS):
-            u, a = pair["unaligned"], pair["aligned"]
-            u["ttr_common_s"], a["ttr_common_s"], n = paired_time_to_reach(outcomes[id(u)], outcomes[id(a)])
+            kept.setdefault((row["task"], row["deployment"]), {})[row["column"]] = \
+                (row, read_episode_outcomes(step["episodes_out"]))
+    for pair in kept.values():
+        if set(pair) == set(COLUMNS):
+            (u, u_episodes), (a, a_episodes) = pair["unaligned"], pair["aligned"]
+            u["ttr_common_s"], a["ttr_common_s"], n = paired_time_to_reach(u_episodes, a_episodes)
             u["common_successes"] = a["common_successes"] = n
     return rows
 

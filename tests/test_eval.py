@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from dscrl.eval import (EvalResult, episode_outcomes, format_table, paired_time_to_reach, read_episode_outcomes,
-                        summarize)
+                        summarize, write_episode_outcomes)
 
 
 def _records(robustness, success, collision, steps):
@@ -67,14 +67,9 @@ def test_per_episode_outcomes_add_up_to_the_summary_and_pair_on_common_successes
 
 
 def test_episode_files_read_back_as_written_and_other_files_are_refused(tmp_path):
-    import csv
-
     rows = episode_outcomes(_records([0.1, -0.2], [True, True], [False, False], [30, 50]), control_period=0.1)
     path = tmp_path / "episodes.csv"
-    with open(path, "w", newline="") as out:
-        writer = csv.DictWriter(out, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_episode_outcomes(path, rows)
     back = read_episode_outcomes(path)
     assert [(r["success"], r["time_s"]) for r in back] == [(r["success"], pytest.approx(r["time_s"])) for r in rows]
     (tmp_path / "other.csv").write_text("episode,sr\n0,1\n")
