@@ -13,7 +13,7 @@ task:
   num_maps: 512
   eval_maps: 200
 planner:
-  planner_pretrain_steps: 8000    # phi satisfaction on the training maps still rises at 3,000 steps (Branch: 0.36-0.41 over the last 300)
+  planner_pretrain_steps: 8000    # phi satisfaction on the training maps still rises at 3,000 steps (Branch: 0.32-0.41 over its last 300, rising)
   planner_pretrain_batch: 256
 controller:
   doggo_gait: true

@@ -13,7 +13,7 @@ task:
   num_maps: 512
   eval_maps: 200
 planner:
-  planner_pretrain_steps: 3000    # level from about step 700 on (phi satisfaction on the training maps 0.70-0.89)
+  planner_pretrain_steps: 3000    # level from about step 700 on (phi satisfaction on the training maps 0.69-0.89)
   planner_pretrain_batch: 256
 controller:
   doggo_gait: true
