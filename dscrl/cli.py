@@ -320,8 +320,13 @@ def _plot(argv):
     from dscrl.plots import plot_training_curves
 
     for run in args.runs:
-        if not (Path(run) / "logs" / "scalars" / f"{args.scalar}.csv").exists():
-            raise SystemExit(f"dscrl plot: {run} has no logged {args.scalar!r} (looked in {run}/logs/scalars)")
+        scalars = Path(run) / "logs" / "scalars"
+        if not Path(run).is_dir():
+            raise SystemExit(f"dscrl plot: {run} is not a run folder (it does not exist)")
+        if not (scalars / f"{args.scalar}.csv").exists():
+            logged = sorted(str(f.relative_to(scalars).with_suffix("")) for f in scalars.rglob("*.csv"))
+            hint = f"; it logs {', '.join(logged)}" if logged else "; it has no CSV logs"
+            raise SystemExit(f"dscrl plot: {run} has no logged {args.scalar!r} (looked in {scalars}){hint}")
     out = args.out or Path(args.runs[0]) / "training_curves.png"
     path = plot_training_curves({Path(r).name: Path(r) / "logs" for r in args.runs}, args.scalar, out)
     print(f"wrote {path}")

@@ -36,3 +36,13 @@ def test_console_entry_point_exits_zero_on_success():
 def test_quickstart_refuses_an_unknown_shipped_robot_before_training():
     with pytest.raises(SystemExit, match="unknown robot 'roomba'"):
         main(["quickstart", "--shipped-robots", "roomba"])
+
+
+def test_plot_names_a_missing_run_and_the_scalars_a_run_logs(tmp_path):
+    with pytest.raises(SystemExit, match="is not a run folder"):
+        main(["plot", str(tmp_path / "absent")])
+    train = tmp_path / "run" / "logs" / "scalars" / "train"
+    train.mkdir(parents=True)
+    (train / "reward_h.csv").write_text("0,1.0\n")
+    with pytest.raises(SystemExit, match=r"no logged 'train/success_rate'.*it logs train/reward_h"):
+        main(["plot", str(tmp_path / "run")])
