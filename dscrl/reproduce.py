@@ -533,21 +533,27 @@ def _seed_runs(folder: str, title: str, robot: str, task: str, seeds: int, out: 
     return runs
 
 
+def _finite(value) -> bool:
+    return value is not None and math.isfinite(float(value))
+
+
 def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[dict]:
     """One JSON row per (task, loss) from ``outcomes[(task, loss)]``, a list of per-seed
     :func:`train_until_converged` results: samples mean +- std over the converged seeds (None where
-    none converged), the number converged, and the mean wall clock to convergence."""
+    none converged), the number converged, the mean wall clock to convergence, and the longest wall
+    clock any seed ran (what a cell no seed converged in cost)."""
     rows = []
     for (task, loss), seeds in outcomes.items():
         hit = [s for s in seeds if s["converged"]]
         samples = [float(s["samples"]) for s in hit]
-        clocks = [float(s["wall_clock_s"]) for s in hit if s["wall_clock_s"] is not None
-                  and s["wall_clock_s"] == s["wall_clock_s"]]
+        clocks = [float(s["wall_clock_s"]) for s in hit if _finite(s["wall_clock_s"])]
+        spent = [float(s["wall_clock_s"]) for s in seeds if _finite(s["wall_clock_s"])]
         rows.append({"table": "table3", "robot": robot, "task": task, "loss": loss, "seeds": len(seeds),
                      "converged": len(hit), "unfinished": sum(not s.get("finished", True) for s in seeds),
                      "samples_mean": statistics.fmean(samples) if samples else None,
                      "samples_std": statistics.pstdev(samples) if len(samples) > 1 else (0.0 if samples else None),
                      "wall_clock_s_mean": statistics.fmean(clocks) if clocks else None,
+                     "wall_clock_s_run_max": max(spent) if spent else None,
                      "samples_run_max": max(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
                      "target_sr": targets[task]["aligned"], "target_source": targets[task]["source"],
                      "tolerance": TOLERANCE, "commit": commit})
@@ -581,7 +587,8 @@ def table3_markdown(rows: list[dict]) -> str:
                 f" ({row['converged']}/{row['seeds']} seeds" + (f", {unfinished} unfinished)" if unfinished else ")")
             if not row["converged"]:  # how far its seeds got: a dash at 2 M is not one at 100 M
                 samples.append(f"-{part[:-1]}, up to {row['samples_run_max'] / 1e6:.2f})")
-                clocks.append("-")
+                spent = row.get("wall_clock_s_run_max")  # absent from rows written before it was kept
+                clocks.append("-" if spent is None else f"- (up to {spent:.0f})")
                 dashes = True
                 continue
             # one converged seed has no spread to show; its count says so
@@ -596,7 +603,7 @@ def table3_markdown(rows: list[dict]) -> str:
             + (f"{counts[0]}." if len(counts) == 1 else f"{counts[0]} to {counts[-1]} (each cell's count beside it).")]
     if dashes:
         out.append("A dash: no seed converged within the samples run (\"up to\": the most any of its seeds "
-                   "ran, x 10^6).")
+                   "ran, x 10^6, and in the wall-clock column the longest any of them trained, s).")
     if any(r.get("unfinished") for r in rows):
         out.append("An unfinished seed has neither converged nor spent its samples yet (stopped, or still "
                    "training): the table shows the runs as they are (`--report-only`); the command without it "

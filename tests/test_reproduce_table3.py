@@ -117,10 +117,12 @@ def test_table3_rows_and_markdown():
     assert (stl["samples_mean"], stl["samples_std"], stl["converged"], stl["seeds"]) == (4e6, 1e6, 2, 2)
     assert stl["wall_clock_s_mean"] == 200.0 and stl["table"] == "table3" and stl["commit"] == "abc123"
     assert rs["converged"] == 0 and rs["samples_mean"] is None and rs["samples_run_max"] == 2e6
+    assert rs["wall_clock_s_run_max"] == 99.0 and rm["wall_clock_s_run_max"] == 900.0
     assert rm["converged"] == 1 and rm["samples_mean"] == 9e6 and rm["samples_std"] == 0.0
     markdown = reproduce.table3_markdown(json.loads(json.dumps(rows)))  # what the JSON file gives back
     line = next(row for row in markdown.splitlines() if row.startswith("| cover"))
-    assert line.startswith("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds, up to 2.00) | 9.00 (1/2 seeds) |")
+    assert line == ("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds, up to 2.00) | 9.00 (1/2 seeds) "
+                    "| 200 | - (up to 99) | 900 |")
     assert "A dash: no seed converged within the samples run" in markdown
 
 
