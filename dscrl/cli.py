@@ -315,9 +315,12 @@ def _plot(argv):
     parser.add_argument("--scalar", default="train/success_rate", help="logged scalar (default: train/success_rate)")
     parser.add_argument("--out", default=None, help="output image (default: training_curves.png in the first run's "
                         "folder)")
+    parser.add_argument("--title", default=None, help="the figure's title (default: the scalar against env samples)")
     args = parser.parse_args(argv)
+    if len(set(map(str, map(Path, args.runs)))) < len(args.runs):
+        raise SystemExit("dscrl plot: a run folder is given twice")
 
-    from dscrl.plots import plot_training_curves
+    from dscrl.plots import plot_training_curves, run_labels
 
     for run in args.runs:
         scalars = Path(run) / "logs" / "scalars"
@@ -328,7 +331,9 @@ def _plot(argv):
             hint = f"; it logs {', '.join(logged)}" if logged else "; it has no CSV logs"
             raise SystemExit(f"dscrl plot: {run} has no logged {args.scalar!r} (looked in {scalars}){hint}")
     out = args.out or Path(args.runs[0]) / "training_curves.png"
-    path = plot_training_curves({Path(r).name: Path(r) / "logs" for r in args.runs}, args.scalar, out)
+    labels = run_labels(args.runs)
+    path = plot_training_curves({label: Path(r) / "logs" for label, r in zip(labels, args.runs)}, args.scalar, out,
+                                title=args.title)
     print(f"wrote {path}")
     return path
 

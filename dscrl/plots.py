@@ -238,6 +238,19 @@ def _samples_axis(ax, xlabel: str) -> None:
     ax.set_xlabel(xlabel)
 
 
+def run_labels(runs) -> list[str]:
+    """Legend labels of run folders: each folder's last path parts, as few as make every label
+    unique (``a/rs/seed0`` and ``b/rs/seed0`` give ``a/rs/seed0`` and ``b/rs/seed0``; ``x/seed0`` and
+    ``x/seed1`` give ``seed0`` and ``seed1``), so that runs of the same seed in two sweeps do not
+    share one curve's label."""
+    parts = [Path(r).resolve().parts for r in runs]
+    for depth in range(1, max(map(len, parts), default=1) + 1):
+        labels = ["/".join(p[-depth:]) for p in parts]
+        if len(set(labels)) == len(labels):
+            return labels
+    raise ValueError(f"run folders are not distinct: {[str(r) for r in runs]}")
+
+
 def plot_training_curves(runs: dict, scalar: str, path, levels: dict | None = None, title: str | None = None,
                          xlabel: str = "env samples (transitions)"):
     """Plots ``scalar`` against env samples into ``path`` for several runs, ``{label: log_dir}``, or

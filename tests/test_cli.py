@@ -46,3 +46,19 @@ def test_plot_names_a_missing_run_and_the_scalars_a_run_logs(tmp_path):
     (train / "reward_h.csv").write_text("0,1.0\n")
     with pytest.raises(SystemExit, match=r"no logged 'train/success_rate'.*it logs train/reward_h"):
         main(["plot", str(tmp_path / "run")])
+
+
+def test_plot_draws_two_sweeps_runs_of_one_seed_as_two_curves(tmp_path, monkeypatch):
+    drawn = {}
+    monkeypatch.setattr("dscrl.plots.plot_training_curves",
+                        lambda runs, scalar, out, title=None: drawn.update(runs) or out)
+    runs = []
+    for sweep in ("a", "b"):
+        run = tmp_path / sweep / "rs" / "seed0"
+        (run / "logs" / "scalars" / "train").mkdir(parents=True)
+        (run / "logs" / "scalars" / "train" / "success_rate.csv").write_text("0,0.5\n")
+        runs.append(str(run))
+    main(["plot", *runs, "--out", str(tmp_path / "curves.png")])
+    assert sorted(drawn) == ["a/rs/seed0", "b/rs/seed0"]
+    with pytest.raises(SystemExit, match="given twice"):
+        main(["plot", runs[0], runs[0]])

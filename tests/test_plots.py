@@ -81,3 +81,13 @@ def test_a_clip_with_frames_beside_the_map_is_wider_and_write_clip_checks_its_fr
     with pytest.raises(ValueError, match="of one size"):
         write_clip(tmp_path / "c.gif", [beside[0], np.zeros((10, 10, 3), np.uint8)])
     assert write_clip(tmp_path / "c.mp4", beside, captions=[f"t = {k}" for k in range(len(beside))]).exists()
+
+
+def test_run_labels_are_the_fewest_path_parts_that_tell_runs_apart(tmp_path):
+    from dscrl.plots import run_labels
+
+    assert run_labels([tmp_path / "x" / "seed0", tmp_path / "x" / "seed1"]) == ["seed0", "seed1"]
+    assert run_labels([tmp_path / "a" / "rs" / "seed0", tmp_path / "b" / "rs" / "seed0"]) == ["a/rs/seed0",
+                                                                                              "b/rs/seed0"]
+    with pytest.raises(ValueError, match="not distinct"):
+        run_labels([tmp_path / "x", tmp_path / "x"])
