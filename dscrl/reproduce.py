@@ -560,6 +560,27 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
     return rows
 
 
+def _baseline_ratios(cells: dict) -> list[str]:
+    """Per task and baseline (``rs``, ``rm``) that ran, its samples as a multiple of each ours column
+    that converged (``stl``, ``stl_phi``): the converged means' ratio, or, where the baseline never
+    converged, a lower bound (the most samples its seeds ran without converging)."""
+    lines = []
+    for task in dict.fromkeys(task for task, _ in cells):
+        ours = [cells[(task, loss)] for loss in ROWS if loss not in ("rs", "rm") and (task, loss) in cells
+                and cells[(task, loss)]["converged"]]
+        for loss in ("rs", "rm"):
+            row = cells.get((task, loss))
+            if row is None:
+                continue
+            for mine in ours:
+                if row["converged"]:
+                    what = f"{row['samples_mean'] / mine['samples_mean']:.1f} x"
+                else:
+                    what = f"not converged by {row['samples_run_max'] / mine['samples_mean']:.1f} x"
+                lines.append(f"{task}, {LOSS_NAMES[loss]}: {what} the mean of {LOSS_NAMES[mine['loss']]}")
+    return lines
+
+
 def table3_markdown(rows: list[dict]) -> str:
     """The markdown of Table III from its JSON rows: samples to converge (x 10^6) per task and loss."""
     if not rows:
@@ -597,6 +618,10 @@ def table3_markdown(rows: list[dict]) -> str:
             clocks.append("-" if row["wall_clock_s_mean"] is None else f"{row['wall_clock_s_mean']:.0f}")
         out.append(f"| {task} | {100 * first['target_sr']:.1f}% | " + " | ".join(samples) + " | "
                    + " | ".join(clocks) + " |")
+    ratios = _baseline_ratios(cells)
+    if ratios:
+        out += ["", "Baselines against ours (the paper's claim: they need more samples or do not converge): "
+                + "; ".join(ratios) + "."]
     sources = sorted({r["target_source"] for r in rows})
     counts = sorted({r["seeds"] for r in rows})
     out += ["", f"Targets: the aligned SR of {', '.join(sources)}. Seeds per cell: "

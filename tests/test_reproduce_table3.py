@@ -124,6 +124,9 @@ def test_table3_rows_and_markdown():
     assert line == ("| cover | 96.1% | 4.00 +- 1.00 | - (0/2 seeds, up to 2.00) | 9.00 (1/2 seeds) "
                     "| 200 | - (up to 99) | 900 |")
     assert "A dash: no seed converged within the samples run" in markdown
+    # 2 M without converging against ours' 4 M mean: 0.5 x, a lower bound; RM's one seed at 9 M: 2.2 x
+    assert ("cover, RS (eq. 5): not converged by 0.5 x the mean of Ours (eq. 4); cover, RM: 2.2 x the mean of "
+            "Ours (eq. 4)" in markdown)
 
 
 def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
