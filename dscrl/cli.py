@@ -316,9 +316,14 @@ def _plot(argv):
     parser.add_argument("--out", default=None, help="output image (default: training_curves.png in the first run's "
                         "folder)")
     parser.add_argument("--title", default=None, help="the figure's title (default: the scalar against env samples)")
+    parser.add_argument("--labels", nargs="+", default=None, help="one legend label per run, in order (default: "
+                        "the fewest trailing parts of each run's path that tell the runs apart)")
     args = parser.parse_args(argv)
     if len(set(map(str, map(Path, args.runs)))) < len(args.runs):
         raise SystemExit("dscrl plot: a run folder is given twice")
+    if args.labels is not None and (len(args.labels) != len(args.runs) or len(set(args.labels)) < len(args.labels)):
+        raise SystemExit(f"dscrl plot: --labels needs one distinct label per run ({len(args.runs)} runs, "
+                         f"{len(args.labels)} labels, {len(set(args.labels))} distinct)")
 
     from dscrl.plots import plot_training_curves, run_labels
 
@@ -331,7 +336,7 @@ def _plot(argv):
             hint = f"; it logs {', '.join(logged)}" if logged else "; it has no CSV logs"
             raise SystemExit(f"dscrl plot: {run} has no logged {args.scalar!r} (looked in {scalars}){hint}")
     out = args.out or Path(args.runs[0]) / "training_curves.png"
-    labels = run_labels(args.runs)
+    labels = args.labels or run_labels(args.runs)
     path = plot_training_curves({label: Path(r) / "logs" for label, r in zip(labels, args.runs)}, args.scalar, out,
                                 title=args.title)
     print(f"wrote {path}")
