@@ -44,9 +44,14 @@ def _faults(keep: bool) -> int:
 
 @pytest.mark.skipif(not GLIBC, reason="mallopt is glibc's")
 def test_freed_tensors_are_reused_without_page_faults():
-    default, kept = _faults(keep=False), _faults(keep=True)
-    assert default > 10 * 100  # glibc's defaults: hundreds of faults a step (its trims and fresh mmaps)
-    assert kept < default / 10
+    # Three tries each. glibc's defaults fault thousands of pages over the ten steps in most tries
+    # (its trims and fresh mmaps), but its dynamic mmap threshold can settle early and leave a try
+    # with a few hundred; with the setting every try stays low, a few hundred at most on a loaded
+    # machine. So: some default try above 100 a step, and no try with the setting above it.
+    default = [_faults(keep=False) for _ in range(3)]
+    kept = [_faults(keep=True) for _ in range(3)]
+    assert max(default) > 10 * 100, default
+    assert max(kept) < 10 * 100, kept
 
 
 def test_bad_thresholds_are_refused_with_their_name():
