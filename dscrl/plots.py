@@ -223,7 +223,7 @@ def normalised_score(values: np.ndarray, low: float, high: float) -> np.ndarray:
 SCALAR_NAMES = {"train/success_rate": "SR of the sampled plans followed in training", "eval/success_rate": "held-out success rate",
                 "train/reward_h": "r_h (steps to reach g_T, "
                 "negated)", "pretrain/control_follow_rate": "random-goal paths followed",
-                "train/planner_robustness": "exact phi of the sampled plans, batch mean (m)",
+                "train/planner_robustness": "mean exact phi of the sampled plans (m)",
                 "train/planner_satisfaction": "sampled plans with phi > 0",
                 "train/planner_lambda": "lambda (PID Lagrange multiplier)"}
 

@@ -4,10 +4,11 @@
 # after every chunk the run's own evaluation gives the held-out SR under the paper's deployment
 # (the plan as the planner gives it), and the run stops once that SR is within 5% of the task's
 # Table I figure, or at --max-samples env transitions.
-# Same settings for the three losses (stl, rs, rm); only `loss` differs. Tuned per loss, with the
-# same grid for each: lr_planner in {1e-3, 3e-3} and pid_kp in {0.5, 1.0} (lambda's gain, which
-# scales how strongly phi or the shaped reward enters), by `--override --lr-planner X --pid-kp Y`
-# over 5 seeds. The values below are the recipe's defaults; no grid result has chosen them yet.
+# Same settings for the three losses (stl, rs, rm); only `loss` differs. The values below are the
+# recipe's defaults. Tuned for the reward machine on Cover seed 0, one option at a time to 2 M
+# samples: 8 planner steps of 32 plans per iteration (ours' tuned option; its planner then drifts
+# off the map), lr_planner 1e-3, pid_kp 0.5, 512 plans a step; none gave a held-out success or a
+# sampled plan that satisfies phi, so these values stay (docs/results.md, Table III).
 run:
   mode: colearn
   loss: rm
