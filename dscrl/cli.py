@@ -319,7 +319,7 @@ def _plot(argv):
     parser.add_argument("--labels", nargs="+", default=None, help="one legend label per run, in order (default: "
                         "the fewest trailing parts of each run's path that tell the runs apart)")
     args = parser.parse_args(argv)
-    if len(set(map(str, map(Path, args.runs)))) < len(args.runs):
+    if len({Path(r).resolve() for r in args.runs}) < len(args.runs):  # run_labels needs distinct folders
         raise SystemExit("dscrl plot: a run folder is given twice")
     if args.labels is not None and (len(args.labels) != len(args.runs) or len(set(args.labels)) < len(args.labels)):
         raise SystemExit(f"dscrl plot: --labels needs one distinct label per run ({len(args.runs)} runs, "

@@ -561,14 +561,18 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
 
 
 def _baseline_ratios(cells: dict) -> list[str]:
-    """Per task and baseline (``rs``, ``rm``) that ran, its samples as a multiple of each ours column
-    that converged (``stl``, ``stl_phi``): the converged means' ratio, or, where the baseline never
-    converged, a lower bound (the most samples its seeds ran without converging)."""
+    """Per task and baseline (a column whose base loss is not ``stl``: ``rs``, ``rm``) that ran, its
+    samples as a multiple of each ours column (base loss ``stl``: ``stl``, ``stl_phi``) that
+    converged: the converged means' ratio, or, where the baseline never converged, a lower bound (the
+    most samples its seeds ran without converging)."""
+    def is_ours(loss):
+        return VARIANTS.get(loss, loss) == "stl"
+
     lines = []
     for task in dict.fromkeys(task for task, _ in cells):
-        ours = [cells[(task, loss)] for loss in ROWS if loss not in ("rs", "rm") and (task, loss) in cells
+        ours = [cells[(task, loss)] for loss in ROWS if is_ours(loss) and (task, loss) in cells
                 and cells[(task, loss)]["converged"]]
-        for loss in ("rs", "rm"):
+        for loss in (loss for loss in ROWS if not is_ours(loss)):
             row = cells.get((task, loss))
             if row is None:
                 continue

@@ -62,6 +62,8 @@ def test_plot_draws_two_sweeps_runs_of_one_seed_as_two_curves(tmp_path, monkeypa
     assert sorted(drawn) == ["a/rs/seed0", "b/rs/seed0"]
     with pytest.raises(SystemExit, match="given twice"):
         main(["plot", runs[0], runs[0]])
+    with pytest.raises(SystemExit, match="given twice"):  # one folder by two spellings
+        main(["plot", runs[0], runs[0] + "/../seed0"])
     main(["plot", *runs, "--labels", "A", "B", "--out", str(tmp_path / "curves.png")])
     assert "A" in drawn and "B" in drawn
     with pytest.raises(SystemExit, match="one distinct label per run"):

@@ -48,7 +48,9 @@ def test_freed_tensors_are_reused_without_page_faults():
     # (its trims and fresh mmaps), but its dynamic mmap threshold can settle early and leave a try
     # with a few hundred; with the setting every try stays low, a few hundred at most on a loaded
     # machine. So: some default try above 100 a step, and no try with the setting above it.
-    default = [_faults(keep=False) for _ in range(3)]
+    default = []
+    while len(default) < 3 and max(default, default=0) <= 10 * 100:  # one try above is all it asks
+        default.append(_faults(keep=False))
     kept = [_faults(keep=True) for _ in range(3)]
     assert max(default) > 10 * 100, default
     assert max(kept) < 10 * 100, kept
