@@ -348,6 +348,36 @@ def test_evaluations_on_the_same_held_out_maps_share_one_pool_and_its_lidar_tabl
     assert held_out_pool(cfg, task, 3, 123) is not again
 
 
+def test_a_run_trained_in_chunks_in_one_process_keeps_its_maps_and_trains_as_with_fresh_ones(tmp_path, monkeypatch):
+    """Table III trains a run in chunks in one process: the later chunks reuse the maps and their
+    LiDAR tables (no build), and the run ends exactly where chunks with freshly drawn maps end."""
+    from dscrl.envs import lidar
+    from dscrl.recipes.build import forget_held_out_pools
+
+    builds = []
+    build = lidar.PolarRangeTable.from_masks.__func__
+    monkeypatch.setattr(lidar.PolarRangeTable, "from_masks",
+                        classmethod(lambda cls, *a, **k: builds.append(1) or build(cls, *a, **k)))
+
+    def two_chunks(out, fresh_maps: bool) -> tuple[dict, int]:
+        for iterations in (1, 2):
+            if fresh_maps:
+                forget_held_out_pools()
+            before = len(builds)
+            report = main(parse_config(TINY + ["--mode", "colearn", "--iterations", str(iterations), "--out-dir",
+                                               str(out)] + (["--resume"] if iterations > 1 else [])))
+        return report, len(builds) - before  # the LiDAR tables the second chunk built
+
+    forget_held_out_pools()
+    fresh, fresh_builds = two_chunks(tmp_path / "fresh", True)
+    kept, kept_builds = two_chunks(tmp_path / "kept", False)
+    assert fresh_builds >= 2 and kept_builds == 0  # training and held-out maps: built again, or kept
+    for key in ("success_rate", "mean_robustness", "time_to_reach", "collision_rate"):
+        assert kept["results"]["aligned"][key] == pytest.approx(fresh["results"]["aligned"][key], nan_ok=True, abs=0)
+    assert kept["frames"] == fresh["frames"]
+    forget_held_out_pools()
+
+
 def test_eval_every_logs_held_out_sr_at_those_iterations_and_the_last_one_equals_the_final_evaluation(tmp_path):
     import csv
 

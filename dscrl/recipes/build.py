@@ -195,10 +195,33 @@ def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
     return _generated_pool(cfg.robot, keep_free, int(maps), int(cfg.resolution), int(seed))
 
 
+def training_pools(cfg: Config, task) -> tuple[MapPool, MapPool]:
+    """A run's training maps (``cfg.num_maps``, drawn with ``cfg.seed``) and held-out maps
+    (``cfg.eval_maps``, drawn with 10,000 + ``cfg.seed``: no map in common) of ``cfg.robot``'s layouts for ``task``.
+
+    The last pair drawn is kept and handed out again for the same arguments. Why: Table III trains a
+    run in chunks in one process (:func:`dscrl.reproduce.train_until_converged`), and drawing the maps
+    and building their LiDAR tables again took about 100 s of each 170 s chunk (1,024 + 200 maps, two
+    such runs on 2 cores). The maps depend only on these arguments and nothing writes to them, so a
+    kept pair is the pair a fresh draw would give."""
+    keep_free = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
+    return _training_pools(cfg.robot, keep_free, int(cfg.num_maps), int(cfg.eval_maps), int(cfg.resolution),
+                           int(cfg.seed))
+
+
+@functools.lru_cache(maxsize=1)
+def _training_pools(robot: str, keep_free: tuple, maps: int, eval_maps: int, resolution: int,
+                    seed: int) -> tuple[MapPool, MapPool]:
+    layouts = LayoutGenerator.from_preset(robot, keep_free=list(keep_free))
+    return (MapPool.generate(layouts, num_maps=maps, resolution=resolution, seed=seed),
+            MapPool.generate(layouts, num_maps=eval_maps, resolution=resolution, seed=10_000 + seed))
+
+
 def forget_held_out_pools() -> None:
-    """Drops the pool :func:`held_out_pool` keeps (with its LiDAR table, gigabytes for 1,000 maps
-    at 224 pixels) once no evaluation of its task is left to run."""
+    """Drops the pools :func:`held_out_pool` and :func:`training_pools` keep (with their LiDAR tables,
+    gigabytes for 1,000 maps at 224 pixels) once no evaluation or training of their task is left to run."""
     _generated_pool.cache_clear()
+    _training_pools.cache_clear()
 
 
 @functools.lru_cache(maxsize=1)

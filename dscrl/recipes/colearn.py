@@ -31,7 +31,6 @@ from dscrl.collectors.plan_follow import encode_pool_maps
 from dscrl.eval import run_episodes, success_flags
 from dscrl.losses import planner_step
 from dscrl.losses.ppo import ppo_update
-from dscrl.maps import LayoutGenerator, MapPool
 from dscrl.planner import plan_score
 from dscrl.planner.deployment import deployed_planner
 from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
@@ -39,7 +38,7 @@ from dscrl.plots import episode_panels, save_episodes
 from dscrl.provenance import git_commit
 from dscrl.recipes.build import (evaluate_held_out, held_out_pool, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
-                                 reward_h_scale, set_threads)
+                                 reward_h_scale, set_threads, training_pools)
 from dscrl.recipes.config import Config, config_from_checkpoint, parse_config, resolve_device, validate  # noqa: F401
 from dscrl.recipes.resume_state import load_collection_state
 from dscrl.recipes.run_folder import RunFolder
@@ -64,9 +63,7 @@ def main(cfg: Config) -> dict:
 
     # ---- the parts -------------------------------------------------------------------------
     task = make_task(cfg.task, preset=cfg.robot, horizon=cfg.horizon or None)
-    layouts = LayoutGenerator.from_preset(cfg.robot, keep_free=task.keep_free)
-    train_pool = MapPool.generate(layouts, num_maps=cfg.num_maps, resolution=cfg.resolution, seed=cfg.seed)
-    eval_pool = MapPool.generate(layouts, num_maps=cfg.eval_maps, resolution=cfg.resolution, seed=10_000 + cfg.seed)
+    train_pool, eval_pool = training_pools(cfg, task)  # kept between the chunks of a run trained in one process
     robustness_fn = plan_score(task)  # exact phi(tau), written to every plan record
     env = make_env(cfg, train_pool, cfg.num_envs, seed=cfg.seed)
     device = torch.device(resolve_device(cfg.device))
