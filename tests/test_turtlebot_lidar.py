@@ -172,6 +172,24 @@ def test_beam_angles_are_the_cast_directions(table):
                        table.ranges(torch.zeros(3, dtype=torch.long), point, heading))
 
 
+def test_threaded_build_of_full_size_maps_equals_the_serial_one_every_time():
+    # Full-size maps (224 pixels: warps of 600+ pixels a side): OpenCV's warpAffine run from two
+    # threads at once gave other tables in 5% of the maps built, beyond what small masks show.
+    from dscrl.maps import LayoutGenerator, MapPool
+
+    pool = MapPool.generate(LayoutGenerator.from_preset("turtlebot3"), num_maps=8, resolution=224, seed=3,
+                            progress=False)
+    masks, extents = torch.as_tensor(pool.mask), torch.as_tensor(pool.extent)
+
+    def build(workers):
+        return PolarRangeTable.from_masks(masks, extents, num_angles=72, num_beams=36, resolution=16,
+                                          workers=workers).table
+
+    serial = build(1)
+    for _ in range(12):
+        assert torch.equal(build(2), serial)
+
+
 def test_threaded_build_equals_the_serial_one_map_for_map():
     rng = np.random.default_rng(0)
     masks = rng.random((5, 32, 32)) < 0.15
