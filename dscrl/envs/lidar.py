@@ -37,9 +37,11 @@ import torch.nn.functional as F
 
 __all__ = ["PolarRangeTable", "sphere_trace_ranges"]
 
-# OpenCV's warpAffine (opencv-python-headless 5.1.0) is not safe to run from two threads at once:
-# measured, 4 to 32 of 80 tables of 10 turtlebot3 maps built on 2 threads differed from the serial
-# build (up to 1.6 m in a few hundred cells), none with the warps taken one at a time.
+# OpenCV's warpAffine (opencv-python-headless 5.1.0) is not safe to run from two threads at once
+# through its Intel IPP path (OpenCV's default): measured, 3 to 32 of 80 tables of 10 turtlebot3 maps
+# built on 2 threads differed from the serial build (up to 1.6 m in a few hundred cells); none with
+# the warps taken one at a time, or with IPP off (which would change the tables' bits from the serial
+# build the published weights were trained on, so the warps take turns instead).
 _WARP_LOCK = threading.Lock()
 
 
