@@ -799,22 +799,80 @@ def table3_plots(robot: str, tasks, out: Path, targets: dict) -> list[Path]:
 
 
 def _table3(args, out: Path, table1_json) -> list[dict]:
+    from dscrl.recipes.config import config_from_file
+
     targets = {task: table1_levels(args.robot, task, table1_json, args.target_deployment) for task in args.tasks}
     runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override, args.losses)
-    outcomes: dict = {}
-    for spec in tqdm(runs, desc="table3", unit="run"):
-        if args.report_only and not _chunks(spec["run"]) and not (spec["run"] / "results.json").exists():
-            continue  # not started: not a seed of the report
-        print(f"run: {spec['task']} {spec['loss']} seed {spec['seed']} (target SR "
-              f"{100 * targets[spec['task']]['aligned']:.1f}%, {targets[spec['task']]['source']})")
-        from dscrl.recipes.config import config_from_file
+    if args.report_only:  # a run not started is not a seed of the report
+        runs = [spec for spec in runs if _chunks(spec["run"]) or (spec["run"] / "results.json").exists()]
+    if not args.report_only:  # every run's options (config + --override) checked before any run trains
+        from dscrl.recipes.config import parse_config
 
-        chunk = args.chunk_iterations or config_from_file(spec["argv"][1]).iterations
-        outcome = train_until_converged(spec["run"], spec["argv"], targets[spec["task"]]["aligned"], chunk,
-                                        args.max_samples, train=not args.report_only)
+        for spec in runs:
+            parse_config(spec["argv"], prog=f"dscrl reproduce table3 ({_run_name(spec)})")
+    jobs = [(spec["run"], spec["argv"], targets[spec["task"]]["aligned"],
+             args.chunk_iterations or config_from_file(spec["argv"][1]).iterations, args.max_samples) for spec in runs]
+    if args.jobs > 1 and not args.report_only:
+        results = train_side_by_side(runs, jobs, args.jobs, out / "logs")
+    else:
+        results = []
+        for spec, job in zip(tqdm(runs, desc="table3", unit="run"), jobs):
+            print(f"run: {_run_name(spec)} (target SR {100 * targets[spec['task']]['aligned']:.1f}%, "
+                  f"{targets[spec['task']]['source']})")
+            results.append(train_until_converged(*job, train=not args.report_only))
+    outcomes: dict = {}
+    for spec, outcome in zip(runs, results):
         outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
     table3_plots(args.robot, args.tasks, out, targets)
     return table3_rows(args.robot, outcomes, targets, git_commit())
+
+
+def _run_name(spec: dict) -> str:
+    return f"{spec['task']} {spec['loss']} seed {spec['seed']}"
+
+
+def train_side_by_side(runs: list[dict], jobs: list[tuple], workers: int, log_dir: Path) -> list[dict]:
+    """:func:`train_until_converged` of each of ``jobs`` (its arguments; ``runs``: their specs), on
+    ``workers`` processes at once, each run's output in ``log_dir/<task>_<loss>_seed<k>.log``.
+    Returns the outcomes in the order of ``jobs``; a run that fails leaves the others training,
+    and once all have ended the failures are raised together, each with its log. Each run gets
+    ``--threads`` (the cores this process may use, shared out) unless its options set them. Why
+    processes: a run's env steps and PPO updates are small-tensor work that one core keeps busy,
+    so seeds side by side scale where more torch threads in one run do not."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from dscrl.envs.lidar import usable_cores
+
+    if not jobs:
+        return []
+    log_dir.mkdir(parents=True, exist_ok=True)
+    threads = [] if threads_option(runs[0]["argv"]) else ["--threads", str(max(1, usable_cores() // workers))]
+    logs = [log_dir / f"{spec['task']}_{spec['loss']}_seed{spec['seed']}.log" for spec in runs]
+    outcomes: list = [None] * len(jobs)
+    failed = []
+    # spawn: a fresh interpreter per worker (a fork would copy this process's torch and OpenMP state)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_logged, logs[k], run, argv + threads, *rest): k
+                   for k, (run, argv, *rest) in enumerate(jobs)}
+        print(f"training {len(jobs)} runs, {workers} at a time; their output: {log_dir}/")
+        for future in tqdm(as_completed(futures), total=len(futures), desc="table3", unit="run"):
+            k = futures[future]
+            try:
+                outcomes[k] = future.result()
+            except (Exception, SystemExit) as error:  # the others train on; reported below
+                failed.append(f"{_run_name(runs[k])}: {type(error).__name__}: {error} (log: {logs[k]})")
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(jobs)} runs failed (the others finished):\n" + "\n".join(failed))
+    return outcomes
+
+
+def _train_logged(log: Path, *job) -> dict:
+    """:func:`train_until_converged` of ``job`` in a worker process, its output appended to ``log``."""
+    import contextlib
+
+    with open(log, "a", buffering=1) as out, contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        return train_until_converged(*job)
 
 
 def reproduce_main(argv=None):
@@ -843,6 +901,9 @@ def reproduce_main(argv=None):
                         "nothing; write the table (and table3's plots) from the steps finished so far (table1 and "
                         "ablation: a cell not evaluated yet is a dash; table3: runs not started are left out, "
                         "unfinished ones are counted as such), e.g. while another call is still running them")
+    parser.add_argument("--jobs", type=int, default=1, help="table3: runs trained side by side, each in its "
+                        "own process with its output in <out-dir>/logs/ (default 1: one after another here); "
+                        "each gets the cores shared out as --threads unless --override sets them")
     parser.add_argument("--chunk-iterations", type=int, default=0, help="table3: alignment iterations between two "
                         "held-out evaluations (0: the config's iterations)")
     parser.add_argument("--table1-dir", default=None, help="ablation, table3, fig4: the Table I run folder (default: "
@@ -872,6 +933,10 @@ def reproduce_main(argv=None):
                      "selection)")
     if not args.max_samples > 0:
         parser.error(f"--max-samples must be > 0, got {args.max_samples}")
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs > 1 and args.table != "table3":
+        parser.error(f"--jobs is for table3 (its runs are independent), not {args.table}")
     if args.chunk_iterations < 0:
         parser.error(f"--chunk-iterations must be >= 0, got {args.chunk_iterations}")
     if args.from_pretrained and (args.table != "fig4" or args.table1_dir):

@@ -343,3 +343,38 @@ def test_report_only_trains_nothing_and_marks_unfinished_runs(tmp_path, monkeypa
     markdown = (tmp_path / "table3_turtlebot3.md").read_text()
     assert "| - (0/2 seeds, 1 unfinished, up to" in markdown and "--report-only" in markdown
     assert (tmp_path / "table3_turtlebot3_cover.png").exists()
+
+
+TINY_TABLE3 = ("--num-maps 4 --eval-maps 4 --eval-episodes 4 --num-envs 4 --resolution 64 --frames-per-batch 128 "
+               "--minibatch-size 64 --ppo-epochs 1 --control-batches 1 --planner-updates 1 --planner-batch 2 "
+               "--subgoal-budget 5 --horizon 8 --plot-episodes 0 --threads 1").split()
+
+
+def test_table3_jobs_trains_the_runs_side_by_side_as_one_after_another_does(tmp_path):
+    def table3(folder, *options):
+        return reproduce.reproduce_main(["table3", "--tasks", "loop", "--losses", "rs", "--seeds", "2",
+                                         "--max-samples", "1000", "--chunk-iterations", "1", "--table1-dir",
+                                         str(tmp_path / "none"), "--out-dir", str(tmp_path / folder), *options,
+                                         "--override", *TINY_TABLE3])
+
+    serial, side_by_side = table3("serial"), table3("jobs", "--jobs", "2")
+    keys = ("task", "loss", "seeds", "converged", "samples_run_max", "samples_mean")
+    assert [{k: r[k] for k in keys} for r in side_by_side] == [{k: r[k] for k in keys} for r in serial]
+    for seed in range(2):  # the same training, in another process
+        curves = [reproduce.heldout_curve(tmp_path / folder / "loop" / "rs" / f"seed{seed}")[:2]
+                  for folder in ("serial", "jobs")]
+        assert curves[0] == curves[1] and len(curves[0][0]) >= 1
+        log = tmp_path / "jobs" / "logs" / f"loop_rs_seed{seed}.log"
+        assert "aligning" in log.read_text()  # each run's output in its own log
+
+
+def test_table3_refuses_bad_jobs_and_bad_run_options_before_training(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("dscrl.cli._train", lambda argv: pytest.fail("trained"))
+    base = ["table3", "--tasks", "loop", "--seeds", "1", "--out-dir", str(tmp_path)]
+    for argv, message in ((base + ["--jobs", "0"], "--jobs must be >= 1, got 0"),
+                          (["fig4", "--jobs", "2", "--out-dir", str(tmp_path)], "--jobs is for table3"),
+                          (base + ["--jobs", "2", "--override", "--num-envs", "-3"], "--num-envs")):
+        with pytest.raises(SystemExit):
+            reproduce.reproduce_main(argv)
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "loop").exists() and not (tmp_path / "logs").exists()  # nothing started
