@@ -16,6 +16,13 @@ stuck subgoal) the position where its episode ended. phi, with the same exact ro
 plan's (``robustness_fn``), then asks whether the robot itself visited what the plan promised and
 kept clear of obstacles at those states; a collision ends the trajectory inside the robot radius
 of an obstacle, so ``G avoid`` fails.
+
+phi reads the subgoals only, while the robot drives the straight segments between them. Where the
+records carry each plan's least clearance along its segments (``"segment_clearance"``, metres beyond
+the robot radius, :data:`SEGMENT_POINTS` points a segment; ``dscrl eval`` fills it in),
+:func:`summarize` also gives the share of plans with a segment inside the robot radius of an
+obstacle and the collision rate on those episodes and on the others: how much of a deployment's
+failure the plans' segments explain.
 """
 
 from __future__ import annotations
@@ -31,6 +38,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm.auto import tqdm
 
 from dscrl.collectors.plan_follow import PlanFollowTransform
+
+
+#: Points inside every plan segment at which ``"segment_clearance"`` reads the map (module doc).
+SEGMENT_POINTS = 8
 
 
 @dataclass
@@ -49,6 +60,10 @@ class EvalResult:
     mean_executed_robustness: float = math.nan
     execution_satisfaction: float = math.nan  # share of episodes whose executed trajectory satisfies phi
     plan_kept_execution_violated: float = math.nan  # share whose plan satisfies phi and execution does not
+    # the straight segments between subgoals (records' "segment_clearance", module doc); nan without it
+    plan_segments_blocked: float = math.nan  # share of plans with a segment point inside the robot radius of an obstacle
+    collision_rate_blocked: float = math.nan  # collisions among those episodes
+    collision_rate_clear: float = math.nan  # collisions among the others
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -60,7 +75,10 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     ``records`` needs ``"robustness"`` (exact phi(tau)), ``"success"`` (reached g_T without
     collision), ``"collision"`` and ``"steps"``; with ``"executed_robustness"`` (phi of the executed
     trajectory, :func:`run_episodes`) the execution's satisfaction and the share of episodes whose
-    plan satisfied phi but whose execution did not are filled in too.
+    plan satisfied phi but whose execution did not are filled in too; with ``"segment_clearance"``
+    (:func:`dscrl.planner.select.segment_clearance` of each plan, metres beyond the robot radius) the
+    share of plans whose straight segments pass inside the robot radius of an obstacle, and the
+    collision rate with and without such a segment.
     """
     if records.batch_size[0] == 0:
         raise ValueError("no episodes to summarize: records is empty")
@@ -68,9 +86,15 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     steps = records["steps"].to(torch.float64)
     ttr = (steps[success] * control_period).mean().item() if success.any() else math.nan
     execution = {}
+    if "segment_clearance" in records.keys():
+        blocked = records["segment_clearance"] < 0
+        collision = records["collision"].bool()
+        execution = {"plan_segments_blocked": blocked.double().mean().item(),
+                     "collision_rate_blocked": collision[blocked].double().mean().item() if blocked.any() else math.nan,
+                     "collision_rate_clear": collision[~blocked].double().mean().item() if (~blocked).any() else math.nan}
     if "executed_robustness" in records.keys():
         executed = records["executed_robustness"].double()
-        execution = {"mean_executed_robustness": executed.mean().item(),
+        execution |= {"mean_executed_robustness": executed.mean().item(),
                      "execution_satisfaction": (executed > 0).double().mean().item(),
                      "plan_kept_execution_violated": (satisfied & ~(executed > 0)).double().mean().item()}
     return EvalResult(

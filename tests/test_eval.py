@@ -185,6 +185,20 @@ def test_executed_phi_sits_beside_plan_phi_and_counts_plans_met_but_executions_n
     assert table[2].endswith("| 75.0% / 50.0% | 25.0% |")
 
 
+def test_plans_whose_segments_cross_obstacles_are_counted_with_their_collisions():
+    records = _records([0.1, 0.2, -0.05, 0.3], [True, False, False, True], [False, True, True, False], [100, 40, 80, 300])
+    assert math.isnan(summarize(records, 0.1).plan_segments_blocked)  # records without it: not reported
+    records["segment_clearance"] = torch.tensor([0.02, -0.01, 0.03, -0.04])  # episodes 1 and 3 blocked
+    result = summarize(records, 0.1)
+    assert result.plan_segments_blocked == pytest.approx(0.5)
+    assert result.collision_rate_blocked == pytest.approx(0.5)  # episode 1 collided, 3 did not
+    assert result.collision_rate_clear == pytest.approx(0.5)  # episode 2 collided, 0 did not
+    records["segment_clearance"] = torch.full((4,), 0.1)
+    clear = summarize(records, 0.1)
+    assert clear.plan_segments_blocked == 0.0 and math.isnan(clear.collision_rate_blocked)
+    assert clear.collision_rate_clear == pytest.approx(0.5) and EvalResult(**clear.as_dict()).episodes == 4
+
+
 def test_run_episodes_records_the_executed_trajectory_at_the_plans_clock():
     from dscrl.envs.turtlebot import TurtleBotEnv
     from dscrl.eval import run_episodes

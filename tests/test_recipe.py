@@ -25,6 +25,7 @@ def test_two_iterations_of_each_planner_loss(tmp_path, capsys, loss, mode):
     assert report["frames"] > 0
     aligned = report["results"]["aligned"]
     assert aligned["episodes"] == 4 and 0.0 <= aligned["success_rate"] <= 1.0
+    assert aligned["plan_segments_blocked"] in (0.0, 0.25, 0.5, 0.75, 1.0)  # measured on each of the 4 plans
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "episodes_aligned.png").exists()
     assert (tmp_path / "logs" / "scalars" / "train" / "success_rate.csv").exists()
     assert json.loads((tmp_path / "results.json").read_text())["config"]["loss"] == loss

@@ -11,7 +11,7 @@ import torch
 from torchrl.envs import TransformedEnv
 
 from dscrl.checkpoint import CheckpointError, load_file, state_dict_from
-from dscrl.maps import LayoutGenerator, MapPool
+from dscrl.maps import LayoutGenerator, MapPool, SignedDistanceField
 from dscrl.planner import MapEncoder, PlanningPolicy, exact_phi_score, make_control_modules
 from dscrl.recipes.config import Config, resolve_device
 from dscrl.tasks import make_task
@@ -254,14 +254,17 @@ def evaluate_held_out(cfg: Config, planner_weights: dict, actor_weights: dict, e
     """SR, TtR and robustness (``dscrl.eval.summarize``) of a pair on ``episodes`` held-out maps of
     ``seed`` (or ``pool``'s maps), deployed as ``cfg`` says (``on_step``: :func:`dscrl.eval.run_episodes`'s).
     Returns ``(result, records, paths, task, env)``."""
-    from dscrl.eval import run_episodes, summarize
+    from dscrl.eval import SEGMENT_POINTS, run_episodes, summarize
     from dscrl.planner import plan_score
+    from dscrl.planner.select import segment_clearance
     from dscrl.planner.deployment import deployed_planner
 
     task, env, planner, actor = held_out_pair(cfg, planner_weights, actor_weights, episodes, seed, pool)
     records, paths = run_episodes(env, deployed_planner(cfg, planner, task, seed), actor, cfg.subgoal_budget,
                                   plan_score(task), trajectories=trajectories, progress=progress,
                                   sample_actions=cfg.control_actions == "sample", seed=seed, on_step=on_step)
+    field = SignedDistanceField.from_field(records["map", "sdf"], records["map", "extent"])
+    records["segment_clearance"] = segment_clearance(task, records["plan"], field, SEGMENT_POINTS)
     return summarize(records, env.control_period), records, paths, task, env
 
 
