@@ -556,8 +556,29 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
                      "wall_clock_s_run_max": max(spent) if spent else None,
                      "samples_run_max": max(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
                      "target_sr": targets[task]["aligned"], "target_source": targets[task]["source"],
-                     "tolerance": TOLERANCE, "commit": commit})
+                     "tolerance": TOLERANCE, "commit": commit,
+                     "runs": [{"seed": s.get("seed", k), "converged": s["converged"], "samples": s["samples"],
+                               "samples_run": s["samples_run"], "wall_clock_s": s["wall_clock_s"],
+                               "finished": s.get("finished", True)} for k, s in enumerate(seeds)]})
     return rows
+
+
+def _per_run_lines(rows: list[dict]) -> list[str]:
+    """Table III's runs one per line: samples to converge or run, and the wall clock they took."""
+    runs = [(r, run) for r in rows for run in r.get("runs", [])]  # rows written before "runs" have none
+    if not runs:
+        return []
+    out = ["", "Per run (wall clock: the run's own, summed over its sittings):", "",
+           "| task | column | seed | converged at (x 10^6) | samples run (x 10^6) | wall clock (s) | samples/s |",
+           "|---|---|---|---|---|---|---|"]
+    for row, run in runs:
+        at = f"{run['samples'] / 1e6:.2f}" if run["converged"] else ("unfinished" if not run["finished"] else "-")
+        spent = run["samples"] if run["converged"] else run["samples_run"]  # what the wall clock bought
+        clock = float(run["wall_clock_s"]) if _finite(run["wall_clock_s"]) and run["wall_clock_s"] > 0 else None
+        timing = "- | -" if clock is None else f"{clock:.0f} | {spent / clock:,.0f}"
+        out.append(f"| {row['task']} | {LOSS_NAMES[row['loss']]} | {run['seed']} | {at} | "
+                   f"{run['samples_run'] / 1e6:.2f} | {timing} |")
+    return out
 
 
 def _baseline_ratios(cells: dict) -> list[str]:
@@ -637,6 +658,7 @@ def table3_markdown(rows: list[dict]) -> str:
         out.append("An unfinished seed has neither converged nor spent its samples yet (stopped, or still "
                    "training): the table shows the runs as they are (`--report-only`); the command without it "
                    "trains them on.")
+    out += _per_run_lines(rows)
     return "\n".join(out) + "\n"
 
 
@@ -822,7 +844,7 @@ def _table3(args, out: Path, table1_json) -> list[dict]:
             results.append(train_until_converged(*job, train=not args.report_only))
     outcomes: dict = {}
     for spec, outcome in zip(runs, results):
-        outcomes.setdefault((spec["task"], spec["loss"]), []).append(outcome)
+        outcomes.setdefault((spec["task"], spec["loss"]), []).append({**outcome, "seed": spec["seed"]})
     table3_plots(args.robot, args.tasks, out, targets)
     return table3_rows(args.robot, outcomes, targets, git_commit())
 

@@ -127,6 +127,16 @@ def test_table3_rows_and_markdown():
     # 2 M without converging against ours' 4 M mean: 0.5 x, a lower bound; RM's one seed at 9 M: 2.2 x
     assert ("cover, RS (eq. 5): not converged by 0.5 x the mean of Ours (eq. 4); cover, RM: 2.2 x the mean of "
             "Ours (eq. 4)" in markdown)
+    # every run on its own line: converged at / samples run, wall clock, samples per second
+    per_run = [line for line in markdown.splitlines()[markdown.splitlines().index(
+        "| task | column | seed | converged at (x 10^6) | samples run (x 10^6) | wall clock (s) | samples/s |"):]
+        if line.startswith("| cover")]
+    assert per_run == ["| cover | Ours (eq. 4) | 0 | 3.00 | 3.00 | 100 | 30,000 |",
+                       "| cover | Ours (eq. 4) | 1 | 5.00 | 5.00 | 300 | 16,667 |",
+                       "| cover | RS (eq. 5) | 0 | - | 2.00 | 99 | 20,202 |",
+                       "| cover | RS (eq. 5) | 1 | - | 2.00 | 99 | 20,202 |",
+                       "| cover | RM | 0 | 9.00 | 9.00 | 900 | 10,000 |",
+                       "| cover | RM | 1 | - | 2.00 | 99 | 20,202 |"]
 
 
 def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
@@ -138,6 +148,8 @@ def test_table3_command_writes_json_and_markdown(tmp_path, monkeypatch):
     assert [(r["task"], r["loss"], r["seeds"], r["converged"]) for r in rows] == [("loop", loss, 2, 2)
                                                                               for loss in ("stl", "rs", "rm")]
     assert all(r["samples_mean"] == 4000 and r["target_sr"] == 0.982 for r in rows)  # 0.95 * 0.982 <= SR at 4,000
+    assert [(run["seed"], run["samples"], run["wall_clock_s"]) for run in rows[0]["runs"]] == [(0, 4000, 20.0),
+                                                                                             (1, 4000, 20.0)]
     assert {c[0] for c in calls} == {2, 4} and len(calls) == 12
     assert json.loads((tmp_path / "table3_turtlebot3.json").read_text()) == rows
     assert (tmp_path / "table3_turtlebot3.md").read_text() == reproduce.table3_markdown(rows)
