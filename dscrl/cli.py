@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -305,6 +306,13 @@ def _eval(argv):
     deployment = " + ".join([args.deployment, *args.add])
     print(f"{source}, {deployment} deployment, {args.episodes} held-out episodes (seed {args.seed}):")
     print(format_table({cfg.task: {column: EvalResult(**result.as_dict())}}, robot=robot))
+    if not math.isnan(result.plan_segments_blocked):  # phi reads the subgoals; the robot drives the segments
+        def share(value):
+            return "-" if math.isnan(value) else f"{100 * value:.1f}%"
+
+        print(f"plans with a segment inside the robot radius of an obstacle: {share(result.plan_segments_blocked)} "
+              f"(collisions on them {share(result.collision_rate_blocked)}, on the others "
+              f"{share(result.collision_rate_clear)})")
     return result
 
 

@@ -87,6 +87,9 @@ def test_publish_a_tiny_run_and_evaluate_it_shipped(tmp_path, capsys):
                         "paper"])
         assert result.episodes == 6
         assert result.success_rate == pytest.approx(entry["check"]["aligned"]["sr_shipped"])
+        printed = capsys.readouterr().out
+        assert f"plans with a segment inside the robot radius of an obstacle: {100 * result.plan_segments_blocked:.1f}%" \
+            in printed
         with pytest.raises(SystemExit, match="one of them"):
             _eval([str(run), "--pretrained", "turtlebot3/sequence"])
         from dscrl.cli import _evaluate_shipped  # the quick start's part 2, on the same maps
