@@ -555,6 +555,7 @@ def table3_rows(robot: str, outcomes: dict, targets: dict, commit: str) -> list[
                      "wall_clock_s_mean": statistics.fmean(clocks) if clocks else None,
                      "wall_clock_s_run_max": max(spent) if spent else None,
                      "samples_run_max": max(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
+                     "samples_run_min": min(float(s["samples_run"]) for s in seeds) if seeds else 0.0,
                      "target_sr": targets[task]["aligned"], "target_source": targets[task]["source"],
                      "tolerance": TOLERANCE, "commit": commit,
                      "runs": [{"seed": s.get("seed", k), "converged": s["converged"], "samples": s["samples"],
@@ -585,7 +586,7 @@ def _baseline_ratios(cells: dict) -> list[str]:
     """Per task and baseline (a column whose base loss is not ``stl``: ``rs``, ``rm``) that ran, its
     samples as a multiple of each ours column (base loss ``stl``: ``stl``, ``stl_phi``) that
     converged: the converged means' ratio, or, where the baseline never converged, a lower bound (the
-    most samples its seeds ran without converging)."""
+    fewest samples any of its seeds ran without converging)."""
     def is_ours(loss):
         return VARIANTS.get(loss, loss) == "stl"
 
@@ -600,8 +601,9 @@ def _baseline_ratios(cells: dict) -> list[str]:
             for mine in ours:
                 if row["converged"]:
                     what = f"{row['samples_mean'] / mine['samples_mean']:.1f} x"
-                else:
-                    what = f"not converged by {row['samples_run_max'] / mine['samples_mean']:.1f} x"
+                else:  # every seed ran at least this far (rows written before the minimum was kept: the most)
+                    ran = row.get("samples_run_min", row["samples_run_max"])
+                    what = f"no seed converged, each ran at least {ran / mine['samples_mean']:.1f} x"
                 lines.append(f"{task}, {LOSS_NAMES[loss]}: {what} the mean of {LOSS_NAMES[mine['loss']]}")
     return lines
 

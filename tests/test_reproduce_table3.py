@@ -125,8 +125,11 @@ def test_table3_rows_and_markdown():
                     "| 200 | - (up to 99) | 900 |")
     assert "A dash: no seed converged within the samples run" in markdown
     # 2 M without converging against ours' 4 M mean: 0.5 x, a lower bound; RM's one seed at 9 M: 2.2 x
-    assert ("cover, RS (eq. 5): not converged by 0.5 x the mean of Ours (eq. 4); cover, RM: 2.2 x the mean of "
-            "Ours (eq. 4)" in markdown)
+    assert ("cover, RS (eq. 5): no seed converged, each ran at least 0.5 x the mean of Ours (eq. 4); cover, RM: "
+            "2.2 x the mean of Ours (eq. 4)" in markdown)
+    slow = {**never, "samples_run": 6e6}  # the bound is the seed that ran least: 2 M, not 6 M
+    rows = reproduce.table3_rows("turtlebot3", {**outcomes, ("cover", "rs"): [never, slow]}, targets, "abc123")
+    assert "RS (eq. 5): no seed converged, each ran at least 0.5 x" in reproduce.table3_markdown(rows)
     # every run on its own line: converged at / samples run, wall clock, samples per second
     per_run = [line for line in markdown.splitlines()[markdown.splitlines().index(
         "| task | column | seed | converged at (x 10^6) | samples run (x 10^6) | wall clock (s) | samples/s |"):]
