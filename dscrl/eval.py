@@ -85,16 +85,16 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
     satisfied, followed, success = success_flags(records)
     steps = records["steps"].to(torch.float64)
     ttr = (steps[success] * control_period).mean().item() if success.any() else math.nan
-    execution = {}
+    measured = {}
     if "segment_clearance" in records.keys():
         blocked = records["segment_clearance"] < 0
         collision = records["collision"].bool()
-        execution = {"plan_segments_blocked": blocked.double().mean().item(),
+        measured = {"plan_segments_blocked": blocked.double().mean().item(),
                      "collision_rate_blocked": collision[blocked].double().mean().item() if blocked.any() else math.nan,
                      "collision_rate_clear": collision[~blocked].double().mean().item() if (~blocked).any() else math.nan}
     if "executed_robustness" in records.keys():
         executed = records["executed_robustness"].double()
-        execution |= {"mean_executed_robustness": executed.mean().item(),
+        measured |= {"mean_executed_robustness": executed.mean().item(),
                      "execution_satisfaction": (executed > 0).double().mean().item(),
                      "plan_kept_execution_violated": (satisfied & ~(executed > 0)).double().mean().item()}
     return EvalResult(
@@ -105,7 +105,7 @@ def summarize(records: TensorDict, control_period: float) -> EvalResult:
         plan_satisfaction=satisfied.double().mean().item(),
         follow_rate=followed.double().mean().item(),
         collision_rate=records["collision"].double().mean().item(),
-        **execution,
+        **measured,  # the segment and execution fields the records carry
     )
 
 
