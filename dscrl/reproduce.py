@@ -829,7 +829,7 @@ def _table3(args, out: Path, table1_json) -> list[dict]:
     runs = table3_runs(args.robot, args.tasks, args.seeds, out, args.override, args.losses)
     if args.report_only:  # a run not started is not a seed of the report
         runs = [spec for spec in runs if _chunks(spec["run"]) or (spec["run"] / "results.json").exists()]
-    if not args.report_only:  # every run's options (config + --override) checked before any run trains
+    else:  # every run's options (config + --override) checked before any run trains
         from dscrl.recipes.config import parse_config
 
         for spec in runs:

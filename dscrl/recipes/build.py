@@ -190,31 +190,44 @@ def held_out_pool(cfg: Config, task, maps: int, seed: int) -> MapPool:
 
     The last pool drawn is kept and handed out again for the same arguments: the evaluations of
     one task's pairs under each deployment run on the same maps, and share the pool's LiDAR table
-    (built once per pool, :func:`dscrl.envs.turtlebot.lidar_table_for`; about 0.25 s a map on one core, on a thread per core)."""
-    keep_free = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
-    return _generated_pool(cfg.robot, keep_free, int(maps), int(cfg.resolution), int(seed))
+    (built once per pool, :func:`dscrl.envs.turtlebot.lidar_table_for`; about 80 ms a map on one core,
+    on a thread per core, docs/envs.md)."""
+    return _generated_pool(cfg.robot, _keep_free_key(task), int(maps), int(cfg.resolution), int(seed))
+
+
+#: A run's held-out maps are drawn with its seed plus this (map i depends only on (seed, i), so they
+#: share no map with its training maps, drawn with the seed itself).
+HELD_OUT_SEED_OFFSET = 10_000
 
 
 def training_pools(cfg: Config, task) -> tuple[MapPool, MapPool]:
     """A run's training maps (``cfg.num_maps``, drawn with ``cfg.seed``) and held-out maps
-    (``cfg.eval_maps``, drawn with 10,000 + ``cfg.seed``: no map in common) of ``cfg.robot``'s layouts for ``task``.
+    (``cfg.eval_maps``, drawn with ``cfg.seed`` + :data:`HELD_OUT_SEED_OFFSET`) of ``cfg.robot``'s layouts for ``task``.
 
     The last pair drawn is kept and handed out again for the same arguments. Why: Table III trains a
     run in chunks in one process (:func:`dscrl.reproduce.train_until_converged`), and drawing the maps
     and building their LiDAR tables again took about 100 s of each 170 s chunk (1,024 + 200 maps, two
     such runs on 2 cores). The maps depend only on these arguments and nothing writes to them, so a
     kept pair is the pair a fresh draw would give."""
-    keep_free = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
-    return _training_pools(cfg.robot, keep_free, int(cfg.num_maps), int(cfg.eval_maps), int(cfg.resolution),
-                           int(cfg.seed))
+    return _training_pools(cfg.robot, _keep_free_key(task), int(cfg.num_maps), int(cfg.eval_maps),
+                           int(cfg.resolution), int(cfg.seed))
+
+
+def _keep_free_key(task) -> tuple:
+    """``task.keep_free`` as nested tuples of floats: a cache key for the pools drawn for it."""
+    return tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in task.keep_free)
+
+
+def _draw_pool(robot: str, keep_free: tuple, maps: int, resolution: int, seed: int) -> MapPool:
+    return MapPool.generate(LayoutGenerator.from_preset(robot, keep_free=list(keep_free)),
+                            num_maps=maps, resolution=resolution, seed=seed)
 
 
 @functools.lru_cache(maxsize=1)
 def _training_pools(robot: str, keep_free: tuple, maps: int, eval_maps: int, resolution: int,
                     seed: int) -> tuple[MapPool, MapPool]:
-    layouts = LayoutGenerator.from_preset(robot, keep_free=list(keep_free))
-    return (MapPool.generate(layouts, num_maps=maps, resolution=resolution, seed=seed),
-            MapPool.generate(layouts, num_maps=eval_maps, resolution=resolution, seed=10_000 + seed))
+    return (_draw_pool(robot, keep_free, maps, resolution, seed),
+            _draw_pool(robot, keep_free, eval_maps, resolution, seed + HELD_OUT_SEED_OFFSET))
 
 
 def forget_held_out_pools() -> None:
@@ -224,10 +237,7 @@ def forget_held_out_pools() -> None:
     _training_pools.cache_clear()
 
 
-@functools.lru_cache(maxsize=1)
-def _generated_pool(robot: str, keep_free: tuple, maps: int, resolution: int, seed: int) -> MapPool:
-    return MapPool.generate(LayoutGenerator.from_preset(robot, keep_free=list(keep_free)),
-                            num_maps=maps, resolution=resolution, seed=seed)
+_generated_pool = functools.lru_cache(maxsize=1)(_draw_pool)  # held_out_pool's: the last pool drawn
 
 
 def held_out_pair(cfg: Config, planner_weights: dict, actor_weights: dict, episodes: int, seed: int,

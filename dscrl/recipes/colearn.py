@@ -36,7 +36,7 @@ from dscrl.planner.deployment import deployed_planner
 from dscrl.planner.phi_training import PhiPretraining, draw_random_starts
 from dscrl.plots import episode_panels, save_episodes
 from dscrl.provenance import git_commit
-from dscrl.recipes.build import (evaluate_held_out, held_out_pool, load_planner, make_controller, make_env,  # noqa: F401
+from dscrl.recipes.build import (HELD_OUT_SEED_OFFSET, evaluate_held_out, held_out_pool, load_planner, make_controller, make_env,  # noqa: F401
                                  make_follow_collector, make_losses, make_planner, phi_trained_planner,
                                  reward_h_scale, set_threads, training_pools)
 from dscrl.recipes.config import Config, config_from_checkpoint, parse_config, resolve_device, validate  # noqa: F401
@@ -45,7 +45,7 @@ from dscrl.recipes.run_folder import RunFolder
 from dscrl.tasks import make_task
 
 PRETRAIN_SAVE_EVERY = 100  # planner pre-training steps between checkpoints
-VALIDATION_SEED = 30_000  # + the run's seed: the maps align_keep_best chooses on (held-out maps: 10,000 + seed)
+VALIDATION_SEED = 30_000  # + the run's seed: the maps align_keep_best chooses on (held-out maps: HELD_OUT_SEED_OFFSET + seed)
 BEST_ALIGNED = "aligned_best.pt"  # align_keep_best's pair, with its iteration and validation SR
 
 
@@ -117,8 +117,8 @@ def main(cfg: Config) -> dict:
     exact = cfg.collector == "single"  # the robots' in-flight state is saved where it lives in this process
 
     def held_out(**options):  # the pair as it is on the held-out maps, deployed as cfg says
-        return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes, 10_000 + cfg.seed,
-                                 pool=eval_pool, **options)
+        return evaluate_held_out(cfg, planner.state_dict(), actor.state_dict(), cfg.eval_episodes,
+                                 cfg.seed + HELD_OUT_SEED_OFFSET, pool=eval_pool, **options)
 
     def keep_if_best(iteration: int) -> None:  # early stopping: the best pair on the validation maps so far
         # map i of a pool depends on (seed, i): seed 30,000 + s shares no map with the held-out 10,000 + s
